@@ -213,6 +213,10 @@ pub struct RolloutHeader {
     pub stamp_ns: u64,
     /// Detection time carried from the incident, ns.
     pub detected_ns: u64,
+    /// Transport time accumulated along the chain up to this stage\'s receipt of its input,
+    /// ns: the sum over hops of (receipt − upstream publication), so that stage compute and
+    /// transport are told apart.
+    pub transit_ns: u64,
 }
 
 impl Default for RolloutHeader {
@@ -229,6 +233,7 @@ impl Default for RolloutHeader {
             fallen: [0; MAX_FALLEN],
             stamp_ns: 0,
             detected_ns: 0,
+            transit_ns: 0,
         }
     }
 }
@@ -279,6 +284,10 @@ pub struct OccupancyHeader {
     pub stamp_ns: u64,
     /// Detection time carried from the incident, ns.
     pub detected_ns: u64,
+    /// Transport time accumulated along the chain up to this stage\'s receipt of its input,
+    /// ns: the sum over hops of (receipt − upstream publication), so that stage compute and
+    /// transport are told apart.
+    pub transit_ns: u64,
 }
 
 impl Default for OccupancyHeader {
@@ -300,6 +309,7 @@ impl Default for OccupancyHeader {
             fallen: [0; MAX_FALLEN],
             stamp_ns: 0,
             detected_ns: 0,
+            transit_ns: 0,
         }
     }
 }
@@ -363,6 +373,10 @@ pub struct PlanHeader {
     pub stamp_ns: u64,
     /// Detection time carried from the incident, ns.
     pub detected_ns: u64,
+    /// Transport time accumulated along the chain up to this stage\'s receipt of its input,
+    /// ns: the sum over hops of (receipt − upstream publication), so that stage compute and
+    /// transport are told apart.
+    pub transit_ns: u64,
 }
 
 impl Default for PlanHeader {
@@ -385,6 +399,7 @@ impl Default for PlanHeader {
             fallen: [0; MAX_FALLEN],
             stamp_ns: 0,
             detected_ns: 0,
+            transit_ns: 0,
         }
     }
 }
@@ -700,6 +715,16 @@ where
     /// The event listener to attach to a WaitSet.
     pub fn listener(&self) -> &iceoryx2::port::listener::Listener<ipc::Service> {
         &self.listener
+    }
+
+    /// Blocks until a sample's event arrives or `timeout` passes; true when woken by one.
+    /// The event is consumed; call [`Sub::take_all`] for the samples.
+    pub fn wait(&self, timeout: std::time::Duration) -> Result<bool, IpcError> {
+        let mut woken = false;
+        self.listener
+            .timed_wait(|_| woken = true, timeout)
+            .map_err(iox("wait", &self.topic))?;
+        Ok(woken)
     }
 
     /// Consumes pending wake-ups, then every pending sample; returns copies of them, oldest

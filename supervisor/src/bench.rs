@@ -96,6 +96,9 @@ fn iterations(size: usize) -> usize {
 }
 
 fn percentiles(mut v: Vec<f64>) -> (f64, f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN, f64::NAN);
+    }
     v.sort_by(f64::total_cmp);
     let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
     (q(0.5), q(0.99), v[v.len() - 1])
@@ -385,6 +388,15 @@ pub struct PipelineRow {
     pub planner_p50_ms: f64,
     /// Plan → recovery plan (hop + recovery), p50 ms.
     pub recovery_p50_ms: f64,
+    /// Transport over the five hops (incident, rollouts, occupancy, plan, recovery plan),
+    /// stage compute excluded: Σ (receipt − publication), p50 µs.
+    pub overhead_p50_us: f64,
+    /// The same, p99 µs.
+    pub overhead_p99_us: f64,
+    /// The same, max µs.
+    pub overhead_max_us: f64,
+    /// Transport per hop (incident, rollouts, occupancy, plan, recovery plan), p50 µs.
+    pub hop_p50_us: [f64; 5],
 }
 
 /// The report of `bench pipeline`.
@@ -398,11 +410,12 @@ impl PipelineReport {
     /// A readable table.
     pub fn table(&self) -> String {
         let mut s = String::from(
-            "drones  incidents  fallen  total p50 ms  total p99 ms  predictor  fusion  planner  recovery (p50 ms)\n",
+            "drones  incidents  fallen  total p50 ms  total p99 ms  predictor  fusion  planner  recovery (p50 ms)  \
+             5-hop overhead p50/p99/max µs\n",
         );
         for r in &self.pipeline {
             s.push_str(&format!(
-                "{:>6} {:>10} {:>7.1} {:>13.1} {:>13.1} {:>10.1} {:>7.1} {:>8.1} {:>9.1}\n",
+                "{:>6} {:>10} {:>7.1} {:>13.1} {:>13.1} {:>10.1} {:>7.1} {:>8.1} {:>9.1}  {:>12.0} / {:.0} / {:.0}\n",
                 r.drones,
                 r.incidents,
                 r.mean_fallen,
@@ -411,7 +424,15 @@ impl PipelineReport {
                 r.predictor_p50_ms,
                 r.fusion_p50_ms,
                 r.planner_p50_ms,
-                r.recovery_p50_ms
+                r.recovery_p50_ms,
+                r.overhead_p50_us,
+                r.overhead_p99_us,
+                r.overhead_max_us
+            ));
+            let h = r.hop_p50_us;
+            s.push_str(&format!(
+                "        transport per hop p50 µs: incident {:.0}, rollouts {:.0}, occupancy {:.0}, plan {:.0}, recovery {:.0}\n",
+                h[0], h[1], h[2], h[3], h[4]
             ));
         }
         s
@@ -488,8 +509,9 @@ pub fn run_pipeline(
         let show = std::sync::Arc::new(showguard_shared::showfile::pipeline_show(&cfg)?);
         // Give the stages time to generate the show and connect.
         std::thread::sleep(Duration::from_secs(3));
-        let (mut total, mut pred, mut fus, mut plan_t, mut rec, mut nf) =
-            (vec![], vec![], vec![], vec![], vec![], vec![]);
+        let (mut total, mut pred, mut fus, mut plan_t, mut rec, mut nf, mut hops) =
+            (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+        let mut per_hop: [Vec<f64>; 5] = Default::default();
         for k in 0..incidents {
             let params = ScenarioParams {
                 fallen,
@@ -549,30 +571,40 @@ pub fn run_pipeline(
             out.send(&h, &windows)?;
             let deadline = Instant::now() + Duration::from_secs(30);
             let (mut r_ns, mut o_ns, mut p_ns, mut c_ns) = (None, None, None, None);
+            let mut transit = None;
+            let mut cum = [0u64; 4];
+            // Event-driven wait on the last hop (recovery → here), so its receipt time is
+            // measured, not rounded up to a polling period.
             while c_ns.is_none() && Instant::now() < deadline {
-                for (x, _) in roll.take_all()? {
-                    if x.incident_id == id {
-                        r_ns = Some(x.stamp_ns);
-                    }
-                }
-                for (x, _) in occ.take_all()? {
-                    if x.incident_id == id {
-                        o_ns = Some(x.stamp_ns);
-                    }
-                }
-                for (x, _) in plans.take_all()? {
-                    if x.incident_id == id {
-                        p_ns = Some(x.stamp_ns);
-                    }
-                }
+                recs.wait(deadline.saturating_duration_since(Instant::now()))?;
+                let now = monotonic_ns();
                 for (x, _) in recs.take_all()? {
                     if x.incident_id == id {
                         c_ns = Some(x.stamp_ns);
+                        cum[3] = x.transit_ns;
+                        transit = Some(x.transit_ns + now.saturating_sub(x.stamp_ns));
                     }
                 }
-                std::thread::sleep(Duration::from_micros(200));
             }
-            let (Some(r), Some(o), Some(p), Some(c)) = (r_ns, o_ns, p_ns, c_ns) else {
+            for (x, _) in roll.take_all()? {
+                if x.incident_id == id {
+                    r_ns = Some(x.stamp_ns);
+                    cum[0] = x.transit_ns;
+                }
+            }
+            for (x, _) in occ.take_all()? {
+                if x.incident_id == id {
+                    o_ns = Some(x.stamp_ns);
+                    cum[1] = x.transit_ns;
+                }
+            }
+            for (x, _) in plans.take_all()? {
+                if x.incident_id == id {
+                    p_ns = Some(x.stamp_ns);
+                    cum[2] = x.transit_ns;
+                }
+            }
+            let (Some(r), Some(o), Some(p), Some(c), Some(t)) = (r_ns, o_ns, p_ns, c_ns, transit) else {
                 bail!("incident {id} got no complete answer within 30 s at {n} drones");
             };
             let ms = |a: u64, b: u64| b.saturating_sub(a) as f64 / 1e6;
@@ -581,12 +613,19 @@ pub fn run_pipeline(
             fus.push(ms(r, o));
             plan_t.push(ms(o, p));
             rec.push(ms(p, c));
+            hops.push(t as f64 / 1e3);
+            let ends = [cum[0], cum[1], cum[2], cum[3], t];
+            for (i, w) in ends.iter().enumerate() {
+                let before = if i == 0 { 0 } else { ends[i - 1] };
+                per_hop[i].push(w.saturating_sub(before) as f64 / 1e3);
+            }
             nf.push(failed.len() as f64);
             progress.inc(1);
         }
         drop(kids);
         let _ = std::fs::remove_dir_all(&dir);
         let (t50, t99, _) = percentiles(total);
+        let (h50, h99, hmax) = percentiles(hops);
         rows.push(PipelineRow {
             drones: n,
             incidents,
@@ -597,6 +636,10 @@ pub fn run_pipeline(
             fusion_p50_ms: percentiles(fus).0,
             planner_p50_ms: percentiles(plan_t).0,
             recovery_p50_ms: percentiles(rec).0,
+            overhead_p50_us: h50,
+            overhead_p99_us: h99,
+            overhead_max_us: hmax,
+            hop_p50_us: per_hop.map(|v| percentiles(v).0),
         });
     }
     Ok(PipelineReport { pipeline: rows })

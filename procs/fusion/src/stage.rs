@@ -36,6 +36,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 if let Some((first, h, items)) =
                     rt.take_newest(&input, |h| (h.incident_id, h.first_incident_id))?
                 {
+                    let transit_ns = h.transit_ns + monotonic_ns().saturating_sub(h.stamp_ns);
                     let (nf, nr, ns) = (
                         (h.n_fallen as usize).min(MAX_FALLEN),
                         h.n_rollouts as usize,
@@ -103,6 +104,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         n_fallen: nf as u32,
                         fallen: h.fallen,
                         detected_ns: h.detected_ns,
+                        transit_ns,
                         ..OccupancyHeader::default()
                     };
                     out.stamp_ns = monotonic_ns();

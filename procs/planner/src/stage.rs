@@ -68,6 +68,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 if let Some((first, h, items)) =
                     rt.take_newest(&input, |h| (h.incident_id, h.first_incident_id))?
                 {
+                    let transit_ns = h.transit_ns + monotonic_ns().saturating_sub(h.stamp_ns);
                     if h.grid != tag {
                         return Err(rt.fail(format!(
                             "incident {}: occupancy on another grid ({:?}, this stage has {:?})",
@@ -99,6 +100,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         n_fallen: nf as u32,
                         fallen: h.fallen,
                         detected_ns: h.detected_ns,
+                        transit_ns,
                         ..PlanHeader::default()
                     };
                     if let Err(c) = &outcome.collision {

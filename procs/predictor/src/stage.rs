@@ -72,6 +72,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             Wake::Input(_) => {
                 // Answer only the newest pending incident; it covers the older ones.
                 if let Some((first, h, items)) = rt.take_newest(&input, |h| (h.incident_id, h.incident_id))? {
+                    let transit_ns = monotonic_ns().saturating_sub(h.stamp_ns);
                     let inputs = inputs_of(&h, &items);
                     let spec = RolloutSpec {
                         n: p.rollouts,
@@ -89,6 +90,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         n_rollouts: p.rollouts as u32,
                         n_steps: (horizon + 1) as u32,
                         detected_ns: h.detected_ns,
+                        transit_ns,
                         ..RolloutHeader::default()
                     };
                     let mut points = Vec::with_capacity(sets.len() * p.rollouts * (horizon + 1));

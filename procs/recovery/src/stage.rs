@@ -28,6 +28,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 if let Some((first, h, items)) =
                     rt.take_newest(&input, |h| (h.incident_id, h.first_incident_id))?
                 {
+                    let transit_ns = h.transit_ns + monotonic_ns().saturating_sub(h.stamp_ns);
                     let nf = (h.n_fallen as usize).min(MAX_FALLEN);
                     let fallen: Vec<DroneId> = h.fallen[..nf].iter().map(|&d| DroneId(d)).collect();
                     let plans = plans_of(&items);
@@ -64,6 +65,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         n_fallen: h.n_fallen,
                         fallen: h.fallen,
                         detected_ns: h.detected_ns,
+                        transit_ns,
                         ..PlanHeader::default()
                     };
                     out.stamp_ns = monotonic_ns();
