@@ -147,6 +147,42 @@ pub struct IncidentHeader {
     pub stamp_ns: u64,
     /// Monotonic time of detection, ns (for end-to-end latency).
     pub detected_ns: u64,
+    /// Why each fallen drone was detected (entry `i` for `fallen[i]`), one of [`reason`].
+    pub reasons: [u8; MAX_FALLEN],
+}
+
+/// Detection reasons of the fallen drones of an incident ([`IncidentHeader::reasons`]).
+pub mod reason {
+    /// Unknown (an older telemetry stage).
+    pub const UNKNOWN: u8 = 0;
+    /// The simulator's own failure detection (`pipeline.source = "sim"`).
+    pub const SIM: u8 = 1;
+    /// HEARTBEAT: the flight mode switched to a failsafe mode (LAND, RTL, SMART_RTL).
+    pub const MODE: u8 = 2;
+    /// HEARTBEAT: disarmed (motors stopped) while in flight.
+    pub const DISARM: u8 = 3;
+    /// HEARTBEAT: system_status CRITICAL or EMERGENCY.
+    pub const STATUS: u8 = 4;
+    /// Reported position farther from the show plan than the threshold.
+    pub const DEVIATION: u8 = 5;
+    /// Vertical acceleration near −g (motors stopped, falling).
+    pub const FREEFALL: u8 = 6;
+    /// No message for longer than the silence timeout.
+    pub const SILENCE: u8 = 7;
+
+    /// The name of a reason code (`mode`, `disarm`, …; `unknown` for others).
+    pub fn name(code: u8) -> &'static str {
+        match code {
+            SIM => "sim",
+            MODE => "mode",
+            DISARM => "disarm",
+            STATUS => "status",
+            DEVIATION => "deviation",
+            FREEFALL => "freefall",
+            SILENCE => "silence",
+            _ => "unknown",
+        }
+    }
 }
 
 impl Default for IncidentHeader {
@@ -162,6 +198,7 @@ impl Default for IncidentHeader {
             _pad: 0,
             stamp_ns: 0,
             detected_ns: 0,
+            reasons: [reason::UNKNOWN; MAX_FALLEN],
         }
     }
 }
@@ -426,22 +463,35 @@ pub fn plans_of(items: &[PlanPoint]) -> Vec<(u32, crate::Trajectory)> {
 
 /// The items of a formation plan.
 pub fn plan_points(plan: &crate::plan::FormationPlan) -> Vec<PlanPoint> {
-    plan.plans
-        .iter()
-        .flat_map(|p| {
-            let s0 = p.trajectory.start_step();
-            p.trajectory
-                .points()
-                .iter()
-                .enumerate()
-                .map(move |(k, q)| PlanPoint {
-                    drone: p.drone.0,
-                    step: s0 + k as u32,
-                    p: [q.x as f32, q.y as f32, q.z as f32],
-                    _pad: 0,
-                })
-        })
-        .collect()
+    let mut out = vec![PlanPoint::default(); plan_point_count(plan)];
+    write_plan_points(plan, &mut out);
+    out
+}
+
+/// Number of [`PlanPoint`]s of `plan`.
+pub fn plan_point_count(plan: &crate::plan::FormationPlan) -> usize {
+    plan.plans.iter().map(|p| p.trajectory.points().len()).sum()
+}
+
+/// Writes `plan`'s points into `out` (of [`plan_point_count`] items, e.g. a loaned
+/// shared-memory sample), in the order of [`plan_points`].
+pub fn write_plan_points(plan: &crate::plan::FormationPlan, out: &mut [PlanPoint]) {
+    let points = plan.plans.iter().flat_map(|p| {
+        let s0 = p.trajectory.start_step();
+        p.trajectory
+            .points()
+            .iter()
+            .enumerate()
+            .map(move |(k, q)| PlanPoint {
+                drone: p.drone.0,
+                step: s0 + k as u32,
+                p: [q.x as f32, q.y as f32, q.z as f32],
+                _pad: 0,
+            })
+    });
+    for (slot, q) in out.iter_mut().zip(points) {
+        *slot = q;
+    }
 }
 
 /// One point of a drone's plan.
@@ -687,6 +737,28 @@ where
         Ok(n)
     }
 
+    /// Sends one sample of `len` items produced in place in shared memory (zero-copy):
+    /// `fill` gets the default-initialised items to write and returns the header, which it
+    /// should stamp last; then the sample is sent and the subscribers woken.
+    pub fn send_with(&self, len: usize, fill: impl FnOnce(&mut [T]) -> H) -> Result<usize, IpcError>
+    where
+        T: Default,
+    {
+        if len > self.capacity {
+            return Err(IpcError::TooLarge {
+                topic: self.topic.clone(),
+                len,
+                cap: self.capacity,
+            });
+        }
+        let mut sample = self.publisher.loan_slice(len).map_err(iox("loan", &self.topic))?;
+        let header = fill(sample.payload_mut());
+        *sample.user_header_mut() = header;
+        let n = sample.send().map_err(iox("send", &self.topic))?;
+        self.notifier.notify().map_err(iox("notify", &self.topic))?;
+        Ok(n)
+    }
+
     /// Connects subscribers that joined since the last send and hands them the history
     /// (iceoryx2 does this on send or here); stages call it on their periodic tick so a
     /// restarted downstream stage gets the latest sample without waiting for a new one.
@@ -727,6 +799,18 @@ where
         Ok(woken)
     }
 
+    /// Consumes pending wake-ups, then every pending sample, oldest first, left in place in
+    /// shared memory (zero-copy): each [`Received`] holds its slot until it is dropped, so
+    /// callers keep only the samples they use.
+    pub fn take_all_in_place(&self) -> Result<Vec<Received<H, T>>, IpcError> {
+        self.listener.try_wait(|_| {}).map_err(iox("wait", &self.topic))?;
+        let mut out = Vec::new();
+        while let Some(sample) = self.subscriber.receive().map_err(iox("receive", &self.topic))? {
+            out.push(Received { sample });
+        }
+        Ok(out)
+    }
+
     /// Consumes pending wake-ups, then every pending sample; returns copies of them, oldest
     /// first. Samples are copied out so that no shared-memory slot stays borrowed.
     pub fn take_all(&self) -> Result<Vec<(H, Vec<T>)>, IpcError> {
@@ -736,6 +820,49 @@ where
             out.push((*sample.user_header(), sample.payload().to_vec()));
         }
         Ok(out)
+    }
+}
+
+/// A received sample read in place in shared memory: derefs to its items; the slot is
+/// released when it is dropped.
+pub struct Received<H: std::fmt::Debug + ZeroCopySend + 'static, T: std::fmt::Debug + ZeroCopySend + 'static>
+{
+    sample: iceoryx2::sample::Sample<ipc::Service, [T], H>,
+}
+
+impl<H, T> Received<H, T>
+where
+    H: std::fmt::Debug + Copy + ZeroCopySend + 'static,
+    T: std::fmt::Debug + ZeroCopySend + 'static,
+{
+    /// The sample's header.
+    pub fn header(&self) -> H {
+        *self.sample.user_header()
+    }
+}
+
+impl<H, T> std::ops::Deref for Received<H, T>
+where
+    H: std::fmt::Debug + ZeroCopySend + 'static,
+    T: std::fmt::Debug + ZeroCopySend + 'static,
+{
+    type Target = [T];
+
+    fn deref(&self) -> &[T] {
+        self.sample.payload()
+    }
+}
+
+impl<H, T> std::fmt::Debug for Received<H, T>
+where
+    H: std::fmt::Debug + ZeroCopySend + 'static,
+    T: std::fmt::Debug + ZeroCopySend + 'static,
+{
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Received")
+            .field("header", self.sample.user_header())
+            .field("items", &self.sample.payload().len())
+            .finish()
     }
 }
 

@@ -131,22 +131,23 @@ impl Runtime {
         &mut self,
         input: &crate::ipc::Sub<H, T>,
         ids: impl Fn(&H) -> (u64, u64),
-    ) -> Result<Option<(u64, H, Vec<T>)>, StageError>
+    ) -> Result<Option<(u64, H, crate::ipc::Received<H, T>)>, StageError>
     where
         H: std::fmt::Debug + Default + Copy + ZeroCopySend + 'static,
         T: std::fmt::Debug + Copy + ZeroCopySend + 'static,
     {
-        let pending = input.take_all()?;
+        let pending = input.take_all_in_place()?;
         self.count_in(pending.len());
-        let fresh: Vec<(H, Vec<T>)> = pending
+        // Older samples are released at once; only the newest stays borrowed.
+        let fresh: Vec<_> = pending
             .into_iter()
-            .filter(|(h, _)| !self.answered(ids(h).0))
+            .filter(|r| !self.answered(ids(&r.header()).0))
             .collect();
-        let Some(first) = fresh.iter().map(|(h, _)| ids(h).1).min() else {
+        let Some(first) = fresh.iter().map(|r| ids(&r.header()).1).min() else {
             return Ok(None);
         };
         let first = self.next_unanswered().map_or(first, |n| n.min(first));
-        Ok(fresh.into_iter().last().map(|(h, items)| (first, h, items)))
+        Ok(fresh.into_iter().last().map(|r| (first, r.header(), r)))
     }
 
     /// Records that `incident` is answered; persisted so a restart does not answer it again.
@@ -162,6 +163,19 @@ impl Runtime {
                 .and_then(|()| std::fs::rename(&tmp, f));
             if let Err(e) = write {
                 tracing::warn!(stage = %self.name, "cannot persist the last answered incident in {}: {e}", f.display());
+            }
+        }
+    }
+
+    /// Sets the per-kind counters reported with the next heartbeats (see
+    /// [`StageStats::counters`]).
+    pub fn set_counters<'a>(&mut self, counters: impl IntoIterator<Item = (&'a str, u64)>) {
+        for (k, v) in counters {
+            match self.stats.counters.get_mut(k) {
+                Some(slot) => *slot = v,
+                None => {
+                    self.stats.counters.insert(k.to_string(), v);
+                }
             }
         }
     }

@@ -71,22 +71,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         .collect();
                     let fusion =
                         fuse(&grid, &cfg.drone, h.t0_step, &rollouts, &params).map_err(|e| rt.fail(e))?;
-                    let mut out_items: Vec<OccupancyItem> = fusion
-                        .combined
-                        .iter()
-                        .map(|(t, p)| OccupancyItem {
-                            key: t.0,
-                            pr: p as f32,
-                            kind: OccupancyItem::TILE,
-                        })
-                        .collect();
-                    out_items.sort_by_key(|i| i.key);
-                    let n_tiles = out_items.len();
-                    out_items.extend(fusion.parking.blocked().iter().map(|c| OccupancyItem {
-                        key: u64::from(c.0),
-                        pr: 0.0,
-                        kind: OccupancyItem::BLOCKED,
-                    }));
+                    let n_tiles = fusion.combined.len();
+                    let blocked = fusion.parking.blocked();
                     let (k_lo, k_hi) = fusion.parking.band();
                     seq += 1;
                     let mut out = OccupancyHeader {
@@ -98,7 +84,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         t0_step: fusion.t0,
                         t_end_step: fusion.t_end,
                         n_tiles: n_tiles as u32,
-                        n_blocked: (out_items.len() - n_tiles) as u32,
+                        n_blocked: blocked.len() as u32,
                         band_k_lo: k_lo,
                         band_k_hi: k_hi,
                         n_fallen: nf as u32,
@@ -107,8 +93,28 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         transit_ns,
                         ..OccupancyHeader::default()
                     };
-                    out.stamp_ns = monotonic_ns();
-                    output.send(&out, &out_items)?;
+                    // Written in place in the shared-memory sample: tiles sorted by key, then
+                    // the blocked parking cells.
+                    output.send_with(n_tiles + blocked.len(), |items| {
+                        let (tiles, rest) = items.split_at_mut(n_tiles);
+                        for (slot, (t, p)) in tiles.iter_mut().zip(fusion.combined.iter()) {
+                            *slot = OccupancyItem {
+                                key: t.0,
+                                pr: p as f32,
+                                kind: OccupancyItem::TILE,
+                            };
+                        }
+                        tiles.sort_unstable_by_key(|i| i.key);
+                        for (slot, c) in rest.iter_mut().zip(blocked.iter()) {
+                            *slot = OccupancyItem {
+                                key: u64::from(c.0),
+                                pr: 0.0,
+                                kind: OccupancyItem::BLOCKED,
+                            };
+                        }
+                        out.stamp_ns = monotonic_ns();
+                        out
+                    })?;
                     rt.mark_answered(h.incident_id);
                     rt.count_out(out.stamp_ns.saturating_sub(h.stamp_ns));
                     tracing::info!(

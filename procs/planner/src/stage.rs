@@ -6,8 +6,8 @@ use showguard_fusion::{Fusion, ParkingSpace};
 use showguard_shared::config::Config;
 use showguard_shared::grid::{CellKey, Grid, TileKey};
 use showguard_shared::ipc::{
-    GridTag, MAX_FALLEN, OccupancyHeader, OccupancyItem, PlanHeader, PlanPoint, monotonic_ns, plan_points,
-    topic,
+    GridTag, MAX_FALLEN, OccupancyHeader, OccupancyItem, PlanHeader, PlanPoint, monotonic_ns,
+    plan_point_count, topic, write_plan_points,
 };
 use showguard_shared::occupancy::{Occupancy, Space};
 use showguard_shared::runtime::{Runtime, StageError, Wake};
@@ -82,7 +82,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     let outcome = planner
                         .plan(&show, &grid, &cfg.drone, &fusion, &failed)
                         .map_err(|e| rt.fail(e))?;
-                    let points = plan_points(&outcome.plan);
+                    let n_points = plan_point_count(&outcome.plan);
                     seq += 1;
                     let ok = outcome.collision.is_ok();
                     let mut out = PlanHeader {
@@ -93,7 +93,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         t0_step: fusion.t0,
                         t_end_step: fusion.t_end,
                         n_drones: outcome.plan.plans.len() as u32,
-                        n_points: points.len() as u32,
+                        n_points: n_points as u32,
                         collision_free: u8::from(ok),
                         valid: u8::from(ok && outcome.unplaced.is_empty()),
                         n_unplaced: outcome.unplaced.len() as u32,
@@ -109,8 +109,11 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             "straight-line plan is not collision-free: {c}"
                         );
                     }
-                    out.stamp_ns = monotonic_ns();
-                    output.send(&out, &points)?;
+                    output.send_with(n_points, |items| {
+                        write_plan_points(&outcome.plan, items);
+                        out.stamp_ns = monotonic_ns();
+                        out
+                    })?;
                     rt.mark_answered(h.incident_id);
                     rt.count_out(out.stamp_ns.saturating_sub(h.stamp_ns));
                     tracing::info!(

@@ -93,19 +93,23 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         transit_ns,
                         ..RolloutHeader::default()
                     };
-                    let mut points = Vec::with_capacity(sets.len() * p.rollouts * (horizon + 1));
                     for (i, s) in sets.iter().enumerate() {
                         out.fallen[i] = s.drone;
-                        for path in &s.paths {
-                            points.extend(path.iter().map(|q| RolloutPoint {
-                                p: [q.x as f32, q.y as f32, q.z as f32],
-                            }));
-                        }
                     }
                     seq += 1;
                     out.seq = seq;
-                    out.stamp_ns = monotonic_ns();
-                    output.send(&out, &points)?;
+                    let n_points: usize = sets.iter().flat_map(|s| &s.paths).map(Vec::len).sum();
+                    // Written in place in the shared-memory sample, [fallen][rollout][step].
+                    output.send_with(n_points, |items| {
+                        let points = sets.iter().flat_map(|s| &s.paths).flatten();
+                        for (slot, q) in items.iter_mut().zip(points) {
+                            *slot = RolloutPoint {
+                                p: [q.x as f32, q.y as f32, q.z as f32],
+                            };
+                        }
+                        out.stamp_ns = monotonic_ns();
+                        out
+                    })?;
                     rt.mark_answered(h.incident_id);
                     rt.count_out(out.stamp_ns.saturating_sub(h.stamp_ns));
                     tracing::info!(

@@ -3,7 +3,9 @@
 use crate::{nearest_hidden, vacancies};
 use showguard_planner::MotionLimits;
 use showguard_shared::config::Config;
-use showguard_shared::ipc::{MAX_FALLEN, PlanHeader, PlanPoint, monotonic_ns, plan_points, plans_of, topic};
+use showguard_shared::ipc::{
+    MAX_FALLEN, PlanHeader, PlanPoint, monotonic_ns, plan_point_count, plans_of, topic, write_plan_points,
+};
 use showguard_shared::runtime::{Runtime, StageError, Wake};
 use showguard_shared::show::DroneId;
 use showguard_shared::showfile::pipeline_show;
@@ -50,7 +52,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     let plan = nearest_hidden(&show, h.t_end_step, &vac, &hidden, &limits)
                         .map_err(|e| rt.fail(e))?;
                     let formation = plan.formation();
-                    let points = plan_points(&formation);
+                    let n_points = plan_point_count(&formation);
                     seq += 1;
                     let mut out = PlanHeader {
                         incident_id: h.incident_id,
@@ -60,7 +62,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         t0_step: h.t_end_step,
                         t_end_step: h.t_end_step,
                         n_drones: formation.plans.len() as u32,
-                        n_points: points.len() as u32,
+                        n_points: n_points as u32,
                         n_unplaced: plan.unfilled.len() as u32,
                         n_fallen: h.n_fallen,
                         fallen: h.fallen,
@@ -68,8 +70,11 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         transit_ns,
                         ..PlanHeader::default()
                     };
-                    out.stamp_ns = monotonic_ns();
-                    output.send(&out, &points)?;
+                    output.send_with(n_points, |items| {
+                        write_plan_points(&formation, items);
+                        out.stamp_ns = monotonic_ns();
+                        out
+                    })?;
                     rt.mark_answered(h.incident_id);
                     rt.count_out(out.stamp_ns.saturating_sub(h.stamp_ns));
                     tracing::info!(
