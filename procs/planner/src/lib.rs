@@ -5,10 +5,18 @@
 //! before `t_end` is **detoured**; both are sent to parking cells and hover there until
 //! `t_end`, everyone else keeps flying the show.
 //!
-//! This crate holds [`straight_line`], the baseline planner (straight line to the nearest
-//! free parking cell, no probabilities), and the shared pieces every planner uses. The
-//! RRT random-DAG planner and the collision-free merge arrive with their issue.
+//! Planners:
+//!
+//! * [`prioritized::RrtDagPlanner`] — the product: per mover an RRT random DAG in
+//!   space-time weighted by `−log Psafe` ([`rrt_dag`], [`risk`]), merged collision-free by
+//!   prioritized planning against a space-time reservation table ([`reservation`]);
+//! * [`straight_line::StraightLine`] — the baseline: straight line to the nearest free
+//!   parking cell, no probabilities, collisions only reported.
 
+pub mod prioritized;
+pub mod reservation;
+pub mod risk;
+pub mod rrt_dag;
 pub mod stage;
 pub mod straight_line;
 
@@ -134,9 +142,36 @@ pub fn formation_with_show(
     FormationPlan { plans: all }
 }
 
+/// The result of a planner.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanOutcome {
+    /// Plans of the drones that move, from `t0` to (at least) `t_end`.
+    pub plan: FormationPlan,
+    /// Who moves and why.
+    pub movers: Vec<(DroneId, MoveReason)>,
+    /// Movers for which no plan was found (they keep flying the show).
+    pub unplaced: Vec<DroneId>,
+    /// Collision check of the whole formation (movers and the drones that keep flying).
+    pub collision: Result<(), showguard_shared::plan::PlanConflict>,
+    /// `Psafe` of each planned drone's path.
+    pub psafe: Vec<(DroneId, f64)>,
+    /// `Σ α Psafe` over the planned drones.
+    pub score: f64,
+}
+
+impl PlanOutcome {
+    /// Collision-free, and every mover has a plan (so every mover is parked by `t_end`).
+    pub fn valid(&self) -> bool {
+        self.collision.is_ok() && self.unplaced.is_empty()
+    }
+}
+
 /// Errors of planning.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PlanError {
+    /// A planning worker thread panicked.
+    #[error("a planning worker thread failed")]
+    Worker,
     /// A planned trajectory that is not valid (non-finite or too long).
     #[error("planned trajectory of drone {drone}: {source}")]
     Trajectory {

@@ -3,12 +3,13 @@
 //! tiles) and other drones' paths; the collision check of the result is reported, not
 //! enforced. It is the yardstick of the RRT-DAG planner.
 
-use crate::{MotionLimits, MoveReason, PlanError, formation_with_show, straight_move, who_moves};
+use crate::risk::RiskField;
+use crate::{MotionLimits, PlanError, PlanOutcome, formation_with_show, straight_move, who_moves};
 use nalgebra::Point3;
 use showguard_fusion::Fusion;
 use showguard_shared::footprint::{Body, sphere_cells};
 use showguard_shared::grid::{Cell, Grid};
-use showguard_shared::plan::{DronePlan, FormationPlan, PlanConflict};
+use showguard_shared::plan::{DronePlan, FormationPlan};
 use showguard_shared::show::{DroneId, Show};
 
 /// The straight-line-to-nearest-parking baseline.
@@ -27,19 +28,6 @@ impl Default for StraightLine {
             search_radius: 80,
         }
     }
-}
-
-/// The result of a planner.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PlanOutcome {
-    /// Plans of the drones that move, from `t0` to (at least) `t_end`.
-    pub plan: FormationPlan,
-    /// Who moves and why.
-    pub movers: Vec<(DroneId, MoveReason)>,
-    /// Movers for which no parking cell was found (they keep flying the show).
-    pub unplaced: Vec<DroneId>,
-    /// Collision check of the whole formation (movers and the drones that keep flying).
-    pub collision: Result<(), PlanConflict>,
 }
 
 impl StraightLine {
@@ -152,11 +140,20 @@ impl StraightLine {
             .max(fusion.t_end);
         let collision =
             formation_with_show(show, &plan, fusion.t0, end, failed).check_collision_free(grid, body);
+        let risk = RiskField::new(grid, body, &fusion.combined);
+        let psafe: Vec<(DroneId, f64)> = plan
+            .plans
+            .iter()
+            .map(|p| (p.drone, (-risk.trajectory_cost(&p.trajectory, fusion.t0)).exp()))
+            .collect();
+        let score = psafe.iter().map(|(_, p)| p).sum();
         Ok(PlanOutcome {
             plan,
             movers,
             unplaced,
             collision,
+            psafe,
+            score,
         })
     }
 }

@@ -1,0 +1,265 @@
+//! The RRT-DAG planner of a whole incident, merged collision-free by prioritized planning.
+//!
+//! Merge strategy: **prioritized planning against a space-time reservation table**
+//! (Silver 2005, "Cooperative Pathfinding"; the safe-interval view of Phillips & Likhachev
+//! 2011, SIPP, is what the hover check does for parked drones). The table starts with the
+//! show trajectories of every drone that keeps flying; movers are then fixed one by one in
+//! priority order — riskiest first, by `α · (−log Psafe)` of the show path they would fly
+//! if nothing were done — each planned so that its body never shares a tile with a body
+//! already in the table, and parks keeping the parking spacing from those already parked.
+//!
+//! Both cores plan in parallel (crossbeam scoped threads) in batches: the next `batch`
+//! pending drones (2 by default, one per core) are planned against the table as it stands;
+//! then, in priority order, a plan that does not meet the plans accepted earlier in the
+//! batch is accepted, and the others are planned again first in the next batch against the
+//! grown table. A batch always accepts its first planned drone, so the merge ends, and
+//! the work stays close to one DAG per drone. A drone whose DAG reaches no parking vertex is re-planned with a
+//! doubled vertex budget and moved to the front of the order, at most `max_attempts` times;
+//! then it is reported unplaced and the plan is not valid.
+
+use crate::reservation::Reservations;
+use crate::risk::RiskField;
+use crate::rrt_dag::{DronePath, RrtDagParams, Scene, plan_drone};
+use crate::{MotionLimits, PlanError, PlanOutcome, who_moves};
+use showguard_fusion::Fusion;
+use showguard_shared::footprint::Body;
+use showguard_shared::grid::Grid;
+use showguard_shared::plan::{DronePlan, FormationPlan, PlanConflict};
+use showguard_shared::show::{DroneId, Show};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// The RRT-DAG planner with its prioritized merge.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RrtDagPlanner {
+    /// Speed and acceleration limits, parking spacing.
+    pub limits: MotionLimits,
+    /// The per-drone DAG.
+    pub dag: RrtDagParams,
+    /// Attempts per drone (each doubles the vertex budget).
+    pub max_attempts: u32,
+    /// Worker threads.
+    pub threads: usize,
+    /// Drones planned side by side before their plans are merged (fixed, so that the
+    /// result does not depend on the number of threads).
+    pub batch: usize,
+    /// Weight α of every drone in the score `Σ α Psafe`.
+    pub alpha: f64,
+}
+
+impl Default for RrtDagPlanner {
+    fn default() -> Self {
+        Self {
+            limits: MotionLimits::default(),
+            dag: RrtDagParams::default(),
+            max_attempts: 3,
+            threads: 2,
+            batch: 2,
+            alpha: 1.0,
+        }
+    }
+}
+
+/// FNV-style mix of the incident seed, the drone and the attempt: each drone's DAG has its
+/// own random stream, so the result does not depend on thread scheduling.
+fn drone_seed(seed: u64, drone: DroneId, attempt: u32) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64 ^ seed;
+    for x in [u64::from(drone.0), u64::from(attempt)] {
+        h = (h ^ x).wrapping_mul(0x100_0000_01b3);
+        h ^= h >> 31;
+    }
+    h
+}
+
+impl RrtDagPlanner {
+    /// Plans every mover of an incident; `seed` fixes the random DAGs.
+    pub fn plan(
+        &self,
+        show: &Show,
+        grid: &Grid,
+        body: &Body,
+        fusion: &Fusion,
+        failed: &[DroneId],
+        seed: u64,
+    ) -> Result<PlanOutcome, PlanError> {
+        let movers = who_moves(show, grid, body, fusion, failed);
+        let risk = RiskField::new(grid, body, &fusion.combined);
+        let m = self.dag.action_steps.max(1);
+        let park_by = fusion.t_end.max(fusion.t0 + 2 * m);
+        // The drones that keep flying, over the whole planning window.
+        let mut base = Reservations::new(grid, body);
+        for d in show.drones() {
+            if failed.contains(&d.id) || movers.iter().any(|(id, _)| *id == d.id) {
+                continue;
+            }
+            base.reserve(d.id, &d.trajectory, fusion.t0, park_by);
+        }
+        base.seal();
+        // Priority: the risk each mover runs if nothing is done.
+        let dt = grid.spec().dt;
+        let mut order: Vec<(DroneId, f64)> = movers
+            .iter()
+            .filter_map(|&(id, _)| {
+                let d = show.drone(id)?;
+                let w = d
+                    .trajectory
+                    .window(fusion.t0, fusion.t_end.min(d.trajectory.end_step()));
+                let c = w.map_or(0.0, |w| risk.trajectory_cost(&w, fusion.t0));
+                Some((id, self.alpha * c))
+            })
+            .collect();
+        order.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        let mut pending: Vec<(DroneId, u32)> = order.iter().map(|(id, _)| (*id, 0)).collect();
+        let mut fixed = Reservations::new(grid, body);
+        fixed.seal();
+        let mut accepted: Vec<DronePath> = Vec::new();
+        let mut unplaced = Vec::new();
+        let batch = self.batch.max(1);
+        while !pending.is_empty() {
+            let tables = [&base, &fixed];
+            let scene = Scene {
+                grid,
+                body,
+                risk: &risk,
+                parking: &fusion.parking,
+                limits: &self.limits,
+                reserved: &tables,
+                t0: fusion.t0,
+                park_by,
+            };
+            let take = batch.min(pending.len());
+            let results = self.plan_round(show, &scene, &pending[..take], dt, seed)?;
+            let mut again = Vec::new();
+            for ((id, attempt), path) in pending[..take].iter().copied().zip(results) {
+                match path {
+                    None if attempt + 1 < self.max_attempts => again.push((id, attempt + 1)),
+                    None => unplaced.push(id),
+                    Some(p) => {
+                        let clash = fixed.trajectory_conflicts(id, &p.trajectory, fusion.t0).is_some()
+                            || !fixed.spacing_ok(&p.goal, self.limits.parking_spacing);
+                        if clash {
+                            again.push((id, attempt));
+                        } else {
+                            fixed.reserve(id, &p.trajectory, fusion.t0, park_by);
+                            fixed.park(id, p.goal);
+                            fixed.seal();
+                            accepted.push(p);
+                        }
+                    }
+                }
+            }
+            // Re-planned drones go first: they keep their priority, failures gain some.
+            again.extend_from_slice(&pending[take..]);
+            pending = again;
+        }
+        let psafe: Vec<(DroneId, f64)> = accepted.iter().map(|p| (p.drone, p.psafe())).collect();
+        let score = psafe.iter().map(|(_, p)| self.alpha * p).sum();
+        let plan = FormationPlan {
+            plans: accepted
+                .into_iter()
+                .map(|p| DronePlan {
+                    drone: p.drone,
+                    trajectory: p.trajectory,
+                })
+                .collect(),
+        };
+        let collision = verify(&plan, &base, fusion.t0);
+        Ok(PlanOutcome {
+            plan,
+            movers,
+            unplaced,
+            collision,
+            psafe,
+            score,
+        })
+    }
+
+    /// Plans the `pending` drones in parallel against the scene's tables.
+    fn plan_round(
+        &self,
+        show: &Show,
+        scene: &Scene<'_>,
+        pending: &[(DroneId, u32)],
+        dt: f64,
+        seed: u64,
+    ) -> Result<Vec<Option<DronePath>>, PlanError> {
+        let next = AtomicUsize::new(0);
+        let work = |out: &mut Vec<(usize, Option<DronePath>)>| loop {
+            let i = next.fetch_add(1, Ordering::Relaxed);
+            let Some(&(id, attempt)) = pending.get(i) else {
+                break;
+            };
+            let path = show.drone(id).and_then(|d| {
+                let p0 = d.trajectory.at_clamped(scene.t0);
+                let v0 = d.trajectory.velocity(scene.t0, dt);
+                let budget = self.dag.vertex_budget << attempt;
+                plan_drone(
+                    scene,
+                    id,
+                    p0,
+                    v0,
+                    &self.dag,
+                    budget,
+                    drone_seed(seed, id, attempt),
+                )
+            });
+            out.push((i, path));
+        };
+        let threads = self.threads.clamp(1, pending.len().max(1));
+        let mut parts: Vec<Vec<(usize, Option<DronePath>)>> = crossbeam::thread::scope(|s| {
+            let handles: Vec<_> = (0..threads)
+                .map(|_| {
+                    s.spawn(|_| {
+                        let mut out = Vec::new();
+                        work(&mut out);
+                        out
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join())
+                .collect::<Result<Vec<_>, _>>()
+        })
+        .map_err(|_| PlanError::Worker)?
+        .map_err(|_| PlanError::Worker)?;
+        let mut results: Vec<Option<DronePath>> = vec![None; pending.len()];
+        for (i, p) in parts.drain(..).flatten() {
+            results[i] = p;
+        }
+        Ok(results)
+    }
+}
+
+/// Checks a merged plan with the reservation table: every mover against the drones that
+/// keep flying (`base`) and against every other mover.
+pub fn verify(plan: &FormationPlan, base: &Reservations, from: u32) -> Result<(), PlanConflict> {
+    let mut movers = base.empty_like();
+    for p in &plan.plans {
+        movers.reserve(p.drone, &p.trajectory, from, p.trajectory.end_step());
+    }
+    movers.seal();
+    for p in &plan.plans {
+        for table in [base, &movers] {
+            if let Some((step, other)) = table.trajectory_conflicts(p.drone, &p.trajectory, from) {
+                let at = p.trajectory.at_clamped(step);
+                return Err(PlanConflict::Collision {
+                    a: other,
+                    b: p.drone,
+                    tile: showguard_shared::grid::Tile {
+                        cell: base
+                            .grid()
+                            .cell_of(&at)
+                            .map_err(|source| PlanConflict::OutOfStage {
+                                drone: p.drone,
+                                step,
+                                source,
+                            })?,
+                        step,
+                    },
+                });
+            }
+        }
+    }
+    Ok(())
+}

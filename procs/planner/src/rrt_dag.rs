@@ -1,0 +1,589 @@
+//! One drone's escape: an RRT random DAG in space-time and its safest parking path.
+//!
+//! Vertices are states `(position, velocity, step)` on layers one action apart
+//! (`action_steps` grid steps, 0.5 s by default); the root is the drone's show state at
+//! `t0`. Edges are one-action motions between layers, each a cubic Hermite segment — the
+//! unique cubic with the two end positions and velocities — kept only when its speed stays
+//! within the horizontal and vertical limits and its acceleration (linear along a cubic,
+//! so largest at an end) within the acceleration limit, when it stays in the stage, and
+//! when its swept body shares no tile with the reservation table.
+//!
+//! Growth is the RRT's (LaValle 1998): sample a point (biased towards parking cells near
+//! the drone), take the nearest vertex, and extend it with a bounded acceleration towards
+//! the sample, sometimes coming to rest; a vertex near a parking cell also tries a
+//! one-action move to rest on that cell. Each new vertex is then joined by extra edges from
+//! the nearby vertices of the layer before, which makes the tree a random DAG.
+//!
+//! An edge weighs `W = −log Psafe` of the tiles its body sweeps ([`RiskField`]); since
+//! edges go from layer `l` to `l + 1`, one pass of relaxation in layer order gives every
+//! vertex's shortest path `C`. The plan ends at the best **parking vertex**: at rest, its
+//! body in the parking space, keeping the parking spacing from the drones already parked,
+//! and free to hover there until the parking deadline without meeting a reserved body.
+//! Its safety is `Psafe = e^(−C*)`.
+
+use crate::MotionLimits;
+use crate::reservation::Reservations;
+use crate::risk::RiskField;
+use nalgebra::{Point3, Vector3};
+use rand::rngs::ChaCha8Rng;
+use rand::{RngExt, SeedableRng};
+use showguard_fusion::ParkingSpace;
+use showguard_shared::Trajectory;
+use showguard_shared::footprint::{Body, sphere_cells};
+use showguard_shared::grid::{Cell, Grid};
+use showguard_shared::show::DroneId;
+
+/// Knobs of the RRT-DAG.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RrtDagParams {
+    /// Vertices per drone (first attempt; retries double it).
+    pub vertex_budget: usize,
+    /// Grid steps per action (one DAG layer).
+    pub action_steps: u32,
+    /// Share of samples drawn at parking cells near the drone.
+    pub goal_bias: f64,
+    /// Share of extensions that come to rest.
+    pub stop_share: f64,
+    /// Extra DAG edges tried per new vertex (from the nearest vertices of the layer before).
+    pub dag_edges: usize,
+    /// Parking cells sought around the drone.
+    pub parking_candidates: usize,
+    /// Horizontal reach of sampling and parking search around the drone, m.
+    pub search_radius: f64,
+}
+
+impl Default for RrtDagParams {
+    fn default() -> Self {
+        Self {
+            vertex_budget: 250,
+            action_steps: 5,
+            goal_bias: 0.35,
+            stop_share: 0.2,
+            dag_edges: 3,
+            parking_candidates: 12,
+            search_radius: 40.0,
+        }
+    }
+}
+
+/// What a drone's planning needs to know about the incident.
+#[derive(Debug, Clone, Copy)]
+pub struct Scene<'a> {
+    /// The grid.
+    pub grid: &'a Grid,
+    /// The drones' body.
+    pub body: &'a Body,
+    /// Tile weights.
+    pub risk: &'a RiskField,
+    /// Where drones may park.
+    pub parking: &'a ParkingSpace,
+    /// Motion limits and parking spacing.
+    pub limits: &'a MotionLimits,
+    /// Fixed bodies to avoid (the drones that keep flying, the plans already accepted).
+    pub reserved: &'a [&'a Reservations],
+    /// First step (the incident's `t0`).
+    pub t0: u32,
+    /// Movers must be parked by this step and hover there until it.
+    pub park_by: u32,
+}
+
+/// A drone's planned escape.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DronePath {
+    /// The drone.
+    pub drone: DroneId,
+    /// From `t0` to the parking deadline.
+    pub trajectory: Trajectory,
+    /// `C* = −log Psafe` of the path's tiles.
+    pub cost: f64,
+    /// Where it parks.
+    pub goal: Point3<f64>,
+    /// Step at which it comes to rest there.
+    pub parked_at: u32,
+    /// Vertices the DAG grew.
+    pub vertices: usize,
+    /// Edges the DAG kept.
+    pub edges: usize,
+}
+
+impl DronePath {
+    /// `Psafe = e^(−C*)`.
+    pub fn psafe(&self) -> f64 {
+        (-self.cost).exp()
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Vertex {
+    p: Point3<f64>,
+    v: Vector3<f64>,
+    layer: u32,
+    /// Incoming edges `(from, weight)`.
+    preds: Vec<(usize, f64)>,
+}
+
+/// Position and velocity at `tau ∈ [0, 1]` of the cubic Hermite segment of duration `t`.
+fn hermite(
+    p0: &Point3<f64>,
+    v0: &Vector3<f64>,
+    p1: &Point3<f64>,
+    v1: &Vector3<f64>,
+    t: f64,
+    tau: f64,
+) -> (Point3<f64>, Vector3<f64>) {
+    let (t2, t3) = (tau * tau, tau * tau * tau);
+    let h00 = 2.0 * t3 - 3.0 * t2 + 1.0;
+    let h10 = t3 - 2.0 * t2 + tau;
+    let h01 = -2.0 * t3 + 3.0 * t2;
+    let h11 = t3 - t2;
+    let p = Point3::from(p0.coords * h00 + v0 * (t * h10) + p1.coords * h01 + v1 * (t * h11));
+    let d00 = 6.0 * t2 - 6.0 * tau;
+    let d10 = 3.0 * t2 - 4.0 * tau + 1.0;
+    let d01 = -6.0 * t2 + 6.0 * tau;
+    let d11 = 3.0 * t2 - 2.0 * tau;
+    let v = (p0.coords * d00 + p1.coords * d01) / t + v0 * d10 + v1 * d11;
+    (p, v)
+}
+
+/// Whether the Hermite segment respects the limits: acceleration at both ends (it is
+/// linear along a cubic), speed at five points with a small margin (it is quadratic).
+fn feasible(
+    p0: &Point3<f64>,
+    v0: &Vector3<f64>,
+    p1: &Point3<f64>,
+    v1: &Vector3<f64>,
+    t: f64,
+    lim: &MotionLimits,
+) -> bool {
+    let d = p1 - p0;
+    let a0 = (d * 6.0 - (v0 * 4.0 + v1 * 2.0) * t) / (t * t);
+    let a1 = (-d * 6.0 + (v0 * 2.0 + v1 * 4.0) * t) / (t * t);
+    if a0.norm() > lim.max_accel || a1.norm() > lim.max_accel {
+        return false;
+    }
+    (0..=4).all(|i| {
+        let (_, v) = hermite(p0, v0, p1, v1, t, f64::from(i) / 4.0);
+        v.xy().norm() <= 0.97 * lim.max_speed_xy && v.z.abs() <= 0.97 * lim.max_speed_z
+    })
+}
+
+/// The grid-step samples of an edge (both ends included).
+fn edge_points(a: &Vertex, b: &Vertex, m: u32, dt: f64) -> Vec<Point3<f64>> {
+    let t = f64::from(m) * dt;
+    (0..=m)
+        .map(|k| hermite(&a.p, &a.v, &b.p, &b.v, t, f64::from(k) / f64::from(m)).0)
+        .collect()
+}
+
+/// Whether a body at `p` lies wholly in the parking space.
+pub fn parks_at(grid: &Grid, body: &Body, parking: &ParkingSpace, p: &Point3<f64>) -> bool {
+    if grid.cell_of(p).is_err() {
+        return false;
+    }
+    let mut cells = Vec::new();
+    sphere_cells(grid, p, body.radius, &mut cells);
+    !cells.is_empty() && cells.iter().all(|&c| parking.contains(grid, c))
+}
+
+impl Scene<'_> {
+    fn conflicts(&self, me: DroneId, step: u32, a: &Point3<f64>, b: &Point3<f64>) -> bool {
+        self.reserved
+            .iter()
+            .any(|r| r.conflicts(me, step, a, b).is_some())
+    }
+
+    /// Weight of the edge through `pts` starting at `step`, or `None` when it leaves the
+    /// stage, meets a reserved body or enters a tile with `Pr = 1`.
+    fn edge_weight(
+        &self,
+        me: DroneId,
+        step: u32,
+        pts: &[Point3<f64>],
+        buf: &mut Vec<showguard_shared::grid::CellKey>,
+    ) -> Option<f64> {
+        if pts.iter().any(|p| !self.grid.stage().contains(p)) {
+            return None;
+        }
+        let mut w = 0.0;
+        for (k, pair) in pts.windows(2).enumerate() {
+            let s = step + k as u32;
+            w += self.risk.segment_cost(s, &pair[0], &pair[1], buf);
+            if !w.is_finite() || self.conflicts(me, s, &pair[0], &pair[1]) {
+                return None;
+            }
+        }
+        Some(w)
+    }
+
+    /// Whether a drone at rest at `p` from `step` may hover there until the deadline.
+    fn can_hover(&self, me: DroneId, p: &Point3<f64>, step: u32) -> bool {
+        parks_at(self.grid, self.body, self.parking, p)
+            && self
+                .reserved
+                .iter()
+                .all(|r| r.spacing_ok(p, self.limits.parking_spacing))
+            && (step..=self.park_by).all(|s| !self.conflicts(me, s, p, p))
+    }
+
+    /// Parking cells near `start` (cell centres, nearest first), at most `n`.
+    fn parking_candidates(&self, start: &Point3<f64>, n: usize, reach: f64) -> Vec<Point3<f64>> {
+        let g = self.grid;
+        let Ok(c) = g.cell_of(start) else {
+            return Vec::new();
+        };
+        let [nx, ny, nz] = g.dims();
+        let e = g.spec().cell;
+        // Scan shells of a 2-cell lattice: parking cells come in large free regions.
+        let stride = 2i64;
+        let max_r = ((reach / e) as i64 / stride).max(1);
+        let mut out: Vec<(f64, Point3<f64>)> = Vec::new();
+        for r in 0..=max_r {
+            // Shell r holds nothing closer than (r - 1) lattice steps: stop once the n
+            // nearest found so far are all within that.
+            if out.len() >= n {
+                out.sort_by(|a, b| a.0.total_cmp(&b.0));
+                out.truncate(n);
+                if out[n - 1].0 <= (r - 1) as f64 * stride as f64 * e {
+                    break;
+                }
+            }
+            for dk in -r..=r {
+                for dj in -r..=r {
+                    for di in -r..=r {
+                        if di.abs().max(dj.abs()).max(dk.abs()) != r {
+                            continue;
+                        }
+                        let (i, j, k) = (
+                            i64::from(c.i) + di * stride,
+                            i64::from(c.j) + dj * stride,
+                            i64::from(c.k) + dk * stride,
+                        );
+                        if i < 0
+                            || j < 0
+                            || k < 0
+                            || i >= i64::from(nx)
+                            || j >= i64::from(ny)
+                            || k >= i64::from(nz)
+                        {
+                            continue;
+                        }
+                        let q = g.cell_center(Cell {
+                            i: i as u32,
+                            j: j as u32,
+                            k: k as u32,
+                        });
+                        if parks_at(g, self.body, self.parking, &q)
+                            && self
+                                .reserved
+                                .iter()
+                                .all(|r| r.spacing_ok(&q, self.limits.parking_spacing))
+                        {
+                            out.push(((q - start).norm(), q));
+                        }
+                    }
+                }
+            }
+        }
+        out.sort_by(|a, b| a.0.total_cmp(&b.0));
+        out.truncate(n);
+        out.into_iter().map(|(_, q)| q).collect()
+    }
+}
+
+/// The DAG under construction.
+struct Dag {
+    vs: Vec<Vertex>,
+    by_layer: Vec<Vec<usize>>,
+    edges: usize,
+    buf: Vec<showguard_shared::grid::CellKey>,
+}
+
+/// What growing one drone's DAG needs.
+struct Grow<'s, 'a> {
+    scene: &'s Scene<'a>,
+    drone: DroneId,
+    m: u32,
+    dt: f64,
+    t: f64,
+    dag_edges: usize,
+}
+
+impl Dag {
+    /// Adds the state `(q, qv)` one layer after vertex `from` when the edge is feasible and
+    /// free, then the extra DAG edges into it; returns its index.
+    fn try_add(&mut self, g: &Grow<'_, '_>, from: usize, q: Point3<f64>, qv: Vector3<f64>) -> Option<usize> {
+        let lim = g.scene.limits;
+        let (p, v, layer) = (self.vs[from].p, self.vs[from].v, self.vs[from].layer + 1);
+        if layer as usize >= self.by_layer.len() || !feasible(&p, &v, &q, &qv, g.t, lim) {
+            return None;
+        }
+        let step = g.scene.t0 + (layer - 1) * g.m;
+        let cand = Vertex {
+            p: q,
+            v: qv,
+            layer,
+            preds: Vec::new(),
+        };
+        let pts = edge_points(&self.vs[from], &cand, g.m, g.dt);
+        let w = g.scene.edge_weight(g.drone, step, &pts, &mut self.buf)?;
+        let id = self.vs.len();
+        self.vs.push(cand);
+        self.vs[id].preds.push((from, w));
+        self.edges += 1;
+        // Extra DAG edges from the nearest other vertices of the layer before.
+        let mut others: Vec<usize> = self.by_layer[(layer - 1) as usize]
+            .iter()
+            .copied()
+            .filter(|&o| o != from && (self.vs[o].p - q).norm() < lim.max_speed_xy * g.t * 1.5)
+            .collect();
+        others.sort_by(|&a, &b| {
+            (self.vs[a].p - q)
+                .norm_squared()
+                .total_cmp(&(self.vs[b].p - q).norm_squared())
+        });
+        for o in others.into_iter().take(g.dag_edges) {
+            if !feasible(&self.vs[o].p, &self.vs[o].v, &q, &qv, g.t, lim) {
+                continue;
+            }
+            let pts = edge_points(&self.vs[o], &self.vs[id], g.m, g.dt);
+            if let Some(w) = g.scene.edge_weight(g.drone, step, &pts, &mut self.buf) {
+                self.vs[id].preds.push((o, w));
+                self.edges += 1;
+            }
+        }
+        self.by_layer[layer as usize].push(id);
+        Some(id)
+    }
+}
+
+/// The velocity after one action of bounded acceleration from `(p, v)` towards `x`, at a
+/// share `eagerness ∈ (0, 1]` of the speed that still allows braking to rest at `x`.
+fn steer(
+    p: &Point3<f64>,
+    v: &Vector3<f64>,
+    x: &Point3<f64>,
+    eagerness: f64,
+    t: f64,
+    lim: &MotionLimits,
+) -> Vector3<f64> {
+    let d = x - p;
+    let dist = d.norm();
+    let brake = (2.0 * 0.8 * lim.max_accel * dist).sqrt();
+    let speed = (dist / t).min(lim.max_speed_xy).min(brake) * eagerness;
+    let mut want = if dist > 1e-9 {
+        d / dist * speed
+    } else {
+        Vector3::zeros()
+    };
+    want.z = want.z.clamp(-0.9 * lim.max_speed_z, 0.9 * lim.max_speed_z);
+    let mut dv = want - v;
+    let cap = 0.9 * lim.max_accel * t;
+    if dv.norm() > cap {
+        dv *= cap / dv.norm();
+    }
+    let mut nv = v + dv;
+    let xy = nv.xy().norm();
+    if xy > 0.9 * lim.max_speed_xy {
+        let f = 0.9 * lim.max_speed_xy / xy;
+        nv.x *= f;
+        nv.y *= f;
+    }
+    nv.z = nv.z.clamp(-0.9 * lim.max_speed_z, 0.9 * lim.max_speed_z);
+    nv
+}
+
+/// Grows the DAG for `drone` from its show state (`p0`, `v0`) at `scene.t0` and returns
+/// its safest parking path, or `None` when no parking vertex was reached.
+pub fn plan_drone(
+    scene: &Scene<'_>,
+    drone: DroneId,
+    p0: Point3<f64>,
+    v0: Vector3<f64>,
+    params: &RrtDagParams,
+    budget: usize,
+    seed: u64,
+) -> Option<DronePath> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let dt = scene.grid.spec().dt;
+    let m = params.action_steps.max(1);
+    let t = f64::from(m) * dt;
+    let lim = scene.limits;
+    let layers = (scene.park_by.saturating_sub(scene.t0) / m).max(1);
+    let step_of = |layer: u32| scene.t0 + layer * m;
+    let goals = scene.parking_candidates(&p0, params.parking_candidates, params.search_radius);
+    if goals.is_empty() {
+        return None;
+    }
+    let mut dag = Dag {
+        vs: vec![Vertex {
+            p: p0,
+            v: v0,
+            layer: 0,
+            preds: Vec::new(),
+        }],
+        by_layer: vec![Vec::new(); layers as usize + 1],
+        edges: 0,
+        buf: Vec::new(),
+    };
+    dag.by_layer[0].push(0);
+    let ctx = Grow {
+        scene,
+        drone,
+        m,
+        dt,
+        t,
+        dag_edges: params.dag_edges,
+    };
+    // Goal-directed chains first: from the root, brake towards each of the nearest parking
+    // cells and come to rest on it, so the DAG always holds the direct escapes; the random
+    // growth then adds the detours around the fall zones.
+    for g in goals.iter().take(3) {
+        let mut at = 0usize;
+        for _ in 0..layers {
+            if dag.vs.len() >= budget || dag.vs[at].layer >= layers {
+                break;
+            }
+            let (p, v) = (dag.vs[at].p, dag.vs[at].v);
+            if let Some(id) = dag.try_add(&ctx, at, *g, Vector3::zeros()) {
+                let _ = id;
+                break;
+            }
+            let nv = steer(&p, &v, g, 1.0, t, lim);
+            match dag.try_add(&ctx, at, p + (v + nv) * (t / 2.0), nv) {
+                Some(id) => at = id,
+                None => break,
+            }
+        }
+    }
+    let (stage_lo, stage_hi) = (scene.grid.stage().min(), scene.grid.stage().max());
+    let reach = params.search_radius;
+    let mut attempts = 0usize;
+    while dag.vs.len() < budget && attempts < budget * 8 {
+        attempts += 1;
+        // Sample.
+        let goal_sample = rng.random::<f64>() < params.goal_bias;
+        let x = if goal_sample {
+            goals[rng.random_range(0..goals.len())]
+        } else {
+            Point3::new(
+                (p0.x + rng.random_range(-reach..reach)).clamp(stage_lo.x, stage_hi.x),
+                (p0.y + rng.random_range(-reach..reach)).clamp(stage_lo.y, stage_hi.y),
+                (p0.z + rng.random_range(-reach / 2.0..reach / 2.0)).clamp(stage_lo.z, stage_hi.z),
+            )
+        };
+        // Nearest vertex that can still grow.
+        let vs = &dag.vs;
+        let Some(near) = (0..vs.len()).filter(|&i| vs[i].layer < layers).min_by(|&i, &j| {
+            (vs[i].p - x)
+                .norm_squared()
+                .total_cmp(&(vs[j].p - x).norm_squared())
+        }) else {
+            break;
+        };
+        let (p, v) = (vs[near].p, vs[near].v);
+        // Extend with a bounded acceleration towards x, or come to rest.
+        let stop = rng.random::<f64>() < params.stop_share && v.norm() <= 0.9 * lim.max_accel * t;
+        let v_new = if stop {
+            Vector3::zeros()
+        } else {
+            steer(&p, &v, &x, rng.random_range(0.5..1.0), t, lim)
+        };
+        let p_new = p + (v + v_new) * (t / 2.0);
+        dag.try_add(&ctx, near, p_new, v_new);
+        // Near a parking cell: also try to come to rest exactly on it.
+        if let Some(g) = goals.iter().min_by(|a, b| {
+            (*a - p_new)
+                .norm_squared()
+                .total_cmp(&(*b - p_new).norm_squared())
+        }) && (g - p).norm() < lim.max_speed_xy * t
+        {
+            dag.try_add(&ctx, near, *g, Vector3::zeros());
+        }
+    }
+    let Dag {
+        vs, by_layer, edges, ..
+    } = dag;
+    // Shortest paths: one pass of relaxation in topological (layer) order.
+    let mut cost = vec![f64::INFINITY; vs.len()];
+    let mut pred = vec![usize::MAX; vs.len()];
+    cost[0] = 0.0;
+    for layer in &by_layer {
+        for &i in layer {
+            for &(f, w) in &vs[i].preds {
+                if cost[f] + w < cost[i] {
+                    cost[i] = cost[f] + w;
+                    pred[i] = f;
+                }
+            }
+        }
+    }
+    // Best parking vertex: least cost, then earliest.
+    let mut best: Option<usize> = None;
+    let mut order: Vec<usize> = (0..vs.len())
+        .filter(|&i| cost[i].is_finite() && vs[i].v.norm() < 1e-9 && step_of(vs[i].layer) < scene.park_by)
+        .collect();
+    order.sort_by(|&a, &b| cost[a].total_cmp(&cost[b]).then(vs[a].layer.cmp(&vs[b].layer)));
+    for i in order {
+        if scene.can_hover(drone, &vs[i].p, step_of(vs[i].layer)) {
+            best = Some(i);
+            break;
+        }
+    }
+    let goal = best?;
+    let mut chain = vec![goal];
+    while let Some(&last) = chain.last() {
+        if last == 0 {
+            break;
+        }
+        chain.push(pred[last]);
+    }
+    chain.reverse();
+    let mut pts = Vec::new();
+    for w in chain.windows(2) {
+        let e = edge_points(&vs[w[0]], &vs[w[1]], m, dt);
+        pts.extend_from_slice(&e[..e.len() - 1]);
+    }
+    let parked_at = step_of(vs[goal].layer);
+    let g = vs[goal].p;
+    pts.extend(std::iter::repeat_n(g, (scene.park_by - parked_at) as usize + 1));
+    let trajectory = Trajectory::new(scene.t0, pts).ok()?;
+    Some(DronePath {
+        drone,
+        trajectory,
+        cost: cost[goal],
+        goal: g,
+        parked_at,
+        vertices: vs.len(),
+        edges,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hermite_matches_its_end_conditions() {
+        let p0 = Point3::new(1.0, 2.0, 3.0);
+        let p1 = Point3::new(2.0, 1.0, 3.5);
+        let v0 = Vector3::new(1.0, 0.0, 0.0);
+        let v1 = Vector3::new(0.0, -1.0, 0.5);
+        let (a, va) = hermite(&p0, &v0, &p1, &v1, 0.5, 0.0);
+        let (b, vb) = hermite(&p0, &v0, &p1, &v1, 0.5, 1.0);
+        assert!((a - p0).norm() < 1e-12 && (b - p1).norm() < 1e-12);
+        assert!((va - v0).norm() < 1e-12 && (vb - v1).norm() < 1e-12);
+    }
+
+    #[test]
+    fn constant_acceleration_edges_are_feasible_and_sharp_turns_are_not() {
+        let lim = MotionLimits::default();
+        let p0 = Point3::new(0.0, 0.0, 30.0);
+        let v0 = Vector3::new(2.0, 0.0, 0.0);
+        let v1 = Vector3::new(3.0, 0.5, 0.0);
+        let p1 = p0 + (v0 + v1) * 0.25;
+        assert!(feasible(&p0, &v0, &p1, &v1, 0.5, &lim));
+        let back = Vector3::new(-2.0, 0.0, 0.0);
+        assert!(!feasible(&p0, &v0, &p0, &back, 0.5, &lim));
+    }
+}

@@ -1,0 +1,239 @@
+//! The RRT-DAG planner and its prioritized merge on real incidents: a generated show, a
+//! cluster of fallen drones, ballistic rollouts, the real fusion.
+#![allow(clippy::unwrap_used)]
+
+use nalgebra::Vector3;
+use showguard_fusion::{DroneRollouts, Fusion, FusionParams, fuse};
+use showguard_planner::prioritized::RrtDagPlanner;
+use showguard_planner::risk::RiskField;
+use showguard_planner::rrt_dag::parks_at;
+use showguard_planner::straight_line::StraightLine;
+use showguard_planner::{MotionLimits, PlanOutcome, formation_with_show};
+use showguard_predictor::baseline::Ballistic;
+use showguard_predictor::{FallenInput, Predictor, RolloutSpec, WindowPose};
+use showguard_shared::footprint::{Body, Footprint};
+use showguard_shared::grid::{Grid, GridSpec};
+use showguard_shared::show::{DroneId, Show};
+use showguard_shared::showgen::{GenerateParams, generate};
+
+struct Incident {
+    show: Show,
+    grid: Grid,
+    body: Body,
+    fusion: Fusion,
+    failed: Vec<DroneId>,
+}
+
+/// `fallen` drones nearest to a random drone fail at a random time of the performance.
+fn incident(drones: usize, fallen: usize, seed: u64) -> Incident {
+    let show = generate(&GenerateParams {
+        drones,
+        seed,
+        ..GenerateParams::default()
+    })
+    .unwrap();
+    let grid = Grid::new(*show.stage(), GridSpec::default()).unwrap();
+    let body = Body::default();
+    let (a, b) = showguard_sim::scenario::performance_window(&show, 15.0).unwrap();
+    let t0 = a + (b - a) * (1 + seed as u32 % 7) / 9;
+    let visible: Vec<&showguard_shared::show::Drone> = show.drones().iter().filter(|d| !d.hidden).collect();
+    // Around a drone high in the formation, so that the falls cross it.
+    let mut high: Vec<&&showguard_shared::show::Drone> = visible.iter().collect();
+    high.sort_by(|x, y| {
+        y.trajectory
+            .at_clamped(t0)
+            .z
+            .total_cmp(&x.trajectory.at_clamped(t0).z)
+    });
+    let centre = high[(seed as usize * 7) % (high.len() / 10).max(1)]
+        .trajectory
+        .at_clamped(t0);
+    let mut by_dist: Vec<(f64, DroneId)> = visible
+        .iter()
+        .map(|d| ((d.trajectory.at_clamped(t0) - centre).norm(), d.id))
+        .collect();
+    by_dist.sort_by(|x, y| x.0.total_cmp(&y.0));
+    let failed: Vec<DroneId> = by_dist.iter().take(fallen).map(|x| x.1).collect();
+    let dt = show.dt();
+    let inputs: Vec<FallenInput> = failed
+        .iter()
+        .map(|&id| {
+            let tr = &show.drone(id).unwrap().trajectory;
+            let window = (t0 - 19..=t0)
+                .map(|s| WindowPose {
+                    step: s,
+                    p: tr.at_clamped(s),
+                    v: tr.velocity(s, dt) + Vector3::new(0.0, 0.0, -0.5),
+                })
+                .collect();
+            FallenInput {
+                drone: id.0,
+                window,
+                neighbours: vec![],
+            }
+        })
+        .collect();
+    let spec = RolloutSpec {
+        n: 32,
+        horizon: 120,
+        dt,
+        seed,
+    };
+    let sets = Ballistic::default().predict(&inputs, &spec).unwrap();
+    let rollouts: Vec<DroneRollouts<'_>> = sets
+        .iter()
+        .map(|s| DroneRollouts {
+            drone: s.drone,
+            start_step: s.start_step,
+            paths: &s.paths,
+        })
+        .collect();
+    let fusion = fuse(&grid, &body, t0, &rollouts, &FusionParams::default()).unwrap();
+    Incident {
+        show,
+        grid,
+        body,
+        fusion,
+        failed,
+    }
+}
+
+fn planner() -> RrtDagPlanner {
+    RrtDagPlanner {
+        limits: MotionLimits::from(&showguard_shared::config::ShowLimits::default()),
+        ..RrtDagPlanner::default()
+    }
+}
+
+/// The independent check: the whole formation (movers and the drones that keep flying)
+/// through the tile-by-tile collision check of `shared`.
+fn full_check(inc: &Incident, out: &PlanOutcome) -> Result<(), showguard_shared::plan::PlanConflict> {
+    let end = out
+        .plan
+        .plans
+        .iter()
+        .map(|p| p.trajectory.end_step())
+        .max()
+        .unwrap_or(inc.fusion.t_end);
+    formation_with_show(&inc.show, &out.plan, inc.fusion.t0, end, &inc.failed)
+        .check_collision_free(&inc.grid, &inc.body)
+}
+
+#[test]
+fn rrt_dag_plans_are_valid_collision_free_and_parked() {
+    for seed in 1..=6 {
+        let inc = incident(150, 6, seed);
+        let started = std::time::Instant::now();
+        let out = planner()
+            .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, seed)
+            .unwrap();
+        let ms = started.elapsed().as_secs_f64() * 1e3;
+        eprintln!(
+            "seed {seed}: movers {} t0 {} t_end {} tiles {} planned in {ms:.0} ms",
+            out.movers.len(),
+            inc.fusion.t0,
+            inc.fusion.t_end,
+            inc.fusion.combined.len()
+        );
+        assert!(!out.movers.is_empty(), "seed {seed}: nobody moves");
+        assert!(
+            out.unplaced.is_empty(),
+            "seed {seed}: unplaced {:?}",
+            out.unplaced
+        );
+        assert_eq!(out.plan.plans.len(), out.movers.len());
+        assert_eq!(out.collision, Ok(()), "seed {seed}");
+        assert_eq!(
+            full_check(&inc, &out),
+            Ok(()),
+            "seed {seed}: the independent check disagrees"
+        );
+        assert!(out.valid());
+        let risk = RiskField::new(&inc.grid, &inc.body, &inc.fusion.combined);
+        for p in &out.plan.plans {
+            let t = &p.trajectory;
+            assert_eq!(t.start_step(), inc.fusion.t0);
+            assert!(t.end_step() >= inc.fusion.t_end);
+            // Parked: at rest in the parking space at the end.
+            let last = t.at(t.end_step()).unwrap();
+            let before = t.at(t.end_step() - 1).unwrap();
+            assert!(
+                (last - before).norm() < 1e-9,
+                "drone {} still moving at the end",
+                p.drone
+            );
+            assert!(parks_at(&inc.grid, &inc.body, &inc.fusion.parking, &last));
+            // Psafe = e^(−C*), checked against the occupancy's own product over the tiles.
+            let fp = Footprint::of_trajectory(&inc.grid, &inc.body, t).unwrap();
+            let direct = inc.fusion.combined.psafe(fp.tiles().iter().copied());
+            let reported = out.psafe.iter().find(|(d, _)| *d == p.drone).unwrap().1;
+            assert!((direct - reported).abs() < 1e-9, "psafe {direct} vs {reported}");
+            assert!((risk.trajectory_cost(t, inc.fusion.t0) - (-reported.ln())).abs() < 1e-9);
+            // Within the speed and acceleration limits.
+            let lim = planner().limits;
+            let dt = inc.grid.spec().dt;
+            for s in t.start_step()..t.end_step() {
+                let v: Vector3<f64> = t.velocity(s, dt);
+                assert!(v.xy().norm() <= lim.max_speed_xy + 1e-9 && v.z.abs() <= lim.max_speed_z + 1e-9);
+                if s > t.start_step() {
+                    let a = (v - t.velocity(s - 1, dt)) / dt;
+                    assert!(
+                        a.norm() <= lim.max_accel * 1.02,
+                        "drone {} accelerates at {:.2} m/s²",
+                        p.drone,
+                        a.norm()
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn same_seed_same_plan() {
+    let inc = incident(120, 5, 4);
+    let a = planner()
+        .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, 9)
+        .unwrap();
+    let b = planner()
+        .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, 9)
+        .unwrap();
+    let one = RrtDagPlanner {
+        threads: 1,
+        ..planner()
+    }
+    .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, 9)
+    .unwrap();
+    assert_eq!(a, b);
+    assert_eq!(a, one, "the plan depends on the number of threads");
+}
+
+/// The straight-line baseline ignores the other drones; the RRT-DAG's merge does not.
+#[test]
+fn rrt_dag_is_collision_free_where_the_straight_line_baseline_collides() {
+    let inc = incident(150, 8, 5);
+    let rrt = planner()
+        .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, 1)
+        .unwrap();
+    let straight = StraightLine {
+        limits: planner().limits,
+        ..StraightLine::default()
+    }
+    .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed)
+    .unwrap();
+    let mean = |o: &PlanOutcome| o.psafe.iter().map(|x| x.1).sum::<f64>() / o.psafe.len().max(1) as f64;
+    eprintln!(
+        "movers {}: mean psafe rrt-dag {:.4}, straight-line {:.4}; straight-line collision {:?}",
+        rrt.movers.len(),
+        mean(&rrt),
+        mean(&straight),
+        straight.collision
+    );
+    assert!(
+        straight.collision.is_err(),
+        "this incident was chosen because the baseline collides"
+    );
+    assert_eq!(rrt.collision, Ok(()));
+    assert_eq!(full_check(&inc, &rrt), Ok(()));
+    assert!(rrt.valid());
+}
