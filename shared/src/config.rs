@@ -73,7 +73,8 @@ pub struct PipelineConfig {
     pub drones: usize,
     /// Seed of the built-in show.
     pub show_seed: u64,
-    /// Fleet source of the telemetry stage: `sim` (the simulator in real time).
+    /// Fleet source of the telemetry stage: `sim` (the simulator in real time) or
+    /// `mavlink` (MAVLink 2 over UDP, see [`TelemetryConfig`]).
     pub source: String,
     /// Real-time factor of the simulated fleet (2 = twice as fast as real time).
     pub speed: f64,
@@ -138,6 +139,153 @@ pub struct Config {
     pub limits: ShowLimits,
     /// The pipeline's inputs and sizes.
     pub pipeline: PipelineConfig,
+    /// The telemetry stage's MAVLink intake and failure detectors.
+    pub telemetry: TelemetryConfig,
+}
+
+/// A geographic point: the origin of the stage frame for MAVLink positions.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeoPoint {
+    /// Latitude, degrees (WGS84).
+    pub lat_deg: f64,
+    /// Longitude, degrees (WGS84).
+    pub lon_deg: f64,
+    /// Altitude above mean sea level of the stage's ground (z = 0), metres.
+    pub alt_m: f64,
+}
+
+/// One explicit entry of the MAVLink address → show drone mapping.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DroneLink {
+    /// The show drone (index).
+    pub drone: u32,
+    /// The link: index into `telemetry.listen`.
+    pub link: usize,
+    /// MAVLink system id (1–255).
+    pub sysid: u8,
+    /// MAVLink component id.
+    pub compid: u8,
+}
+
+/// Thresholds of the named failure detectors (0 disables the detectors that say so).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DetectConfig {
+    /// ArduCopter `custom_mode`s that count as a failsafe (`mode` detector): RTL 6, LAND 9,
+    /// SMART_RTL 21.
+    pub failsafe_modes: Vec<u32>,
+    /// A drone is in flight above this height (m, stage frame).
+    pub airborne_m: f64,
+    /// `deviation`: distance from the show plan beyond which a drone has failed, m (0 = off).
+    pub deviation_m: f64,
+    /// `deviation`: consecutive position samples beyond the distance.
+    pub deviation_samples: u32,
+    /// `freefall`: downward acceleration (m/s², positive) at which a drone is falling
+    /// (gravity is 9.81; a show accelerates at most `limits.max_accel`); 0 = off.
+    pub freefall_accel: f64,
+    /// `freefall`: consecutive acceleration estimates beyond the threshold.
+    pub freefall_samples: u32,
+    /// `silence`: seconds without any message from a drone heard before (0 = off).
+    pub silence_s: f64,
+    /// Positions farther than this from the origin are absurd (counted, dropped), m.
+    pub max_range_m: f64,
+    /// Speeds above this are absurd (counted, dropped), m/s.
+    pub max_speed: f64,
+}
+
+impl Default for DetectConfig {
+    fn default() -> Self {
+        Self {
+            failsafe_modes: vec![6, 9, 21],
+            airborne_m: 1.0,
+            deviation_m: 3.0,
+            deviation_samples: 2,
+            freefall_accel: 7.0,
+            freefall_samples: 2,
+            silence_s: 1.0,
+            max_range_m: 5000.0,
+            max_speed: 60.0,
+        }
+    }
+}
+
+/// The telemetry stage's MAVLink 2 intake (`pipeline.source = "mavlink"`), shared with the
+/// fleet emulator (`showguard sim fleet`).
+///
+/// Drone `i` is, by default, system id `1 + i % sysids_per_link` with component id
+/// `compid` on link `i / sysids_per_link` (link `k` = the `k`-th `listen` address); `map`
+/// entries override single drones.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TelemetryConfig {
+    /// UDP addresses to listen on, `udp:host:port`, one per link.
+    pub listen: Vec<String>,
+    /// System ids per link in the default mapping (1–255).
+    pub sysids_per_link: u32,
+    /// Component id of the autopilots in the default mapping.
+    pub compid: u8,
+    /// Explicit (link, sysid, compid) → drone entries, overriding the default mapping.
+    pub map: Vec<DroneLink>,
+    /// Origin of the stage frame; absent = the show's geographic origin, else 22.2855 N,
+    /// 114.1577 E, 0 m.
+    pub origin: Option<GeoPoint>,
+    /// Socket receive buffer requested per link, bytes.
+    pub recv_buffer_bytes: usize,
+    /// MAVLink 2 signing secret key, 64 hex digits; when set, unsigned, wrongly signed and
+    /// replayed packets are dropped.
+    pub signing_key: Option<String>,
+    /// The failure detectors.
+    pub detect: DetectConfig,
+}
+
+impl Default for TelemetryConfig {
+    fn default() -> Self {
+        Self {
+            listen: vec!["udp:127.0.0.1:14550".into()],
+            sysids_per_link: 250,
+            compid: 1,
+            map: Vec::new(),
+            origin: None,
+            recv_buffer_bytes: 8 << 20,
+            signing_key: None,
+            detect: DetectConfig::default(),
+        }
+    }
+}
+
+impl TelemetryConfig {
+    /// The socket addresses of `listen` (`udp:` prefix optional).
+    pub fn listen_addrs(&self) -> Result<Vec<std::net::SocketAddr>, String> {
+        self.listen.iter().map(|a| parse_udp(a)).collect()
+    }
+
+    /// The signing key, if one is configured.
+    pub fn signing_key_bytes(&self) -> Result<Option<[u8; 32]>, String> {
+        let Some(hex) = &self.signing_key else {
+            return Ok(None);
+        };
+        let hex = hex.trim();
+        if hex.len() != 64 || !hex.is_ascii() {
+            return Err("must be 64 hex digits (32 bytes)".into());
+        }
+        let mut key = [0u8; 32];
+        for (i, b) in key.iter_mut().enumerate() {
+            *b = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).map_err(|_| "not a hex digit".to_string())?;
+        }
+        Ok(Some(key))
+    }
+}
+
+/// Parses `udp:host:port` (or `host:port`) into a socket address.
+pub fn parse_udp(s: &str) -> Result<std::net::SocketAddr, String> {
+    use std::net::ToSocketAddrs;
+    let rest = s.strip_prefix("udp:").unwrap_or(s);
+    rest.to_socket_addrs()
+        .map_err(|e| format!("{s}: {e}"))?
+        .next()
+        .ok_or_else(|| format!("{s}: no address"))
 }
 
 /// Errors loading or checking a configuration.
@@ -265,14 +413,15 @@ impl Config {
                 reason: "must be `ballistic` or `cv`",
             });
         }
-        if p.source != "sim" {
+        if !matches!(p.source.as_str(), "sim" | "mavlink") {
             return Err(ConfigError::Invalid {
                 origin: origin.into(),
                 key: "pipeline.source",
                 value: p.source.clone(),
-                reason: "must be `sim`",
+                reason: "must be `sim` or `mavlink`",
             });
         }
+        self.check_telemetry(origin)?;
         if p.fallen == 0 || p.fallen > crate::ipc::MAX_FALLEN || p.fallen > p.capacity.max_fallen {
             return Err(ConfigError::Invalid {
                 origin: origin.into(),
@@ -304,9 +453,129 @@ impl Config {
     }
 }
 
+impl Config {
+    fn check_telemetry(&self, origin: &str) -> Result<(), ConfigError> {
+        let t = &self.telemetry;
+        let bad = |key: &'static str, value: String, reason: &'static str| ConfigError::Invalid {
+            origin: origin.into(),
+            key,
+            value,
+            reason,
+        };
+        if t.listen.is_empty() {
+            return Err(bad(
+                "telemetry.listen",
+                "[]".into(),
+                "give at least one `udp:host:port`",
+            ));
+        }
+        if let Err(e) = t.listen_addrs() {
+            return Err(bad("telemetry.listen", e, "must be `udp:host:port`"));
+        }
+        if !(1..=255).contains(&t.sysids_per_link) {
+            return Err(bad(
+                "telemetry.sysids_per_link",
+                t.sysids_per_link.to_string(),
+                "must be between 1 and 255",
+            ));
+        }
+        if t.signing_key_bytes().is_err() {
+            return Err(bad(
+                "telemetry.signing_key",
+                "(hidden)".into(),
+                "must be 64 hex digits (32 bytes)",
+            ));
+        }
+        let mut seen = std::collections::HashSet::new();
+        for m in &t.map {
+            if m.link >= t.listen.len() || m.sysid == 0 {
+                return Err(bad(
+                    "telemetry.map",
+                    format!("{m:?}"),
+                    "link must index telemetry.listen and sysid must be 1–255",
+                ));
+            }
+            if !seen.insert((m.link, m.sysid, m.compid)) {
+                return Err(bad(
+                    "telemetry.map",
+                    format!("{m:?}"),
+                    "(link, sysid, compid) given twice",
+                ));
+            }
+        }
+        if let Some(o) = t.origin
+            && !(o.lat_deg.abs() <= 90.0 && o.lon_deg.abs() <= 180.0 && o.alt_m.is_finite())
+        {
+            return Err(bad(
+                "telemetry.origin",
+                format!("{o:?}"),
+                "latitude ±90°, longitude ±180°",
+            ));
+        }
+        let d = &t.detect;
+        let non_negative: [(&'static str, f64); 5] = [
+            ("telemetry.detect.airborne_m", d.airborne_m),
+            ("telemetry.detect.deviation_m", d.deviation_m),
+            ("telemetry.detect.freefall_accel", d.freefall_accel),
+            ("telemetry.detect.silence_s", d.silence_s),
+            ("telemetry.detect.max_range_m", d.max_range_m - 1.0),
+        ];
+        for (key, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(key, v.to_string(), "must be a finite number ≥ 0"));
+            }
+        }
+        if !(d.max_speed.is_finite() && d.max_speed > 0.0) {
+            return Err(bad(
+                "telemetry.detect.max_speed",
+                d.max_speed.to_string(),
+                "must be a positive finite number",
+            ));
+        }
+        if d.deviation_samples == 0 || d.freefall_samples == 0 {
+            return Err(bad(
+                "telemetry.detect.deviation_samples",
+                format!("{}/{}", d.deviation_samples, d.freefall_samples),
+                "deviation_samples and freefall_samples must be ≥ 1",
+            ));
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn telemetry_section_checks_name_the_key() {
+        let c = Config::from_toml(
+            "[pipeline]\nsource = \"mavlink\"\n[telemetry]\nlisten = [\"udp:127.0.0.1:14550\", \"udp:127.0.0.1:14551\"]\n\
+             signing_key = \"000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f\"\n\
+             [telemetry.detect]\ndeviation_m = 0.0\n",
+            "t.toml",
+        )
+        .unwrap();
+        assert_eq!(c.telemetry.listen_addrs().unwrap().len(), 2);
+        assert_eq!(c.telemetry.signing_key_bytes().unwrap().unwrap()[31], 0x1f);
+        for (text, key) in [
+            ("[telemetry]\nlisten = [\"nonsense\"]\n", "telemetry.listen"),
+            ("[telemetry]\nsigning_key = \"abc\"\n", "telemetry.signing_key"),
+            ("[telemetry]\nsysids_per_link = 0\n", "telemetry.sysids_per_link"),
+            (
+                "[telemetry.detect]\nsilence_s = -1.0\n",
+                "telemetry.detect.silence_s",
+            ),
+            (
+                "[[telemetry.map]]\ndrone = 1\nlink = 3\nsysid = 1\ncompid = 1\n",
+                "telemetry.map",
+            ),
+            ("[telemetry.detect]\nfreefal = 1.0\n", "freefal"),
+        ] {
+            let e = Config::from_toml(text, "t.toml").unwrap_err().to_string();
+            assert!(e.contains(key), "{text}: {e}");
+        }
+    }
 
     #[test]
     fn defaults_round_trip_through_toml() {

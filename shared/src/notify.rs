@@ -36,7 +36,7 @@ pub const NOTIFY_FD_ENV: &str = "SHOWGUARD_NOTIFY_FD";
 const READY_WAIT_MS: u16 = 1000;
 
 /// Numbers a stage reports with every heartbeat.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct StageStats {
     /// Samples received since the stage started.
     pub samples_in: u64,
@@ -48,6 +48,11 @@ pub struct StageStats {
     pub latency_p99_us: f64,
     /// Sequence number (or id) of the last incident the stage handled, 0 if none.
     pub last_incident: u64,
+    /// Optional per-kind counters (e.g. the telemetry stage's rejected packets by kind:
+    /// `truncated`, `bad_crc`, `replay`, …); omitted when empty. Keep it to a few dozen
+    /// short keys: a heartbeat line must stay below `PIPE_BUF`.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub counters: std::collections::BTreeMap<String, u64>,
 }
 
 /// One message of the wire protocol.
@@ -64,11 +69,7 @@ impl Message {
     pub fn to_line(&self) -> String {
         match self {
             Message::Ready => "READY\n".to_string(),
-            Message::Heartbeat(stats) => {
-                // Plain numbers: serialising cannot fail; NaN/inf become `null`.
-                let json = serde_json::to_string(stats).unwrap_or_else(|_| "{}".to_string());
-                format!("HEARTBEAT {json}\n")
-            }
+            Message::Heartbeat(stats) => heartbeat_line(stats),
         }
     }
 
@@ -91,6 +92,13 @@ impl Message {
             reason: "expected `READY` or `HEARTBEAT <json>`".to_string(),
         })
     }
+}
+
+/// The `HEARTBEAT <json>\n` line of `stats`.
+fn heartbeat_line(stats: &StageStats) -> String {
+    // Plain numbers and string keys: serialising cannot fail; NaN/inf become `null`.
+    let json = serde_json::to_string(stats).unwrap_or_else(|_| "{}".to_string());
+    format!("HEARTBEAT {json}\n")
 }
 
 /// Errors setting up a notifier or parsing a message.
@@ -233,7 +241,7 @@ impl Notifier {
 
     /// Sends a heartbeat with the stage's current numbers; dropped if the pipe is full.
     pub fn heartbeat(&mut self, stats: &StageStats) {
-        if self.try_write(&Message::Heartbeat(*stats).to_line()) == Written::Full {
+        if self.try_write(&heartbeat_line(stats)) == Written::Full {
             self.dropped += 1;
         }
     }
@@ -287,6 +295,7 @@ mod tests {
             latency_p50_us: 1.5,
             latency_p99_us: 20.0,
             last_incident: 3,
+            counters: Default::default(),
         }
     }
 
@@ -295,6 +304,13 @@ mod tests {
         for m in [Message::Ready, Message::Heartbeat(stats())] {
             assert_eq!(Message::parse(&m.to_line()).unwrap(), m);
         }
+        let mut with = stats();
+        with.counters.insert("bad_crc".into(), 7);
+        let line = Message::Heartbeat(with.clone()).to_line();
+        assert!(line.contains("\"counters\":{\"bad_crc\":7}"), "{line}");
+        assert_eq!(Message::parse(&line).unwrap(), Message::Heartbeat(with));
+        // A line of an older stage without counters still parses.
+        assert!(!Message::Heartbeat(stats()).to_line().contains("counters"));
         assert!(Message::parse("HELLO").is_err());
         assert!(Message::parse("HEARTBEAT {").is_err());
     }

@@ -1,6 +1,7 @@
 //! `showguard`: the ShowGuard command line.
 
 mod bench;
+mod bench_telemetry;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
@@ -71,6 +72,13 @@ enum Command {
         /// Which stage.
         #[arg(value_enum)]
         name: StageName,
+        /// Telemetry: fleet source, `sim` or `mavlink` (overrides `pipeline.source`).
+        #[arg(long)]
+        source: Option<String>,
+        /// Telemetry: MAVLink listen address `udp:host:port`, repeat for more links
+        /// (overrides `telemetry.listen`).
+        #[arg(long)]
+        listen: Vec<String>,
     },
     /// Start the supervisor and its stages (detached, unless --foreground).
     Up {
@@ -122,6 +130,9 @@ enum BenchCmd {
         #[arg(long, value_enum, default_value_t)]
         format: Format,
     },
+    /// MAVLink telemetry: detection latency per detector and the 30k msg/s load run,
+    /// against the real telemetry stage process (taskset -c 0,1).
+    Telemetry(bench_telemetry::TelemetryArgs),
     /// Detection → formation plan through the real stage processes, with the per-stage split.
     Pipeline {
         /// Fleet sizes (visible drones of the built-in show).
@@ -185,7 +196,46 @@ enum SimCmd {
     },
     /// Generate the predictor's training data (`sim dataset info FILE` to inspect one).
     Dataset(DatasetArgs),
+    /// The MAVLink fleet emulator: fly the simulator and send every drone's MAVLink 2
+    /// stream over UDP at 10 Hz, failures included.
+    Fleet(FleetArgs),
 }
+
+/// `sim fleet` arguments.
+#[derive(Args, Debug)]
+struct FleetArgs {
+    /// Visible drones of the built-in show (overrides `pipeline.drones`).
+    #[arg(long)]
+    drones: Option<usize>,
+    /// Target `udp:host:port` of link k (repeat for more links; default `telemetry.listen`).
+    #[arg(long)]
+    mavlink: Vec<String>,
+    /// Drones that fail (clustered).
+    #[arg(long, default_value_t = 40)]
+    fallen: usize,
+    /// Seed of the scenario and the flight.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Real-time factor.
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Stop after this many seconds (default: the end of the show).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Seconds flown before the first failure.
+    #[arg(long, default_value_t = 5.0)]
+    lead_in: f64,
+    /// How failures show on the wire: auto, mode, disarm, status, silent, mute.
+    #[arg(long, default_value = "auto")]
+    signal: showguard_telemetry::emulator::Signal,
+    /// Failure responses: mix, drop, land or rtl.
+    #[arg(long, default_value = "mix")]
+    modes: String,
+    /// Output format of the final report.
+    #[arg(long, value_enum, default_value_t)]
+    format: Format,
+}
+
 
 #[derive(Args, Debug)]
 #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
@@ -204,6 +254,26 @@ struct DatasetArgs {
     /// Worker threads.
     #[arg(long, default_value_t = 2)]
     threads: usize,
+}
+
+impl FleetArgs {
+    fn as_params(&self) -> Result<bench_telemetry::FleetParams> {
+        let targets = self
+            .mavlink
+            .iter()
+            .map(|t| showguard_shared::config::parse_udp(t).map_err(anyhow::Error::msg))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(bench_telemetry::FleetParams {
+            fallen: self.fallen,
+            seed: self.seed,
+            speed: self.speed,
+            duration_s: self.duration,
+            lead_in_s: self.lead_in,
+            targets,
+            signal: self.signal,
+            modes: bench_telemetry::mode_weights(&self.modes)?,
+        })
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -390,6 +460,11 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             let _ = std::fs::remove_dir_all(&dir);
             emit(format, &report, &report.table())?;
         }
+        Command::Bench(BenchCmd::Telemetry(args)) => {
+            let exe = std::env::current_exe().context("locating the showguard executable")?;
+            let report = bench_telemetry::run(&exe, &cfg, &args)?;
+            emit(args.format, &report, &report.table())?;
+        }
         Command::Bench(BenchCmd::Pipeline {
             drones,
             incidents,
@@ -410,13 +485,27 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         } => {
             bench::echo(&transport, &namespace, &socket, max_size)?;
         }
-        Command::Stage { name } => match name {
-            StageName::Telemetry => showguard_telemetry::stage::run(&cfg)?,
+        Command::Stage { name, source, listen } => match name {
+            StageName::Telemetry => {
+                let mut cfg = cfg;
+                if let Some(s) = source {
+                    cfg.pipeline.source = s;
+                }
+                if !listen.is_empty() {
+                    cfg.telemetry.listen = listen;
+                }
+                let cfg = Config::from_toml(&cfg.to_toml(), "command line")?;
+                showguard_telemetry::stage::run(&cfg)?
+            }
             StageName::Predictor => showguard_predictor::stage::run(&cfg)?,
             StageName::Fusion => showguard_fusion::stage::run(&cfg)?,
             StageName::Planner => showguard_planner::stage::run(&cfg)?,
             StageName::Recovery => showguard_recovery::stage::run(&cfg)?,
         },
+        Command::Sim(SimCmd::Fleet(a)) => {
+            let report = bench_telemetry::sim_fleet(&cfg, &a.as_params()?, a.drones)?;
+            emit(a.format, &report, &bench_telemetry::fleet_table(&report))?;
+        }
         Command::Sim(SimCmd::Dataset(args)) => match args.cmd {
             Some(DatasetCmd::Info { file, format }) => {
                 let ds = dataset::read_dataset(&file)?;

@@ -3,10 +3,23 @@
 //! Takes live poses of every drone, publishes fleet snapshots, detects failed drones and
 //! cuts a window of their recent poses (and their neighbours') into an incident for the
 //! predictor. The fleet source is the simulator flying the show in real time (`--speed`
-//! factor); MAVLink over UDP arrives with its issue. Plans coming back from the planner and
-//! the recovery stage are flown by the simulated fleet.
+//! factor, `pipeline.source = "sim"`) or real drones over MAVLink 2 / UDP
+//! (`pipeline.source = "mavlink"`): [`intake`] takes the datagrams, [`detect`] holds the
+//! named failure detectors, [`udp`] the receiver threads; [`emulator`] is the MAVLink
+//! fleet emulator behind `showguard sim fleet`. Plans coming back from the planner and the
+//! recovery stage are flown by the simulated fleet (with MAVLink they only mark the drones
+//! as planned: commanding drones is not part of the stage yet).
 
+pub mod detect;
+pub mod emulator;
+pub mod fuzzing;
+pub mod geo;
+pub mod intake;
+pub mod mapping;
+pub mod mavlink_stage;
 pub mod stage;
+pub mod udp;
+pub mod wire;
 
 use showguard_shared::ipc::{MAX_FALLEN, WindowSample};
 use showguard_shared::show::DroneId;

@@ -5,7 +5,7 @@ use crate::incident_windows;
 use showguard_shared::config::Config;
 use showguard_shared::ipc::{
     DroneSample, FleetHeader, IncidentHeader, MAX_FALLEN, PlanHeader, PlanPoint, WindowSample, monotonic_ns,
-    plans_of, status, topic,
+    plans_of, reason, status, topic,
 };
 use showguard_shared::runtime::{Runtime, StageError, Wake};
 use showguard_shared::show::{DroneId, Show};
@@ -71,8 +71,12 @@ fn episode(show: &Arc<Show>, cfg: &Config, seed: u64) -> Result<Episode, String>
     })
 }
 
-/// Runs the stage until SIGTERM.
+/// Runs the stage until SIGTERM: the simulated fleet, or the MAVLink intake with
+/// `pipeline.source = "mavlink"` ([`crate::mavlink_stage`]).
 pub fn run(cfg: &Config) -> Result<(), StageError> {
+    if cfg.pipeline.source == "mavlink" {
+        return crate::mavlink_stage::run(cfg);
+    }
     let mut rt = Runtime::new("telemetry")?;
     let show = Arc::new(pipeline_show(cfg).map_err(|e| rt.fail(e))?);
     let p = &cfg.pipeline;
@@ -181,6 +185,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         };
                         for (i, f) in fallen.iter().enumerate() {
                             h.fallen[i] = f.0;
+                            h.reasons[i] = reason::SIM;
                         }
                         h.stamp_ns = monotonic_ns();
                         incident_out.send(&h, &windows)?;

@@ -833,7 +833,7 @@ impl<'h> Engine<'h> {
                             (state, Some(c))
                         }
                     };
-                    let stats = child.and_then(|c| c.stats);
+                    let stats = child.and_then(|c| c.stats.as_ref());
                     StageStatus {
                         name: s.spec.name.clone(),
                         pid: child.map(|c| c.proc.pid()),
@@ -848,6 +848,7 @@ impl<'h> Engine<'h> {
                         samples_out: stats.map(|x| x.samples_out),
                         latency_p50_us: stats.map(|x| x.latency_p50_us),
                         latency_p99_us: stats.map(|x| x.latency_p99_us),
+                        counters: stats.map(|x| x.counters.clone()).unwrap_or_default(),
                     }
                 })
                 .collect(),

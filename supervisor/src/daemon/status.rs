@@ -62,6 +62,10 @@ pub struct StageStatus {
     pub latency_p50_us: Option<f64>,
     /// 99th percentile latency, µs (last heartbeat).
     pub latency_p99_us: Option<f64>,
+    /// The stage's per-kind counters (last heartbeat; e.g. telemetry's rejected packets by
+    /// kind), `{}` if it reports none.
+    #[serde(default)]
+    pub counters: std::collections::BTreeMap<String, u64>,
 }
 
 /// The whole report: `{"stages": [...]}` in pipeline order.
@@ -140,6 +144,18 @@ impl StatusReport {
         for r in &rows {
             line(&mut r.iter().map(String::as_str));
         }
+        // Non-zero counters, one line per stage that has any.
+        for s in &self.stages {
+            let set: Vec<String> = s
+                .counters
+                .iter()
+                .filter(|(_, v)| **v > 0)
+                .map(|(k, v)| format!("{k}={v}"))
+                .collect();
+            if !set.is_empty() {
+                let _ = writeln!(out, "{} counters: {}", s.name, set.join(" "));
+            }
+        }
         out
     }
 }
@@ -163,6 +179,7 @@ mod tests {
                 samples_out: None,
                 latency_p50_us: None,
                 latency_p99_us: None,
+                counters: [("bad_crc".to_string(), 3u64), ("replay".to_string(), 0)].into(),
             }],
         };
         let v = serde_json::to_value(&r).unwrap();
@@ -180,6 +197,7 @@ mod tests {
             "samples_out",
             "latency_p50_us",
             "latency_p99_us",
+            "counters",
         ];
         let mut got = keys.clone();
         got.sort();
@@ -188,5 +206,8 @@ mod tests {
         assert_eq!(row["state"], "backoff");
         assert!(row["pid"].is_null());
         assert!(r.table().contains("exit 3"));
+        assert_eq!(row["counters"]["bad_crc"], 3);
+        assert!(r.table().contains("fusion counters: bad_crc=3"), "{}", r.table());
+        assert!(!r.table().contains("replay="));
     }
 }
