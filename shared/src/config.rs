@@ -88,8 +88,15 @@ pub struct PipelineConfig {
     pub repeat: bool,
     /// Seconds flown before the first onset.
     pub lead_in_s: f64,
-    /// Predictor of the predictor stage: `ballistic` or `cv`.
+    /// Predictor of the predictor stage: `ballistic`, `cv` or `learned` (the Social
+    /// Attention network of `pipeline.model`).
     pub predictor: String,
+    /// Weights of the learned predictor: `builtin` (the model shipped in the binary) or
+    /// the path of a model manifest (`.toml`, or its directory) written by `showguard train`.
+    pub model: String,
+    /// When the learned model cannot be loaded: fall back to the ballistic baseline with a
+    /// warning (true) or fail the stage (false).
+    pub model_fallback: bool,
     /// Rollouts per fallen drone.
     pub rollouts: usize,
     /// Prediction horizon, seconds.
@@ -116,6 +123,8 @@ impl Default for PipelineConfig {
             repeat: true,
             lead_in_s: 5.0,
             predictor: "ballistic".into(),
+            model: "builtin".into(),
+            model_fallback: false,
             rollouts: 64,
             horizon_s: 20.0,
             window_steps: 20,
@@ -405,12 +414,20 @@ impl Config {
                 reason: "must be a positive finite number",
             });
         }
-        if !matches!(p.predictor.as_str(), "ballistic" | "cv") {
+        if p.model.trim().is_empty() {
+            return Err(ConfigError::Invalid {
+                origin: origin.into(),
+                key: "pipeline.model",
+                value: format!("{:?}", p.model),
+                reason: "must be `builtin` or the path of a model manifest",
+            });
+        }
+        if !matches!(p.predictor.as_str(), "ballistic" | "cv" | "learned") {
             return Err(ConfigError::Invalid {
                 origin: origin.into(),
                 key: "pipeline.predictor",
                 value: p.predictor.clone(),
-                reason: "must be `ballistic` or `cv`",
+                reason: "must be `ballistic`, `cv` or `learned`",
             });
         }
         if !matches!(p.source.as_str(), "sim" | "mavlink") {
@@ -590,6 +607,29 @@ mod tests {
         assert_eq!(c.grid.cell, 1.0);
         assert_eq!(c.grid.dt, 0.1);
         assert_eq!(c.limits, ShowLimits::default());
+    }
+
+    #[test]
+    fn predictor_keys() {
+        let c = Config::from_toml(
+            "[pipeline]\npredictor = \"learned\"\nmodel = \"m/x.toml\"\nmodel_fallback = true\n",
+            "p.toml",
+        )
+        .unwrap();
+        assert_eq!(
+            (c.pipeline.predictor.as_str(), c.pipeline.model.as_str()),
+            ("learned", "m/x.toml")
+        );
+        assert!(c.pipeline.model_fallback);
+        assert_eq!(Config::default().pipeline.model, "builtin");
+        let e = Config::from_toml("[pipeline]\npredictor = \"lstm\"\n", "p.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("pipeline.predictor") && e.contains("learned"), "{e}");
+        let e = Config::from_toml("[pipeline]\nmodel = \"\"\n", "p.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("pipeline.model"), "{e}");
     }
 
     #[test]

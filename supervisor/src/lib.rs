@@ -8,9 +8,11 @@
 //! * [`daemon`]: the supervisor daemon (config section, runtime directory, spawning,
 //!   restart semantics, status) and the CLI verbs that drive it.
 //! * [`control`]: the supervisor's control socket (JSON lines) and its client.
+//! * [`plot`]: PNG charts with the embedded font and palette (`eval predictor`).
 
 pub mod control;
 pub mod daemon;
 pub mod output;
+pub mod plot;
 pub mod sim_report;
 pub mod summary;

@@ -1,7 +1,10 @@
 //! `showguard`: the ShowGuard command line.
 
 mod bench;
+mod bench_predictor;
 mod bench_telemetry;
+mod eval_cmd;
+mod train_cmd;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
@@ -120,10 +123,39 @@ enum Command {
     },
     /// Stop every stage (in reverse order), then the supervisor.
     Down,
+    /// Train the learned predictor on a simulator dataset.
+    Train(train_cmd::TrainArgs),
+    /// Offline evaluations on datasets.
+    Eval {
+        /// What to evaluate.
+        #[command(subcommand)]
+        what: eval_cmd::EvalCmd,
+    },
 }
 
 #[derive(Subcommand, Debug)]
 enum BenchCmd {
+    /// predict() latency: learned model vs the cv and ballistic baselines.
+    Predictor {
+        /// Fallen drones per call.
+        #[arg(long, default_value_t = 50)]
+        fallen: usize,
+        /// Rollouts per drone.
+        #[arg(long, default_value_t = 64)]
+        rollouts: usize,
+        /// Steps per rollout.
+        #[arg(long, default_value_t = 60)]
+        steps: usize,
+        /// Timed calls per model.
+        #[arg(long, default_value_t = 30)]
+        iterations: usize,
+        /// Model manifest instead of the built-in model.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Output format.
+        #[arg(long, value_enum, default_value_t)]
+        format: Format,
+    },
     /// Hop round trip between two processes: iceoryx2 vs Unix socket + bincode, 1 KiB–4 MiB.
     Ipc {
         /// Output format.
@@ -451,6 +483,21 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Restart { stage } => daemon::cli::stage_command(&rt, StageVerb::Restart, &stage)?,
         Command::Logs { stage, follow } => daemon::cli::logs(&rt, &stage, follow)?,
         Command::Down => daemon::cli::down(&rt)?,
+        Command::Train(args) => train_cmd::run(&args)?,
+        Command::Bench(BenchCmd::Predictor {
+            fallen,
+            rollouts,
+            steps,
+            iterations,
+            model,
+            format,
+        }) => {
+            let bar = indicatif::ProgressBar::new(0);
+            let report = bench_predictor::run(fallen, rollouts, steps, iterations, model.as_deref(), &bar)?;
+            bar.finish_and_clear();
+            emit(format, &report, &report.table())?;
+        }
+        Command::Eval { what } => eval_cmd::run(what, &cfg)?,
         Command::Bench(BenchCmd::Ipc { format }) => {
             let exe = std::env::current_exe().context("locating the showguard executable")?;
             let dir = tempfile_dir()?;

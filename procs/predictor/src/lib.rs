@@ -1,15 +1,43 @@
 //! Trajectory prediction stage.
 //!
 //! For every fallen drone of an incident, draws N stochastic rollouts of its future
-//! trajectory. The learned model (a Social LSTM with attention, Vemula et al. 2018) arrives
-//! with its issue; [`baseline`] holds the physics baselines it is judged against, which the
-//! stage also runs (`--model ballistic|cv`).
+//! trajectory. Inputs are what the base station knows: the reported (noisy) poses of the
+//! fallen drone's recent window and of its neighbours, never its failure mode.
 //!
-//! Inputs are what the base station knows: the reported (noisy) poses of the fallen drone's
-//! recent window, never its failure mode.
+//! * [`baseline`]: the physics baselines the learned model is judged against
+//!   ([`baseline::Ballistic`], [`baseline::ConstantVelocity`], after Schöller et al. 2020).
+//! * [`model`]: the learned model, a Social LSTM with attention after Vemula, Muelling and
+//!   Oh, "Social Attention: Modeling Attention in Human Crowds" (ICRA 2018), adapted to 3-D
+//!   drones: per fallen drone a temporal-edge (node) LSTM over its motion, spatial-edge
+//!   LSTMs over the relative position and velocity of up to 8 neighbours, scaled
+//!   dot-product attention of the node state over the edge states, and a diagonal 3-D
+//!   Gaussian of the next displacement. Defaults ([`model::ModelConfig`]): motion embedding
+//!   64, node LSTM 64, edge LSTM / attention 32, 10 observed poses, a decoder step of 5
+//!   telemetry steps (0.5 s) for 40 steps (20 s): 58 k parameters, a 235 kB safetensors
+//!   file, a training run of about 25 minutes on 2 cores and a predict() of 40 fallen × 64
+//!   rollouts × 200 steps in well under a second. The neighbours' futures are unknown, so
+//!   the edge LSTMs run over the observed window only and the decoder attends over their
+//!   final states (see [`model`]).
+//! * [`features`]: the normalised inputs and training targets (shared by training,
+//!   evaluation and the stage).
+//! * [`train`]: NLL training with Adam, gradient clipping, early stopping and safetensors
+//!   checkpoints (`showguard train`).
+//! * [`weights`]: the model files (TOML manifest + safetensors) and their checks; the
+//!   shipped model (`procs/predictor/model/`, how it was trained: its `README.md`) is
+//!   embedded in the binary.
+//! * [`learned`]: rollouts of the network, batched across rollouts and fallen drones.
+//! * [`eval`]: ADE/FDE, best-of-N, NLL, fall-zone coverage and mean Pr per hidden mode
+//!   (`showguard eval predictor`).
+//! * [`stage`]: the stage process; `pipeline.predictor` picks the model.
 
 pub mod baseline;
+pub mod eval;
+pub mod features;
+pub mod learned;
+pub mod model;
 pub mod stage;
+pub mod train;
+pub mod weights;
 
 use nalgebra::{Point3, Vector3};
 
@@ -62,6 +90,12 @@ pub enum PredictError {
     EmptyWindow {
         /// The drone.
         drone: u32,
+    },
+    /// The learned model failed (a tensor operation).
+    #[error("learned predictor: {detail}")]
+    Model {
+        /// What failed.
+        detail: String,
     },
 }
 

@@ -1,13 +1,16 @@
 //! The predictor stage process: incident in, rollouts out.
 
 use crate::baseline::{Ballistic, ConstantVelocity};
+use crate::learned::Learned;
+use crate::weights::ModelError;
 use crate::{FallenInput, Predictor, RolloutSpec, WindowPose};
 use nalgebra::{Point3, Vector3};
-use showguard_shared::config::Config;
+use showguard_shared::config::{Config, PipelineConfig};
 use showguard_shared::ipc::{
     IncidentHeader, MAX_FALLEN, RolloutHeader, RolloutPoint, WindowSample, monotonic_ns, topic,
 };
 use showguard_shared::runtime::{Runtime, StageError, Wake};
+use std::path::Path;
 use std::time::Duration;
 
 /// Regroups an incident's window samples per fallen drone (focal window and neighbours).
@@ -47,14 +50,39 @@ pub fn inputs_of(header: &IncidentHeader, items: &[WindowSample]) -> Vec<FallenI
         .collect()
 }
 
+/// The predictor `pipeline.predictor` names, loaded at start-up. For `learned` the weights
+/// are `pipeline.model` (`builtin` or a manifest path); if they cannot be loaded the stage
+/// fails with the loader's error, or, with `pipeline.model_fallback = true`, runs the
+/// ballistic baseline after a loud warning.
+pub fn select(p: &PipelineConfig) -> Result<Box<dyn Predictor>, ModelError> {
+    match p.predictor.as_str() {
+        "cv" => Ok(Box::new(ConstantVelocity::default())),
+        "learned" => {
+            let path = (p.model != "builtin").then(|| Path::new(&p.model));
+            match Learned::load(path) {
+                Ok(m) => {
+                    tracing::info!(model = m.origin(), "learned predictor loaded");
+                    Ok(Box::new(m))
+                }
+                Err(e) if p.model_fallback => {
+                    tracing::warn!(
+                        "LEARNED PREDICTOR UNAVAILABLE: {e}; pipeline.model_fallback = true, so the \
+                         stage runs the BALLISTIC BASELINE instead"
+                    );
+                    Ok(Box::new(Ballistic::default()))
+                }
+                Err(e) => Err(e),
+            }
+        }
+        _ => Ok(Box::new(Ballistic::default())),
+    }
+}
+
 /// Runs the stage until SIGTERM.
 pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut rt = Runtime::new("predictor")?;
     let p = &cfg.pipeline;
-    let mut model: Box<dyn Predictor> = match p.predictor.as_str() {
-        "cv" => Box::new(ConstantVelocity::default()),
-        _ => Box::new(Ballistic::default()),
-    };
+    let mut model = select(p).map_err(|e| rt.fail(e))?;
     let cap = &p.capacity;
     let input = rt
         .bus()
@@ -122,4 +150,25 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
         }
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn select_loads_the_configured_model_or_falls_back_only_when_allowed() {
+        let mut p = PipelineConfig {
+            predictor: "learned".into(),
+            ..PipelineConfig::default()
+        };
+        assert_eq!(select(&p).unwrap().name(), "learned");
+        p.model = "/nonexistent/model.toml".into();
+        let e = select(&p).err().unwrap().to_string();
+        assert!(e.contains("/nonexistent/model.toml"), "{e}");
+        p.model_fallback = true;
+        assert_eq!(select(&p).unwrap().name(), "ballistic");
+        p.predictor = "cv".into();
+        assert_eq!(select(&p).unwrap().name(), "cv");
+    }
 }

@@ -1,0 +1,179 @@
+//! `showguard eval …`: offline evaluations (`eval predictor`; `eval strategies` later).
+
+use anyhow::{Context, Result};
+use clap::Subcommand;
+use nalgebra::{Point3, Vector2};
+use showguard_predictor::Predictor;
+use showguard_predictor::baseline::{Ballistic, ConstantVelocity};
+use showguard_predictor::eval::{EvalParams, EvalReport, Example, evaluate};
+use showguard_predictor::learned::Learned;
+use showguard_shared::config::Config;
+use showguard_sim::dataset;
+use showguard_supervisor::output::{Format, emit};
+use showguard_supervisor::plot::{PALETTE, Panel, Series, panels_png};
+use std::path::{Path, PathBuf};
+
+/// What to evaluate.
+#[derive(Subcommand, Debug)]
+pub enum EvalCmd {
+    /// Learned predictor vs the constant-velocity and ballistic baselines on a test dataset.
+    Predictor {
+        /// Test dataset (made with a seed never used for training).
+        #[arg(long)]
+        data: PathBuf,
+        /// Directory for the markdown table and the PNG of example rollouts.
+        #[arg(long, default_value = "predictor-eval")]
+        out: PathBuf,
+        /// Model manifest (or its directory) instead of the built-in model.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Rollouts per drone (default: pipeline.rollouts).
+        #[arg(long)]
+        rollouts: Option<usize>,
+        /// Horizon, seconds (default: pipeline.horizon_s).
+        #[arg(long)]
+        horizon_s: Option<f64>,
+        /// Evaluate at most this many episodes (the first ones).
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Seed of the rollouts.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output format.
+        #[arg(long, value_enum, default_value_t)]
+        format: Format,
+    },
+}
+
+/// Runs an `eval` subcommand.
+pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
+    match cmd {
+        EvalCmd::Predictor {
+            data,
+            out,
+            model,
+            rollouts,
+            horizon_s,
+            limit,
+            seed,
+            format,
+        } => {
+            let mut ds = dataset::read_dataset(&data)?;
+            if let Some(l) = limit {
+                ds.episodes.truncate(l);
+            }
+            let learned = Learned::load(model.as_deref())?;
+            let origin = learned.origin().to_string();
+            let mut models: Vec<Box<dyn Predictor>> = vec![
+                Box::new(learned),
+                Box::new(ConstantVelocity::default()),
+                Box::new(Ballistic::default()),
+            ];
+            let horizon =
+                ((horizon_s.unwrap_or(cfg.pipeline.horizon_s) / cfg.grid.dt).ceil() as usize).max(1);
+            let params = EvalParams {
+                n: rollouts.unwrap_or(cfg.pipeline.rollouts).max(1),
+                horizon,
+                seed,
+                grid: cfg.grid,
+                body: cfg.drone,
+                ..EvalParams::default()
+            };
+            let bar = indicatif::ProgressBar::new(ds.episodes.len() as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{spinner} episodes {bar:40} {pos}/{len} ({per_sec}, eta {eta})",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            let report = evaluate(&ds, &mut models, &params, &mut |n| bar.set_position(n as u64))?;
+            bar.finish_and_clear();
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let md = format!(
+                "{}\nDataset: {} (seed {}); model: {}.\n",
+                report.markdown(),
+                data.display(),
+                ds.params.seed,
+                origin
+            );
+            let md_path = out.join("predictor_eval.md");
+            std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
+            let png = out.join("predictor_eval.png");
+            plot(&report, &png)?;
+            tracing::info!(table = %md_path.display(), png = %png.display(), "evaluation written");
+            emit(
+                format,
+                &report,
+                &format!("{md}\nwrote {} and {}\n", md_path.display(), png.display()),
+            )?;
+        }
+    }
+    Ok(())
+}
+
+/// Along-track coordinate (horizontal distance along the truth's overall horizontal
+/// direction, from the last reported position) and altitude.
+fn projector(e: &Example) -> impl Fn(&Point3<f64>) -> (f64, f64) + use<> {
+    let o = e.window.last().copied().unwrap_or_else(Point3::origin);
+    let end = e.truth.last().copied().unwrap_or(o);
+    let d = Vector2::new(end.x - o.x, end.y - o.y);
+    let u = if d.norm() > 1.0 {
+        d / d.norm()
+    } else {
+        Vector2::new(1.0, 0.0)
+    };
+    move |p: &Point3<f64>| ((p.x - o.x) * u.x + (p.y - o.y) * u.y, p.z)
+}
+
+fn plot(report: &EvalReport, path: &Path) -> Result<()> {
+    let names: Vec<&str> = report.models.iter().map(|m| m.model.as_str()).collect();
+    let mut panels = Vec::new();
+    for e in &report.examples {
+        let proj = projector(e);
+        for (mi, name) in names.iter().enumerate() {
+            let mut series: Vec<Series> = Vec::new();
+            let color = PALETTE[mi % PALETTE.len()];
+            for r in e.rollouts.get(mi).into_iter().flatten() {
+                series.push(Series {
+                    label: format!("{name} rollouts"),
+                    color,
+                    alpha: 0.45,
+                    width: 1,
+                    points: r.iter().map(&proj).collect(),
+                });
+            }
+            series.push(Series {
+                label: "reported window".into(),
+                color: plotters::style::RGBColor(120, 120, 120),
+                alpha: 1.0,
+                width: 3,
+                points: e.window.iter().map(&proj).collect(),
+            });
+            series.push(Series {
+                label: "truth".into(),
+                color: plotters::style::RGBColor(0, 0, 0),
+                alpha: 1.0,
+                width: 3,
+                points: e.truth.iter().map(&proj).collect(),
+            });
+            panels.push(Panel {
+                title: format!("{} — {name}", e.mode),
+                x_label: "along-track distance (m)".into(),
+                y_label: "altitude (m)".into(),
+                series,
+            });
+        }
+    }
+    let rows = panels.len().div_ceil(names.len().max(1)).max(1) as u32;
+    panels_png(
+        path,
+        &format!(
+            "Example rollouts over the truth ({} s horizon; along-track = horizontal distance toward the truth's end)",
+            report.horizon_s
+        ),
+        names.len().max(1),
+        &panels,
+        (1500, 60 + 380 * rows),
+    )?;
+    Ok(())
+}

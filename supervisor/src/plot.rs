@@ -1,0 +1,204 @@
+//! PNG plots with plotters: the embedded font, a shared palette and a grid of line-chart
+//! panels.
+//!
+//! The font (DejaVu Sans, `supervisor/assets/`, license next to it) is compiled into the
+//! binary and registered as `sans-serif`, so plots never read system fonts. Call
+//! [`init_fonts`] (idempotent) before drawing; [`panels_png`] does it.
+
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+use std::path::Path;
+use std::sync::OnceLock;
+
+/// DejaVu Sans, embedded.
+pub const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+
+/// Family name the embedded font is registered under.
+pub const FAMILY: &str = "sans-serif";
+
+/// Series colours (colour-blind-safe Okabe–Ito palette without black).
+pub const PALETTE: [RGBColor; 7] = [
+    RGBColor(0, 114, 178),
+    RGBColor(230, 159, 0),
+    RGBColor(0, 158, 115),
+    RGBColor(213, 94, 0),
+    RGBColor(204, 121, 167),
+    RGBColor(86, 180, 233),
+    RGBColor(240, 228, 66),
+];
+
+/// Errors of plotting.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    /// The embedded font cannot be registered.
+    #[error("the embedded plot font is invalid")]
+    Font,
+    /// Drawing or writing the image failed.
+    #[error("plot {path}: {detail}")]
+    Draw {
+        /// The image file.
+        path: String,
+        /// What failed.
+        detail: String,
+    },
+}
+
+/// Registers the embedded font (once per process).
+pub fn init_fonts() -> Result<(), PlotError> {
+    static DONE: OnceLock<bool> = OnceLock::new();
+    let ok = *DONE.get_or_init(|| plotters::style::register_font(FAMILY, FontStyle::Normal, FONT).is_ok());
+    if ok { Ok(()) } else { Err(PlotError::Font) }
+}
+
+/// One line of a panel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Series {
+    /// Legend label (shown once per label per panel; empty = no legend entry).
+    pub label: String,
+    /// Colour.
+    pub color: RGBColor,
+    /// Opacity, 0–1.
+    pub alpha: f64,
+    /// Line width, pixels.
+    pub width: u32,
+    /// Points `(x, y)`.
+    pub points: Vec<(f64, f64)>,
+}
+
+/// One chart of the grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Panel {
+    /// Caption.
+    pub title: String,
+    /// X axis label (with unit).
+    pub x_label: String,
+    /// Y axis label (with unit).
+    pub y_label: String,
+    /// Lines, drawn in order.
+    pub series: Vec<Series>,
+}
+
+fn bounds(p: &Panel) -> (f64, f64, f64, f64) {
+    let (mut x0, mut x1, mut y0, mut y1) =
+        (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for s in &p.series {
+        for &(x, y) in &s.points {
+            if x.is_finite() && y.is_finite() {
+                x0 = x0.min(x);
+                x1 = x1.max(x);
+                y0 = y0.min(y);
+                y1 = y1.max(y);
+            }
+        }
+    }
+    if !x0.is_finite() {
+        return (0.0, 1.0, 0.0, 1.0);
+    }
+    let pad = |a: f64, b: f64| {
+        let d = ((b - a) * 0.05).max(0.5);
+        (a - d, b + d)
+    };
+    let (x0, x1) = pad(x0, x1);
+    let (y0, y1) = pad(y0, y1);
+    (x0, x1, y0, y1)
+}
+
+/// Draws `panels` in a grid of `cols` columns under `title` into a PNG of `size` pixels.
+pub fn panels_png(
+    path: &Path,
+    title: &str,
+    cols: usize,
+    panels: &[Panel],
+    size: (u32, u32),
+) -> Result<(), PlotError> {
+    init_fonts()?;
+    let err = |e: String| PlotError::Draw {
+        path: path.display().to_string(),
+        detail: e,
+    };
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let root = root
+        .titled(title, (FAMILY, 26).into_font())
+        .map_err(|e| err(e.to_string()))?;
+    let cols = cols.max(1);
+    let rows = panels.len().div_ceil(cols).max(1);
+    let areas = root.split_evenly((rows, cols));
+    for (panel, area) in panels.iter().zip(areas.iter()) {
+        let (x0, x1, y0, y1) = bounds(panel);
+        let mut chart = ChartBuilder::on(area)
+            .caption(&panel.title, (FAMILY, 18).into_font())
+            .margin(8)
+            .x_label_area_size(40)
+            .y_label_area_size(52)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc(&panel.x_label)
+            .y_desc(&panel.y_label)
+            .label_style((FAMILY, 13).into_font())
+            .axis_desc_style((FAMILY, 14).into_font())
+            .light_line_style(RGBColor(235, 235, 235))
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        let mut seen: Vec<&str> = Vec::new();
+        for s in &panel.series {
+            let style = ShapeStyle {
+                color: s.color.mix(s.alpha),
+                filled: false,
+                stroke_width: s.width,
+            };
+            let drawn = chart
+                .draw_series(LineSeries::new(s.points.iter().copied(), style))
+                .map_err(|e| err(e.to_string()))?;
+            if !s.label.is_empty() && !seen.contains(&s.label.as_str()) {
+                seen.push(&s.label);
+                let legend = ShapeStyle {
+                    color: s.color.to_rgba(),
+                    filled: true,
+                    stroke_width: 3,
+                };
+                drawn
+                    .label(s.label.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], legend));
+            }
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(180, 180, 180))
+            .label_font((FAMILY, 13).into_font())
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn draws_a_png_with_the_embedded_font() {
+        let path = std::env::temp_dir().join(format!("sg-plot-{}.png", std::process::id()));
+        let panel = Panel {
+            title: "test".into(),
+            x_label: "x (m)".into(),
+            y_label: "z (m)".into(),
+            series: vec![Series {
+                label: "line".into(),
+                color: PALETTE[0],
+                alpha: 1.0,
+                width: 2,
+                points: vec![(0.0, 0.0), (1.0, 2.0)],
+            }],
+        };
+        panels_png(&path, "title", 2, &[panel.clone(), panel], (400, 200)).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+        let _ = std::fs::remove_file(&path);
+    }
+}
