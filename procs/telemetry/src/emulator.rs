@@ -264,6 +264,7 @@ pub fn run(
         report.steps += 1;
         let t = fleet.time();
         let t_ms = (t * 1e3).round().max(0.0) as u32;
+        #[allow(clippy::needless_range_loop)] // `i` indexes the fleet, the mapping and `em`
         for i in 0..n {
             if em[i].failure.is_none()
                 && let Status::Failed { guidance, onset, .. } = &fleet.status()[i]
@@ -368,7 +369,7 @@ pub fn run(
                     }),
                 ),
             ];
-            if (k as usize + i) % 10 == 0 {
+            if (k as usize + i).is_multiple_of(10) {
                 msgs.push((
                     3,
                     MavMessage::SYS_STATUS(SYS_STATUS_DATA {
@@ -387,7 +388,6 @@ pub fn run(
                     MavMessage::STATUSTEXT(STATUSTEXT_DATA {
                         severity: MavSeverity::MAV_SEVERITY_CRITICAL,
                         text: txt.into(),
-                        ..STATUSTEXT_DATA::default()
                     }),
                 ));
             }
