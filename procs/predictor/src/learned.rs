@@ -117,6 +117,7 @@ impl Learned {
             )?,
         };
         let state = self.net.encode(&batch, false)?;
+        let prep = self.net.prepare(&state)?;
         let rows = d * n;
         let expand = |x: &Tensor| -> candle_core::Result<Tensor> {
             x.unsqueeze(1)?.broadcast_as((d, n, hd))?.reshape((rows, hd))
@@ -138,9 +139,9 @@ impl Learned {
         let mut landed: Vec<bool> = (0..rows).map(|r| enc[r / n].p0.z <= 0.0).collect();
         let mut x = vec![0f32; rows * F_DEC];
         for k in 1..=k_max {
-            let (mu, sigma) = self.net.head(&h)?;
-            let mu = mu.to_vec2::<f32>()?;
-            let sigma = sigma.to_vec2::<f32>()?;
+            // Means and scales (softplus + floor, as in `Net::head`) on the host.
+            let raw = self.net.head_raw(&h)?.to_vec2::<f32>()?;
+            let floor = cfg.sigma_floor;
             for r in 0..rows {
                 let rng = &mut rngs[r / n];
                 let mut e = [0f64; 3];
@@ -151,7 +152,11 @@ impl Learned {
                 let vel = if landed[r] {
                     Vector3::zeros()
                 } else {
-                    Vector3::from_fn(|i, _| (f64::from(mu[r][i]) + f64::from(sigma[r][i]) * e[i]) * VEL_SCALE)
+                    Vector3::from_fn(|i, _| {
+                        let x = f64::from(raw[r][i + 3]);
+                        let sigma = x.max(0.0) + (-x.abs()).exp().ln_1p() + floor;
+                        (f64::from(raw[r][i]) + sigma * e[i]) * VEL_SCALE
+                    })
                 };
                 let mut q = prev + vel * sdt;
                 if !landed[r] && q.z <= 0.0 {
@@ -169,7 +174,7 @@ impl Learned {
             }
             if k < k_max {
                 let xt = Tensor::from_slice(&x, (rows, F_DEC), &self.dev)?;
-                let (h2, c2) = self.net.decode_step(&xt, &h, &c, &state, false)?;
+                let (h2, c2) = self.net.decode_fast(&xt, &h, &c, &prep)?;
                 h = h2;
                 c = c2;
             }

@@ -220,6 +220,15 @@ pub struct EncoderBatch {
     pub mask_bias: Tensor,
 }
 
+/// Inference constants of an encoded batch ([`Net::prepare`]).
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    node_w: Tensor,
+    keys_t: Tensor,
+    values: Tensor,
+    mask: Tensor,
+}
+
 /// The recurrent state of a batch after encoding (or after some decoder steps).
 #[derive(Debug, Clone)]
 pub struct State {
@@ -401,6 +410,61 @@ impl Net {
         )
     }
 
+    /// Inference-only constants of a batch after encoding: the node LSTM's input and
+    /// recurrent weights stacked (one matmul per step), and the attention keys (scaled,
+    /// transposed), values and mask with the "nobody" slot appended once instead of every
+    /// step. [`Net::decode_fast`] with these computes exactly [`Net::decode_step`].
+    pub fn prepare(&self, state: &State) -> candle_core::Result<Prepared> {
+        let (b, _, a) = state.keys.dims3()?;
+        let dev = state.keys.device();
+        let zk = Tensor::zeros((b, 1, a), DType::F32, dev)?;
+        let keys_t = Tensor::cat(&[&state.keys, &zk], 1)?
+            .affine(1.0 / (a as f64).sqrt(), 0.0)?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let values = Tensor::cat(&[&state.values, &zk], 1)?.contiguous()?;
+        let mask =
+            Tensor::cat(&[&state.mask_bias, &Tensor::zeros((b, 1), DType::F32, dev)?], 1)?.unsqueeze(1)?;
+        Ok(Prepared {
+            node_w: Tensor::cat(&[&self.node_wx, &self.node_wh], 0)?,
+            keys_t,
+            values,
+            mask,
+        })
+    }
+
+    /// [`Net::decode_step`] for inference, with the constants of [`Net::prepare`].
+    pub fn decode_fast(
+        &self,
+        x: &Tensor,
+        h: &Tensor,
+        c: &Tensor,
+        p: &Prepared,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let (b, a, _) = p.keys_t.dims3()?;
+        let rows = h.dim(0)?;
+        let e = linear(x, &self.dec_w, &self.dec_b)?.relu()?;
+        let q = h.matmul(&self.wq)?.reshape((b, rows / b, a))?;
+        let scores = q.matmul(&p.keys_t)?.broadcast_add(&p.mask)?;
+        let w = candle_nn::ops::softmax_last_dim(&scores)?;
+        let att = w.matmul(&p.values)?.reshape((rows, a))?;
+        let gates = Tensor::cat(&[&e, &att, h], 1)?
+            .matmul(&p.node_w)?
+            .broadcast_add(&self.node_lb)?;
+        let n = gates.dim(1)? / 4;
+        let s = candle_nn::ops::sigmoid(&gates)?;
+        let g = gates.narrow(1, 2 * n, n)?.tanh()?;
+        let c2 = s.narrow(1, n, n)?.mul(c)?.add(&s.narrow(1, 0, n)?.mul(&g)?)?;
+        let h2 = s.narrow(1, 3 * n, n)?.mul(&c2.tanh()?)?;
+        Ok((h2, c2))
+    }
+
+    /// The head's raw output `(B, 6)`: means, then the pre-softplus scales.
+    pub fn head_raw(&self, h: &Tensor) -> candle_core::Result<Tensor> {
+        let z = linear(h, &self.head_w1, &self.head_b1)?.relu()?;
+        linear(&z, &self.head_w2, &self.head_b2)
+    }
+
     /// Teacher-forced pass: `dec_in` `(B, K−1, F_DEC)` are the true strides fed back;
     /// returns means and scales `(B, K, 3)` of the `K` strides.
     pub fn forward_train(
@@ -500,6 +564,52 @@ mod tests {
         let (h2, c2) = net.decode_step(&x, &h, &h, &state, false).unwrap();
         assert_eq!(h2.dims(), &[b * 4, cfg.hidden]);
         assert_eq!(c2.dims(), &[b * 4, cfg.hidden]);
+    }
+
+    #[test]
+    fn fast_decoder_equals_the_training_decoder() {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig {
+            obs_steps: 3,
+            ..ModelConfig::default()
+        };
+        let net = Net::new(cfg, &cfg.init_params(2, &dev).unwrap()).unwrap();
+        let (b, m) = (2, cfg.max_neighbours);
+        let mask: Vec<f32> = (0..b * m)
+            .map(|i| if i % 3 == 0 { 0.0 } else { -1.0e4 })
+            .collect();
+        let batch = EncoderBatch {
+            obs: Tensor::randn(0f32, 1.0, (b, 3, F_OBS), &dev).unwrap(),
+            edges: Tensor::randn(0f32, 1.0, (b, 3, m, F_EDGE), &dev).unwrap(),
+            mask_bias: Tensor::from_vec(mask, (b, m), &dev).unwrap(),
+        };
+        let st = net.encode(&batch, false).unwrap();
+        let h =
+            st.h.unsqueeze(1)
+                .unwrap()
+                .broadcast_as((b, 3, cfg.hidden))
+                .unwrap()
+                .reshape((b * 3, cfg.hidden))
+                .unwrap();
+        let x = Tensor::randn(0f32, 1.0, (b * 3, F_DEC), &dev).unwrap();
+        let (h1, c1) = net.decode_step(&x, &h, &h, &st, true).unwrap();
+        let (h2, c2) = net.decode_fast(&x, &h, &h, &net.prepare(&st).unwrap()).unwrap();
+        let d = |a: &Tensor, b: &Tensor| {
+            a.sub(b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        assert!(d(&h1, &h2) < 1e-5 && d(&c1, &c2) < 1e-5);
+        let (mu, _) = net.head(&h1).unwrap();
+        let raw = net.head_raw(&h1).unwrap();
+        assert!(d(&mu, &raw.narrow(1, 0, 3).unwrap()) < 1e-6);
     }
 
     #[test]
