@@ -82,6 +82,9 @@ enum Command {
         /// (overrides `telemetry.listen`).
         #[arg(long)]
         listen: Vec<String>,
+        /// Predictor: `learned`, `ballistic` or `cv` (overrides `pipeline.predictor`).
+        #[arg(long)]
+        model: Option<String>,
     },
     /// Start the supervisor and its stages (detached, unless --foreground).
     Up {
@@ -532,7 +535,12 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         } => {
             bench::echo(&transport, &namespace, &socket, max_size)?;
         }
-        Command::Stage { name, source, listen } => match name {
+        Command::Stage {
+            name,
+            source,
+            listen,
+            model,
+        } => match name {
             StageName::Telemetry => {
                 let mut cfg = cfg;
                 if let Some(s) = source {
@@ -544,7 +552,14 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 let cfg = Config::from_toml(&cfg.to_toml(), "command line")?;
                 showguard_telemetry::stage::run(&cfg)?
             }
-            StageName::Predictor => showguard_predictor::stage::run(&cfg)?,
+            StageName::Predictor => {
+                let mut cfg = cfg;
+                if let Some(m) = model {
+                    cfg.pipeline.predictor = m;
+                }
+                let cfg = Config::from_toml(&cfg.to_toml(), "command line")?;
+                showguard_predictor::stage::run(&cfg)?
+            }
             StageName::Fusion => showguard_fusion::stage::run(&cfg)?,
             StageName::Planner => showguard_planner::stage::run(&cfg)?,
             StageName::Recovery => showguard_recovery::stage::run(&cfg)?,

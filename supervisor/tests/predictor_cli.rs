@@ -165,3 +165,11 @@ fn bench_predictor_times_the_three_models() {
         assert!(m["rollout_steps_per_s"].as_f64().unwrap() > 0.0);
     }
 }
+
+#[test]
+fn stage_model_flag_is_validated() {
+    let o = showguard(&["stage", "predictor", "--model", "lstm"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = text(&o.stderr);
+    assert!(e.contains("pipeline.predictor") && e.contains("learned"), "{e}");
+}
