@@ -2,6 +2,7 @@
 
 use anyhow::{Context, Result};
 use clap::Args;
+use showguard_predictor::model::ModelConfig;
 use showguard_predictor::train::{DatasetSource, Progress, TrainParams, train};
 use showguard_predictor::weights::fnv1a64;
 use showguard_sim::dataset;
@@ -25,6 +26,10 @@ pub struct TrainArgs {
     /// Mini-batch size.
     #[arg(long, default_value_t = TrainParams::default().batch)]
     batch: usize,
+    /// Network sizes: a TOML file with a `[model]` table (keys of `ModelConfig`; missing
+    /// keys take the defaults).
+    #[arg(long)]
+    model_config: Option<PathBuf>,
     /// Stop after this many minutes (checked after each epoch).
     #[arg(long, default_value_t = TrainParams::default().max_seconds / 60.0)]
     max_minutes: f64,
@@ -39,7 +44,21 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     };
     let ds = dataset::decode_dataset(&bytes, &a.data)?;
     drop(bytes);
+    let model = match &a.model_config {
+        Some(p) => {
+            #[derive(serde::Deserialize)]
+            #[serde(deny_unknown_fields)]
+            struct File {
+                model: ModelConfig,
+            }
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let f: File = toml::from_str(&text).with_context(|| format!("model config {}", p.display()))?;
+            f.model
+        }
+        None => ModelConfig::default(),
+    };
     let params = TrainParams {
+        model,
         epochs: a.epochs,
         seed: a.seed,
         batch: a.batch,

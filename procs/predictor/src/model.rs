@@ -52,9 +52,10 @@ pub const F_DEC: usize = 6;
 /// Spatial-edge features per step: relative position (3), relative velocity (3).
 pub const F_EDGE: usize = 6;
 
-/// Hyper-parameters of the network (the `[model]` table of the model TOML).
+/// Hyper-parameters of the network (the `[model]` table of the model TOML; missing keys
+/// take the defaults).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// Reported poses the encoder reads (the newest ones of the window).
     pub obs_steps: usize,
