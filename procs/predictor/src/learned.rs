@@ -5,7 +5,12 @@
 //! spatial edges). Each row samples its stride velocity from the predicted Gaussian with
 //! noise from its drone's own ChaCha8 stream (seeded by the spec's seed and the drone id),
 //! so a drone's rollouts are deterministic and do not depend on the other drones of the
-//! call. A row that reaches the ground (`z ≤ 0`) stops at the crossing point and stays
+//! call (up to the float rounding of batched matrix products, below a millimetre).
+//!
+//! Cost: about 100 k floating-point operations per row and decoder step with the default
+//! sizes, so 40 fallen × 64 rollouts × 200 steps (40 decoder steps) is about 10 GFLOP.
+//! Under contention (other processes on the 2 cores) candle's spinning thread pool loses
+//! time at every op barrier; `CANDLE_NUM_THREADS=1` is then faster. A row that reaches the ground (`z ≤ 0`) stops at the crossing point and stays
 //! there. The stride points are interpolated linearly back to the telemetry step.
 
 use crate::features::{Encoded, dec_features, encode_input};
