@@ -150,6 +150,39 @@ pub struct Config {
     pub pipeline: PipelineConfig,
     /// The telemetry stage's MAVLink intake and failure detectors.
     pub telemetry: TelemetryConfig,
+    /// The planner stage's RRT-DAG and merge.
+    pub planner: PlannerConfig,
+}
+
+/// The planner stage: which planner, and the RRT-DAG's budget.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlannerConfig {
+    /// `rrt-dag` (the product) or `straight-line` (the baseline).
+    pub planner: String,
+    /// Vertices of each drone's DAG (first attempt; each retry doubles it).
+    pub vertex_budget: usize,
+    /// Grid steps per action (one DAG layer).
+    pub action_steps: u32,
+    /// Attempts per drone before it is reported unplaced.
+    pub max_attempts: u32,
+    /// Planning threads.
+    pub threads: usize,
+    /// Weight α of each drone in the score `Σ α Psafe`.
+    pub alpha: f64,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            planner: "rrt-dag".into(),
+            vertex_budget: 250,
+            action_steps: 5,
+            max_attempts: 3,
+            threads: 2,
+            alpha: 1.0,
+        }
+    }
 }
 
 /// A geographic point: the origin of the stage frame for MAVLink positions.
@@ -429,6 +462,55 @@ impl Config {
                 value: p.predictor.clone(),
                 reason: "must be `ballistic`, `cv` or `learned`",
             });
+        }
+        let pl = &self.planner;
+        let planner_bad = |key: &'static str, value: String, reason: &'static str| ConfigError::Invalid {
+            origin: origin.into(),
+            key,
+            value,
+            reason,
+        };
+        if !matches!(pl.planner.as_str(), "rrt-dag" | "straight-line") {
+            return Err(planner_bad(
+                "planner.planner",
+                pl.planner.clone(),
+                "must be `rrt-dag` or `straight-line`",
+            ));
+        }
+        if pl.vertex_budget < 10 || pl.vertex_budget > 100_000 {
+            return Err(planner_bad(
+                "planner.vertex_budget",
+                pl.vertex_budget.to_string(),
+                "must be 10..=100000",
+            ));
+        }
+        if pl.action_steps == 0 || pl.action_steps > 50 {
+            return Err(planner_bad(
+                "planner.action_steps",
+                pl.action_steps.to_string(),
+                "must be 1..=50",
+            ));
+        }
+        if pl.max_attempts == 0 || pl.max_attempts > 8 {
+            return Err(planner_bad(
+                "planner.max_attempts",
+                pl.max_attempts.to_string(),
+                "must be 1..=8",
+            ));
+        }
+        if pl.threads == 0 || pl.threads > 64 {
+            return Err(planner_bad(
+                "planner.threads",
+                pl.threads.to_string(),
+                "must be 1..=64",
+            ));
+        }
+        if !(pl.alpha.is_finite() && pl.alpha > 0.0) {
+            return Err(planner_bad(
+                "planner.alpha",
+                pl.alpha.to_string(),
+                "must be a positive number",
+            ));
         }
         if !matches!(p.source.as_str(), "sim" | "mavlink") {
             return Err(ConfigError::Invalid {

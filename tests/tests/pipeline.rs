@@ -5,7 +5,12 @@
 
 #![allow(clippy::unwrap_used)]
 
-use showguard_shared::ipc::{Bus, IncidentHeader, PlanHeader, PlanPoint, WindowSample, topic};
+use showguard_shared::config::Config;
+use showguard_shared::grid::Grid;
+use showguard_shared::ipc::{Bus, IncidentHeader, PlanHeader, PlanPoint, WindowSample, plans_of, topic};
+use showguard_shared::plan::{DronePlan, FormationPlan};
+use showguard_shared::show::DroneId;
+use showguard_shared::showfile::pipeline_show;
 use showguard_tests::workspace_bin;
 use std::collections::BTreeMap;
 use std::process::{Child, Command, Stdio};
@@ -30,11 +35,13 @@ fn incidents_flow_through_all_five_stages() {
     let dir = tempfile::tempdir().unwrap();
     let ns = format!("sg-e2e-{}", std::process::id());
     let cfg = dir.path().join("cfg.toml");
-    std::fs::write(
-        &cfg,
-        "[pipeline]\ndrones = 100\nfallen = 8\nspeed = 4.0\nlead_in_s = 1.0\nrepeat = false\n",
-    )
-    .unwrap();
+    let toml = "[pipeline]\ndrones = 100\nfallen = 8\nspeed = 4.0\nlead_in_s = 1.0\nrepeat = false\n";
+    std::fs::write(&cfg, toml).unwrap();
+    // The same show as the stages, for the independent collision check of the plans.
+    let config = Config::from_toml(toml, "test").unwrap();
+    let show = pipeline_show(&config).unwrap();
+    let grid = Grid::new(*show.stage(), config.grid).unwrap();
+    let mut plan_items: BTreeMap<u64, Vec<PlanPoint>> = BTreeMap::new();
     // Listen before the stages start, so nothing is missed.
     let bus = Bus::with_namespace("e2e-observer", &ns).unwrap();
     let incidents = bus
@@ -55,7 +62,7 @@ fn incidents_flow_through_all_five_stages() {
             .unwrap();
         stages.0.push((name, child));
     }
-    let collect = |seen: &mut Seen| -> bool {
+    let mut collect = |seen: &mut Seen| -> bool {
         let mut any = false;
         for (h, items) in incidents.take_all().unwrap() {
             assert!(h.n_fallen >= 1);
@@ -69,6 +76,7 @@ fn incidents_flow_through_all_five_stages() {
         }
         for (h, items) in plans.take_all().unwrap() {
             assert_eq!(items.len(), h.n_points as usize);
+            plan_items.insert(h.incident_id, items.clone());
             assert!(
                 seen.contains_key(&h.incident_id),
                 "a plan answers a published incident"
@@ -137,6 +145,56 @@ fn incidents_flow_through_all_five_stages() {
         );
         assert!(plan.t_end_step >= plan.t0_step && plan.t0_step >= inc.t0_step);
         assert!(plan.detected_ns == inc.detected_ns && plan.stamp_ns >= inc.detected_ns);
+        // The planner says collision-free and valid (every mover parked by t_end) …
+        assert_eq!(plan.collision_free, 1, "incident {id}: plan not collision-free");
+        let planner_log = || std::fs::read_to_string(dir.path().join("planner.log")).unwrap_or_default();
+        assert_eq!(
+            plan.n_unplaced,
+            0,
+            "incident {id}: movers left unplaced: {}",
+            planner_log()
+        );
+        assert_eq!(plan.valid, 1, "incident {id}: plan not valid: {}", planner_log());
+        // … and the shared collision check agrees on the whole formation: the movers'
+        // plans and every other drone still flying its show, from t0 to the plan's end.
+        let moved = plans_of(&plan_items[id]);
+        assert_eq!(moved.len(), plan.n_drones as usize);
+        let fallen = &plan.fallen[..plan.n_fallen as usize];
+        let end = moved
+            .iter()
+            .map(|(_, t)| t.end_step())
+            .max()
+            .unwrap_or(plan.t_end_step);
+        let mut all: Vec<DronePlan> = moved
+            .iter()
+            .map(|(d, t)| {
+                assert!(
+                    t.end_step() >= plan.t_end_step,
+                    "drone {d} not parked until t_end"
+                );
+                DronePlan {
+                    drone: DroneId(*d),
+                    trajectory: t.clone(),
+                }
+            })
+            .collect();
+        for d in show.drones() {
+            if fallen.contains(&d.id.0) || moved.iter().any(|(m, _)| *m == d.id.0) {
+                continue;
+            }
+            let e = end.min(d.trajectory.end_step());
+            if let Some(w) = d.trajectory.window(plan.t0_step.min(e), e) {
+                all.push(DronePlan {
+                    drone: d.id,
+                    trajectory: w,
+                });
+            }
+        }
+        assert_eq!(
+            FormationPlan { plans: all }.check_collision_free(&grid, &config.drone),
+            Ok(()),
+            "incident {id}: the formation plan collides"
+        );
         eprintln!(
             "incident {id}: {} fallen, {} movers, collision-free {}, detect→plan {:.1} ms",
             inc.n_fallen,

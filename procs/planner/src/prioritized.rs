@@ -19,7 +19,7 @@
 
 use crate::reservation::Reservations;
 use crate::risk::RiskField;
-use crate::rrt_dag::{DronePath, RrtDagParams, Scene, plan_drone};
+use crate::rrt_dag::{DronePath, RrtDagParams, Scene, Unreached, plan_drone};
 use crate::{MotionLimits, PlanError, PlanOutcome, who_moves};
 use showguard_fusion::Fusion;
 use showguard_shared::footprint::Body;
@@ -132,9 +132,17 @@ impl RrtDagPlanner {
             let mut again = Vec::new();
             for ((id, attempt), path) in pending[..take].iter().copied().zip(results) {
                 match path {
-                    None if attempt + 1 < self.max_attempts => again.push((id, attempt + 1)),
-                    None => unplaced.push(id),
-                    Some(p) => {
+                    Err(_) if attempt + 1 < self.max_attempts => again.push((id, attempt + 1)),
+                    Err(why) => {
+                        tracing::warn!(drone = %id, attempts = attempt + 1, "no parking path found: {why}");
+                        // It keeps flying its show: the others must avoid it.
+                        if let Some(d) = show.drone(id) {
+                            fixed.reserve(id, &d.trajectory, fusion.t0, park_by);
+                            fixed.seal();
+                        }
+                        unplaced.push(id);
+                    }
+                    Ok(p) => {
                         let clash = fixed.trajectory_conflicts(id, &p.trajectory, fusion.t0).is_some()
                             || !fixed.spacing_ok(&p.goal, self.limits.parking_spacing);
                         if clash {
@@ -182,14 +190,14 @@ impl RrtDagPlanner {
         pending: &[(DroneId, u32)],
         dt: f64,
         seed: u64,
-    ) -> Result<Vec<Option<DronePath>>, PlanError> {
+    ) -> Result<Vec<Result<DronePath, Unreached>>, PlanError> {
         let next = AtomicUsize::new(0);
-        let work = |out: &mut Vec<(usize, Option<DronePath>)>| loop {
+        let work = |out: &mut Vec<(usize, Result<DronePath, Unreached>)>| loop {
             let i = next.fetch_add(1, Ordering::Relaxed);
             let Some(&(id, attempt)) = pending.get(i) else {
                 break;
             };
-            let path = show.drone(id).and_then(|d| {
+            let path = show.drone(id).map_or(Err(Unreached::Stuck), |d| {
                 let p0 = d.trajectory.at_clamped(scene.t0);
                 let v0 = d.trajectory.velocity(scene.t0, dt);
                 let budget = self.dag.vertex_budget << attempt;
@@ -206,7 +214,7 @@ impl RrtDagPlanner {
             out.push((i, path));
         };
         let threads = self.threads.clamp(1, pending.len().max(1));
-        let mut parts: Vec<Vec<(usize, Option<DronePath>)>> = crossbeam::thread::scope(|s| {
+        let mut parts: Vec<Vec<(usize, Result<DronePath, Unreached>)>> = crossbeam::thread::scope(|s| {
             let handles: Vec<_> = (0..threads)
                 .map(|_| {
                     s.spawn(|_| {
@@ -223,7 +231,7 @@ impl RrtDagPlanner {
         })
         .map_err(|_| PlanError::Worker)?
         .map_err(|_| PlanError::Worker)?;
-        let mut results: Vec<Option<DronePath>> = vec![None; pending.len()];
+        let mut results: Vec<Result<DronePath, Unreached>> = vec![Err(Unreached::Stuck); pending.len()];
         for (i, p) in parts.drain(..).flatten() {
             results[i] = p;
         }

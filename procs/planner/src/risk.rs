@@ -92,6 +92,20 @@ impl RiskField {
         b: &Point3<f64>,
         buf: &mut Vec<showguard_shared::grid::CellKey>,
     ) -> f64 {
+        self.segment_cost_capped(step, a, b, buf, f64::INFINITY)
+    }
+
+    /// [`RiskField::segment_cost`] with each certain tile (`Pr = 1`) weighing `certain`
+    /// instead of `+∞`: for a drone that cannot avoid such a tile any more, so that it
+    /// still takes the path that meets the fewest.
+    pub fn segment_cost_capped(
+        &self,
+        step: u32,
+        a: &Point3<f64>,
+        b: &Point3<f64>,
+        buf: &mut Vec<showguard_shared::grid::CellKey>,
+        certain: f64,
+    ) -> f64 {
         let Some((lo, hi)) = self.boxes.get(&step) else {
             return 0.0;
         };
@@ -103,7 +117,10 @@ impl RiskField {
         buf.clear();
         capsule_cells(&self.grid, a, b, r, buf);
         buf.iter()
-            .map(|&c| self.tile_cost(self.grid.tile_key_of(c, step)))
+            .map(|&c| {
+                let w = self.tile_cost(self.grid.tile_key_of(c, step));
+                if w.is_infinite() { certain } else { w }
+            })
             .sum()
     }
 

@@ -14,7 +14,10 @@
 //! one-action move to rest on that cell. Each new vertex is then joined by extra edges from
 //! the nearby vertices of the layer before, which makes the tree a random DAG.
 //!
-//! An edge weighs `W = −log Psafe` of the tiles its body sweeps ([`RiskField`]); since
+//! An edge weighs `W = −log Psafe` of the tiles its body sweeps ([`RiskField`]; a tile
+//! with `Pr = 1` weighs [`CERTAIN_TILE`], so a plan enters one only when every path the
+//! DAG found does — a drone that a fall is certain to reach within its braking distance);
+//! since
 //! edges go from layer `l` to `l + 1`, one pass of relaxation in layer order gives every
 //! vertex's shortest path `C`. The plan ends at the best **parking vertex**: at rest, its
 //! body in the parking space, keeping the parking spacing from the drones already parked,
@@ -87,6 +90,10 @@ pub struct Scene<'a> {
     /// Movers must be parked by this step and hover there until it.
     pub park_by: u32,
 }
+
+/// Weight of a certain tile (`Pr = 1`): far above any path through uncertain tiles only (a
+/// tile at `Pr = 0.999` weighs 6.9; a path sweeps a few hundred tiles).
+pub const CERTAIN_TILE: f64 = 1e3;
 
 /// A drone's planned escape.
 #[derive(Debug, Clone, PartialEq)]
@@ -205,10 +212,15 @@ impl Scene<'_> {
         if pts.iter().any(|p| !self.grid.stage().contains(p)) {
             return None;
         }
+        // A certain tile (Pr = 1: every rollout sweeps it) weighs CERTAIN_TILE, not +∞: a
+        // drone a fall is predicted onto within its braking distance cannot avoid one any
+        // more, and must still flee along the path that meets the fewest. Any path that
+        // avoids them is cheaper than one that does not.
+        let certain = CERTAIN_TILE;
         let mut w = 0.0;
         for (k, pair) in pts.windows(2).enumerate() {
             let s = step + k as u32;
-            w += self.risk.segment_cost(s, &pair[0], &pair[1], buf);
+            w += self.risk.segment_cost_capped(s, &pair[0], &pair[1], buf, certain);
             if !w.is_finite() || self.conflicts(me, s, &pair[0], &pair[1]) {
                 return None;
             }
@@ -393,6 +405,25 @@ fn steer(
     nv
 }
 
+/// Why a drone's DAG reached no parking vertex.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Unreached {
+    /// No parking cell within the search radius.
+    #[error("no parking cell within reach")]
+    NoParkingCell,
+    /// Every action from the start is infeasible, reserved or certain to be hit.
+    #[error("no feasible first action")]
+    Stuck,
+    /// The DAG grew but no vertex of it can park.
+    #[error("no parking vertex reached ({vertices} vertices, {rest} at rest)")]
+    NoParkingVertex {
+        /// Vertices grown.
+        vertices: usize,
+        /// Of which at rest.
+        rest: usize,
+    },
+}
+
 /// Grows the DAG for `drone` from its show state (`p0`, `v0`) at `scene.t0` and returns
 /// its safest parking path, or `None` when no parking vertex was reached.
 pub fn plan_drone(
@@ -403,7 +434,7 @@ pub fn plan_drone(
     params: &RrtDagParams,
     budget: usize,
     seed: u64,
-) -> Option<DronePath> {
+) -> Result<DronePath, Unreached> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let dt = scene.grid.spec().dt;
     let m = params.action_steps.max(1);
@@ -413,7 +444,7 @@ pub fn plan_drone(
     let step_of = |layer: u32| scene.t0 + layer * m;
     let goals = scene.parking_candidates(&p0, params.parking_candidates, params.search_radius);
     if goals.is_empty() {
-        return None;
+        return Err(Unreached::NoParkingCell);
     }
     let mut dag = Dag {
         vs: vec![Vertex {
@@ -530,7 +561,16 @@ pub fn plan_drone(
             break;
         }
     }
-    let goal = best?;
+    let Some(goal) = best else {
+        if vs.len() == 1 {
+            return Err(Unreached::Stuck);
+        }
+        let rest = vs.iter().filter(|v| v.v.norm() < 1e-9).count();
+        return Err(Unreached::NoParkingVertex {
+            vertices: vs.len(),
+            rest,
+        });
+    };
     let mut chain = vec![goal];
     while let Some(&last) = chain.last() {
         if last == 0 {
@@ -547,8 +587,8 @@ pub fn plan_drone(
     let parked_at = step_of(vs[goal].layer);
     let g = vs[goal].p;
     pts.extend(std::iter::repeat_n(g, (scene.park_by - parked_at) as usize + 1));
-    let trajectory = Trajectory::new(scene.t0, pts).ok()?;
-    Some(DronePath {
+    let trajectory = Trajectory::new(scene.t0, pts).map_err(|_| Unreached::Stuck)?;
+    Ok(DronePath {
         drone,
         trajectory,
         cost: cost[goal],

@@ -1,6 +1,9 @@
-//! The planner stage process: occupancy in, formation plan out (straight-line baseline).
+//! The planner stage process: occupancy in, formation plan out (`planner.planner`: the
+//! RRT-DAG with its prioritized merge, or the straight-line baseline).
 
 use crate::MotionLimits;
+use crate::prioritized::RrtDagPlanner;
+use crate::rrt_dag::RrtDagParams;
 use crate::straight_line::StraightLine;
 use showguard_fusion::{Fusion, ParkingSpace};
 use showguard_shared::config::Config;
@@ -48,10 +51,25 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
     let show = pipeline_show(cfg).map_err(|e| rt.fail(e))?;
     let grid = Grid::new(*show.stage(), cfg.grid).map_err(|e| rt.fail(e))?;
     let tag = GridTag::of(&grid);
-    let planner = StraightLine {
-        limits: MotionLimits::from(&cfg.limits),
+    let limits = MotionLimits::from(&cfg.limits);
+    let pc = &cfg.planner;
+    let straight = (pc.planner == "straight-line").then(|| StraightLine {
+        limits,
         ..StraightLine::default()
+    });
+    let rrt = RrtDagPlanner {
+        limits,
+        dag: RrtDagParams {
+            vertex_budget: pc.vertex_budget,
+            action_steps: pc.action_steps,
+            ..RrtDagParams::default()
+        },
+        max_attempts: pc.max_attempts,
+        threads: pc.threads,
+        alpha: pc.alpha,
+        ..RrtDagPlanner::default()
     };
+    tracing::info!(planner = %pc.planner, "planner ready");
     let input = rt
         .bus()
         .subscriber::<OccupancyHeader, OccupancyItem>(topic::OCCUPANCY)?;
@@ -79,9 +97,11 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         .map_err(|m| rt.fail(format!("incident {}: {m}", h.incident_id)))?;
                     let nf = (h.n_fallen as usize).min(MAX_FALLEN);
                     let failed: Vec<DroneId> = h.fallen[..nf].iter().map(|&d| DroneId(d)).collect();
-                    let outcome = planner
-                        .plan(&show, &grid, &cfg.drone, &fusion, &failed)
-                        .map_err(|e| rt.fail(e))?;
+                    let outcome = match &straight {
+                        Some(p) => p.plan(&show, &grid, &cfg.drone, &fusion, &failed),
+                        None => rrt.plan(&show, &grid, &cfg.drone, &fusion, &failed, h.incident_id),
+                    }
+                    .map_err(|e| rt.fail(e))?;
                     let n_points = plan_point_count(&outcome.plan);
                     seq += 1;
                     let ok = outcome.collision.is_ok();
@@ -95,7 +115,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         n_drones: outcome.plan.plans.len() as u32,
                         n_points: n_points as u32,
                         collision_free: u8::from(ok),
-                        valid: u8::from(ok && outcome.unplaced.is_empty()),
+                        valid: u8::from(outcome.valid()),
                         n_unplaced: outcome.unplaced.len() as u32,
                         n_fallen: nf as u32,
                         fallen: h.fallen,
@@ -106,7 +126,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     if let Err(c) = &outcome.collision {
                         tracing::warn!(
                             incident = h.incident_id,
-                            "straight-line plan is not collision-free: {c}"
+                            "{} plan is not collision-free: {c}",
+                            pc.planner
                         );
                     }
                     output.send_with(n_points, |items| {
