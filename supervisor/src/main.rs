@@ -271,7 +271,6 @@ struct FleetArgs {
     format: Format,
 }
 
-
 #[derive(Args, Debug)]
 #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
 struct DatasetArgs {
