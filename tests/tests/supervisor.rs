@@ -297,7 +297,10 @@ fn up_starts_in_order_status_shows_all_and_down_stops_in_reverse() {
         for key in ["samples_in", "samples_out", "latency_p50_us", "latency_p99_us"] {
             assert!(s.get(key).is_some(), "{key} missing: {s:#}");
         }
-        assert_eq!(s.as_object().unwrap().len(), 11, "{s:#}");
+        // Per-kind input counters (the telemetry stage's hostile-input kinds; empty for
+        // the others).
+        assert!(s["counters"].is_object(), "counters: {s:#}");
+        assert_eq!(s.as_object().unwrap().len(), 12, "{s:#}");
     }
     // Heartbeat numbers arrive.
     let st = sup.wait_for("heartbeat stats", Duration::from_secs(2), |st| {
