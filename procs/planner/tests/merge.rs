@@ -237,3 +237,33 @@ fn rrt_dag_is_collision_free_where_the_straight_line_baseline_collides() {
     assert_eq!(full_check(&inc, &rrt), Ok(()));
     assert!(rrt.valid());
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig { cases: 6, ..Default::default() })]
+
+    /// Random incidents (show, time, cluster size, planner seed): the merged plan passes the
+    /// independent formation check, every mover is parked in the parking space, and no
+    /// planned path is less safe than `e^(−C*)` says.
+    #[test]
+    fn merge_is_collision_free_for_random_incidents(
+        show_seed in 10u64..10_000,
+        fallen in 2usize..7,
+        plan_seed in 0u64..1_000,
+    ) {
+        let inc = incident(80, fallen, show_seed);
+        let out = planner()
+            .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, plan_seed)
+            .unwrap();
+        proptest::prop_assert_eq!(&out.collision, &Ok(()));
+        proptest::prop_assert_eq!(full_check(&inc, &out), Ok(()));
+        proptest::prop_assert!(out.valid(), "unplaced {:?}", out.unplaced);
+        for p in &out.plan.plans {
+            let last = p.trajectory.at(p.trajectory.end_step()).unwrap();
+            proptest::prop_assert!(parks_at(&inc.grid, &inc.body, &inc.fusion.parking, &last));
+            let fp = Footprint::of_trajectory(&inc.grid, &inc.body, &p.trajectory).unwrap();
+            let direct = inc.fusion.combined.psafe(fp.tiles().iter().copied());
+            let reported = out.psafe.iter().find(|(d, _)| *d == p.drone).unwrap().1;
+            proptest::prop_assert!((direct - reported).abs() < 1e-9);
+        }
+    }
+}
