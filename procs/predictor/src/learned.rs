@@ -7,8 +7,9 @@
 //! so a drone's rollouts are deterministic and do not depend on the other drones of the
 //! call (up to the float rounding of batched matrix products, below a millimetre).
 //!
-//! Cost: about 100 k floating-point operations per row and decoder step with the default
-//! sizes, so 40 fallen × 64 rollouts × 200 steps (40 decoder steps) is about 10 GFLOP.
+//! Cost: about 45 k floating-point operations and 0.3 k transcendental functions (the
+//! LSTM's sigmoids and tanhs, which dominate the time) per row and decoder step with the
+//! default sizes; 40 fallen × 64 rollouts × 200 steps is 40 decoder steps of 2 560 rows.
 //! Under contention (other processes on the 2 cores) candle's spinning thread pool loses
 //! time at every op barrier; `CANDLE_NUM_THREADS=1` is then faster. A row that reaches the ground (`z ≤ 0`) stops at the crossing point and stays
 //! there. The stride points are interpolated linearly back to the telemetry step.

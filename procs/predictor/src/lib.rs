@@ -12,10 +12,12 @@
 //!   LSTMs over the relative position and velocity of up to 8 neighbours, scaled
 //!   dot-product attention of the node state over the edge states, and a diagonal 3-D
 //!   Gaussian of the next displacement. Defaults ([`model::ModelConfig`]): motion embedding
-//!   64, node LSTM 64, edge LSTM / attention 32, 10 observed poses, a decoder step of 5
-//!   telemetry steps (0.5 s) for 40 steps (20 s): 58 k parameters, a 235 kB safetensors
-//!   file, a training run of about 25 minutes on 2 cores and a predict() of 40 fallen × 64
-//!   rollouts × 200 steps in well under a second. The neighbours' futures are unknown, so
+//!   32 (the paper uses 64; 64/64/32 was trained too and is no better on coverage, see
+//!   `procs/predictor/model/README.md`, while it costs twice the decoder arithmetic), node
+//!   LSTM 48, edge LSTM / attention 16, 10 observed poses, a decoder step of 5 telemetry
+//!   steps (0.5 s) for 40 steps (20 s): 25 k parameters, a 102 kB safetensors file, 30
+//!   epochs in 20 minutes on 2 shared cores, and a predict() of 40 fallen × 64 rollouts ×
+//!   200 steps in about 0.4 s. The neighbours' futures are unknown, so
 //!   the edge LSTMs run over the observed window only and the decoder attends over their
 //!   final states (see [`model`]).
 //! * [`features`]: the normalised inputs and training targets (shared by training,

@@ -81,9 +81,9 @@ impl Default for ModelConfig {
             obs_steps: 10,
             stride: 5,
             horizon_strides: 40,
-            embed: 64,
-            hidden: 64,
-            edge_hidden: 32,
+            embed: 32,
+            hidden: 48,
+            edge_hidden: 16,
             max_neighbours: 8,
             sigma_floor: 0.01,
         }
