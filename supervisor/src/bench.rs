@@ -447,6 +447,260 @@ impl PipelineReport {
     }
 }
 
+/// Incident `k` of a benchmark: a random scenario of `fallen` failures on `show`, flown
+/// in the simulator until they are detected (at most 10 s), cut into the incident the
+/// telemetry stage would publish (header and windows; not yet stamped).
+fn simulated_incident(
+    show: &std::sync::Arc<showguard_shared::Show>,
+    cfg: &showguard_shared::Config,
+    fallen: usize,
+    k: usize,
+) -> Result<
+    Option<(
+        showguard_shared::ipc::IncidentHeader,
+        Vec<showguard_shared::ipc::WindowSample>,
+    )>,
+> {
+    use showguard_shared::ipc::IncidentHeader;
+    use showguard_sim::fleet::Fleet;
+    use showguard_sim::params::SimParams;
+    use showguard_sim::scenario::{Scenario, ScenarioParams};
+    use showguard_sim::telemetry::Telemetry;
+    let params = ScenarioParams {
+        fallen,
+        ..ScenarioParams::default()
+    };
+    let sc = Scenario::random(show.clone(), &params, 10_000 + k as u64)?;
+    let sim = SimParams {
+        wind: sc.wind,
+        ..SimParams::default()
+    };
+    let mut fleet = Fleet::new(
+        show.clone(),
+        sim,
+        cfg.drone.radius,
+        sc.failures.clone(),
+        sc.first_onset() - 2.0,
+        k as u64,
+    );
+    let mut tel = Telemetry::new(sim.telemetry, show.drones().len(), show.dt(), k as u64);
+    let mut frames = std::collections::VecDeque::new();
+    // Fly until the last scheduled failure is detected (or 10 s).
+    let mut detected = 0;
+    for _ in 0..100 {
+        fleet.advance();
+        let (f, newly) = tel.observe(&fleet);
+        detected += newly.len();
+        frames.push_back(f);
+        while frames.len() > cfg.pipeline.window_steps {
+            frames.pop_front();
+        }
+        if detected >= fallen {
+            break;
+        }
+    }
+    let Some(last) = frames.back() else {
+        return Ok(None);
+    };
+    let failed: Vec<showguard_shared::DroneId> = (0..last.failed.len())
+        .filter(|&i| last.failed[i])
+        .map(|i| showguard_shared::DroneId(i as u32))
+        .take(showguard_shared::ipc::MAX_FALLEN)
+        .collect();
+    let windows = showguard_telemetry::incident_windows(&frames, &failed, cfg.pipeline.neighbour_radius, 8);
+    let id = k as u64 + 1;
+    let mut h = IncidentHeader {
+        incident_id: id,
+        seq: id,
+        t0_step: last.step,
+        n_fallen: failed.len() as u32,
+        window: cfg.pipeline.window_steps as u32,
+        ..IncidentHeader::default()
+    };
+    for (i, f) in failed.iter().enumerate() {
+        h.fallen[i] = f.0;
+    }
+    Ok(Some((h, windows)))
+}
+
+/// One row of `bench planner`.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlannerRow {
+    /// Planner (`rrt-dag` or `straight-line`).
+    pub planner: String,
+    /// Drones in the show.
+    pub drones: usize,
+    /// Incidents measured.
+    pub incidents: usize,
+    /// Mean movers (evacuees + detours) per incident.
+    pub mean_movers: f64,
+    /// Fusion + planning, p50 ms.
+    pub p50_ms: f64,
+    /// Fusion + planning, p99 ms.
+    pub p99_ms: f64,
+    /// Planning alone, p50 ms.
+    pub plan_p50_ms: f64,
+    /// Share of plans that are valid (collision-free, every mover parked).
+    pub valid_rate: f64,
+    /// Share of plans that are collision-free (the shared formation check).
+    pub collision_free_rate: f64,
+    /// Mean Psafe of the movers' paths.
+    pub mean_psafe: f64,
+    /// p99 of this planner over p99 of the straight-line baseline.
+    pub ratio_p99_vs_straight_line: f64,
+}
+
+/// The report of `bench planner`.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlannerReport {
+    /// One row per planner.
+    pub planner: Vec<PlannerRow>,
+}
+
+impl PlannerReport {
+    /// A readable table.
+    pub fn table(&self) -> String {
+        let mut s = String::from(
+            "planner        drones  incidents  movers  p50 ms  p99 ms  plan p50 ms  valid  collision-free  psafe   ×p99 vs straight-line\n",
+        );
+        for r in &self.planner {
+            s.push_str(&format!(
+                "{:<14} {:>6} {:>10} {:>7.1} {:>7.1} {:>7.1} {:>12.1} {:>6.2} {:>15.2} {:>6.3} {:>10.2}\n",
+                r.planner,
+                r.drones,
+                r.incidents,
+                r.mean_movers,
+                r.p50_ms,
+                r.p99_ms,
+                r.plan_p50_ms,
+                r.valid_rate,
+                r.collision_free_rate,
+                r.mean_psafe,
+                r.ratio_p99_vs_straight_line
+            ));
+        }
+        s
+    }
+}
+
+/// Fusion + planning in process, on simulated incidents of the built-in show: ballistic
+/// rollouts, the real fusion, then the RRT-DAG and the straight-line baseline on the same
+/// fusion, each plan re-checked with the shared formation check.
+pub fn run_planner(
+    drones: usize,
+    incidents: usize,
+    fallen: usize,
+    progress: &indicatif::ProgressBar,
+) -> Result<PlannerReport> {
+    use showguard_fusion::{DroneRollouts, FusionParams, fuse};
+    use showguard_planner::prioritized::RrtDagPlanner;
+    use showguard_planner::straight_line::StraightLine;
+    use showguard_planner::{MotionLimits, PlanOutcome, formation_with_show};
+    use showguard_predictor::baseline::Ballistic;
+    use showguard_predictor::{Predictor, RolloutSpec};
+    let cfg =
+        showguard_shared::Config::from_toml(&format!("[pipeline]\ndrones = {drones}\n"), "bench planner")?;
+    let show = std::sync::Arc::new(showguard_shared::showfile::pipeline_show(&cfg)?);
+    let grid = showguard_shared::grid::Grid::new(*show.stage(), cfg.grid)?;
+    let limits = MotionLimits::from(&cfg.limits);
+    let rrt = RrtDagPlanner {
+        limits,
+        ..RrtDagPlanner::default()
+    };
+    let straight = StraightLine {
+        limits,
+        ..StraightLine::default()
+    };
+    // [fusion + plan ms, plan ms, movers, valid, collision-free, mean psafe] per planner.
+    let mut stats: [Vec<[f64; 6]>; 2] = Default::default();
+    for k in 0..incidents {
+        progress.inc(1);
+        let Some((h, windows)) = simulated_incident(&show, &cfg, fallen, k)? else {
+            continue;
+        };
+        let inputs = showguard_predictor::stage::inputs_of(&h, &windows);
+        let spec = RolloutSpec {
+            n: cfg.pipeline.rollouts,
+            horizon: (cfg.pipeline.horizon_s / cfg.grid.dt).ceil() as usize,
+            dt: cfg.grid.dt,
+            seed: h.incident_id,
+        };
+        let sets = Ballistic::default().predict(&inputs, &spec)?;
+        let rollouts: Vec<DroneRollouts<'_>> = sets
+            .iter()
+            .map(|s| DroneRollouts {
+                drone: s.drone,
+                start_step: s.start_step,
+                paths: &s.paths,
+            })
+            .collect();
+        let failed: Vec<showguard_shared::DroneId> = h.fallen[..h.n_fallen as usize]
+            .iter()
+            .map(|&d| showguard_shared::DroneId(d))
+            .collect();
+        let started = Instant::now();
+        let fusion = fuse(&grid, &cfg.drone, h.t0_step, &rollouts, &FusionParams::default())?;
+        let fusion_ms = started.elapsed().as_secs_f64() * 1e3;
+        for (i, stat) in stats.iter_mut().enumerate() {
+            let started = Instant::now();
+            let out: PlanOutcome = if i == 0 {
+                rrt.plan(&show, &grid, &cfg.drone, &fusion, &failed, h.incident_id)?
+            } else {
+                straight.plan(&show, &grid, &cfg.drone, &fusion, &failed)?
+            };
+            let plan_ms = started.elapsed().as_secs_f64() * 1e3;
+            let end = out
+                .plan
+                .plans
+                .iter()
+                .map(|p| p.trajectory.end_step())
+                .max()
+                .unwrap_or(fusion.t_end)
+                .max(fusion.t_end);
+            let free = formation_with_show(&show, &out.plan, fusion.t0, end, &failed)
+                .check_collision_free(&grid, &cfg.drone)
+                .is_ok();
+            let psafe = if out.psafe.is_empty() {
+                1.0
+            } else {
+                out.psafe.iter().map(|x| x.1).sum::<f64>() / out.psafe.len() as f64
+            };
+            stat.push([
+                fusion_ms + plan_ms,
+                plan_ms,
+                out.movers.len() as f64,
+                f64::from(u8::from(free && out.unplaced.is_empty())),
+                f64::from(u8::from(free)),
+                psafe,
+            ]);
+        }
+    }
+    let col = |v: &[[f64; 6]], c: usize| v.iter().map(|r| r[c]).collect::<Vec<f64>>();
+    let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let straight_p99 = percentiles(col(&stats[1], 0)).1;
+    let rows = ["rrt-dag", "straight-line"]
+        .iter()
+        .zip(&stats)
+        .map(|(name, v)| {
+            let (p50, p99, _) = percentiles(col(v, 0));
+            PlannerRow {
+                planner: (*name).to_string(),
+                drones,
+                incidents: v.len(),
+                mean_movers: mean(col(v, 2)),
+                p50_ms: p50,
+                p99_ms: p99,
+                plan_p50_ms: percentiles(col(v, 1)).0,
+                valid_rate: mean(col(v, 3)),
+                collision_free_rate: mean(col(v, 4)),
+                mean_psafe: mean(col(v, 5)),
+                ratio_p99_vs_straight_line: p99 / straight_p99,
+            }
+        })
+        .collect();
+    Ok(PlannerReport { planner: rows })
+}
+
 /// Kills child processes on drop.
 struct Children(Vec<Child>);
 
@@ -473,10 +727,6 @@ pub fn run_pipeline(
         Bus, IncidentHeader, OccupancyHeader, OccupancyItem, PlanHeader, PlanPoint, RolloutHeader,
         RolloutPoint, WindowSample, monotonic_ns, topic,
     };
-    use showguard_sim::fleet::Fleet;
-    use showguard_sim::params::SimParams;
-    use showguard_sim::scenario::{Scenario, ScenarioParams};
-    use showguard_sim::telemetry::Telemetry;
     let mut rows = Vec::new();
     for &n in drones {
         let dir = std::env::temp_dir().join(format!("showguard-benchpipe-{}-{n}", std::process::id()));
@@ -521,59 +771,10 @@ pub fn run_pipeline(
             (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
         let mut per_hop: [Vec<f64>; 5] = Default::default();
         for k in 0..incidents {
-            let params = ScenarioParams {
-                fallen,
-                ..ScenarioParams::default()
+            let Some((mut h, windows)) = simulated_incident(&show, &cfg, fallen, k)? else {
+                continue;
             };
-            let sc = Scenario::random(show.clone(), &params, 10_000 + k as u64)?;
-            let sim = SimParams {
-                wind: sc.wind,
-                ..SimParams::default()
-            };
-            let mut fleet = Fleet::new(
-                show.clone(),
-                sim,
-                cfg.drone.radius,
-                sc.failures.clone(),
-                sc.first_onset() - 2.0,
-                k as u64,
-            );
-            let mut tel = Telemetry::new(sim.telemetry, show.drones().len(), show.dt(), k as u64);
-            let mut frames = std::collections::VecDeque::new();
-            // Fly until the last scheduled failure is detected (or 10 s).
-            let mut detected = 0;
-            for _ in 0..100 {
-                fleet.advance();
-                let (f, newly) = tel.observe(&fleet);
-                detected += newly.len();
-                frames.push_back(f);
-                while frames.len() > cfg.pipeline.window_steps {
-                    frames.pop_front();
-                }
-                if detected >= fallen {
-                    break;
-                }
-            }
-            let Some(last) = frames.back() else { continue };
-            let failed: Vec<showguard_shared::DroneId> = (0..last.failed.len())
-                .filter(|&i| last.failed[i])
-                .map(|i| showguard_shared::DroneId(i as u32))
-                .take(showguard_shared::ipc::MAX_FALLEN)
-                .collect();
-            let windows =
-                showguard_telemetry::incident_windows(&frames, &failed, cfg.pipeline.neighbour_radius, 8);
-            let id = k as u64 + 1;
-            let mut h = IncidentHeader {
-                incident_id: id,
-                seq: id,
-                t0_step: last.step,
-                n_fallen: failed.len() as u32,
-                window: cfg.pipeline.window_steps as u32,
-                ..IncidentHeader::default()
-            };
-            for (i, f) in failed.iter().enumerate() {
-                h.fallen[i] = f.0;
-            }
+            let id = h.incident_id;
             h.detected_ns = monotonic_ns();
             h.stamp_ns = h.detected_ns;
             out.send(&h, &windows)?;
@@ -627,7 +828,7 @@ pub fn run_pipeline(
                 let before = if i == 0 { 0 } else { ends[i - 1] };
                 per_hop[i].push(w.saturating_sub(before) as f64 / 1e3);
             }
-            nf.push(failed.len() as f64);
+            nf.push(f64::from(h.n_fallen));
             progress.inc(1);
         }
         drop(kids);

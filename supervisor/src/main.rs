@@ -183,6 +183,24 @@ enum BenchCmd {
         #[arg(long, value_enum, default_value_t)]
         format: Format,
     },
+    /// Fusion + planning in process: the RRT-DAG against the straight-line baseline on the
+    /// same simulated incidents (JSON: `{"planner": [{"planner", "drones", "incidents",
+    /// "mean_movers", "p50_ms", "p99_ms", "plan_p50_ms", "valid_rate",
+    /// "collision_free_rate", "mean_psafe", "ratio_p99_vs_straight_line"}]}`).
+    Planner {
+        /// Visible drones of the built-in show.
+        #[arg(long, default_value_t = 1000)]
+        drones: usize,
+        /// Incidents.
+        #[arg(long, default_value_t = 50)]
+        incidents: usize,
+        /// Failing drones per incident (a clustered failure of 12 makes about 50 movers).
+        #[arg(long, default_value_t = 12)]
+        fallen: usize,
+        /// Output format.
+        #[arg(long, value_enum, default_value_t)]
+        format: Format,
+    },
 }
 
 /// The five stage processes, in pipeline order.
@@ -523,6 +541,17 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             let exe = std::env::current_exe().context("locating the showguard executable")?;
             let bar = indicatif::ProgressBar::new((drones.len() * incidents) as u64);
             let report = bench::run_pipeline(&exe, &drones, incidents, fallen, &bar)?;
+            bar.finish_and_clear();
+            emit(format, &report, &report.table())?;
+        }
+        Command::Bench(BenchCmd::Planner {
+            drones,
+            incidents,
+            fallen,
+            format,
+        }) => {
+            let bar = indicatif::ProgressBar::new(incidents as u64);
+            let report = bench::run_planner(drones, incidents, fallen, &bar)?;
             bar.finish_and_clear();
             emit(format, &report, &report.table())?;
         }

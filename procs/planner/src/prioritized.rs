@@ -15,7 +15,8 @@
 //! grown table. A batch always accepts its first planned drone, so the merge ends, and
 //! the work stays close to one DAG per drone. A drone whose DAG reaches no parking vertex is re-planned with a
 //! doubled vertex budget and moved to the front of the order, at most `max_attempts` times;
-//! then it is reported unplaced and the plan is not valid.
+//! then it is reported unplaced (the plan is not valid), keeps flying its show, joins the
+//! table, and any plan accepted earlier that meets its show path is planned again.
 
 use crate::reservation::Reservations;
 use crate::risk::RiskField;
@@ -135,12 +136,35 @@ impl RrtDagPlanner {
                     Err(_) if attempt + 1 < self.max_attempts => again.push((id, attempt + 1)),
                     Err(why) => {
                         tracing::warn!(drone = %id, attempts = attempt + 1, "no parking path found: {why}");
-                        // It keeps flying its show: the others must avoid it.
+                        // It keeps flying its show: the others must avoid it, so the plans
+                        // already accepted that meet its show path are taken back and
+                        // planned again (each drone ends unplaced at most once, so this
+                        // ends).
+                        unplaced.push(id);
                         if let Some(d) = show.drone(id) {
-                            fixed.reserve(id, &d.trajectory, fusion.t0, park_by);
+                            let mut stays = base.empty_like();
+                            stays.reserve(id, &d.trajectory, fusion.t0, park_by);
+                            stays.seal();
+                            let (keep, back): (Vec<DronePath>, Vec<DronePath>) =
+                                accepted.drain(..).partition(|p| {
+                                    stays
+                                        .trajectory_conflicts(p.drone, &p.trajectory, fusion.t0)
+                                        .is_none()
+                                });
+                            accepted = keep;
+                            again.extend(back.iter().map(|p| (p.drone, 0)));
+                            fixed = base.empty_like();
+                            for p in &accepted {
+                                fixed.reserve(p.drone, &p.trajectory, fusion.t0, park_by);
+                                fixed.park(p.drone, p.goal);
+                            }
+                            for &u in &unplaced {
+                                if let Some(du) = show.drone(u) {
+                                    fixed.reserve(u, &du.trajectory, fusion.t0, park_by);
+                                }
+                            }
                             fixed.seal();
                         }
-                        unplaced.push(id);
                     }
                     Ok(p) => {
                         let clash = fixed.trajectory_conflicts(id, &p.trajectory, fusion.t0).is_some()
