@@ -122,7 +122,7 @@ impl Default for PipelineConfig {
             clustered: true,
             repeat: true,
             lead_in_s: 5.0,
-            predictor: "ballistic".into(),
+            predictor: "learned".into(),
             model: "builtin".into(),
             model_fallback: false,
             rollouts: 64,
