@@ -522,6 +522,18 @@ pub fn plan_drone(
         };
         let p_new = p + (v + v_new) * (t / 2.0);
         dag.try_add(&ctx, near, p_new, v_new);
+        // Parking needs states at rest: a slow vertex also tries to stop where it is
+        // heading, a fast one to brake as hard as the limit allows.
+        if !stop {
+            let speed = v.norm();
+            let cap = 0.9 * lim.max_accel * t;
+            let v_brake = if speed <= cap {
+                Vector3::zeros()
+            } else {
+                v * (1.0 - cap / speed)
+            };
+            dag.try_add(&ctx, near, p + (v + v_brake) * (t / 2.0), v_brake);
+        }
         // Near a parking cell: also try to come to rest exactly on it.
         if let Some(g) = goals.iter().min_by(|a, b| {
             (*a - p_new)
