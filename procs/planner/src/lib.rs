@@ -21,10 +21,10 @@ pub mod stage;
 pub mod straight_line;
 
 use nalgebra::Point3;
-use showguard_fusion::Fusion;
+use showguard_fusion::{Fusion, ParkingSpace};
 use showguard_shared::Trajectory;
-use showguard_shared::footprint::{Body, Footprint};
-use showguard_shared::grid::Grid;
+use showguard_shared::footprint::{Body, Footprint, sphere_cells};
+use showguard_shared::grid::{Cell, Grid};
 use showguard_shared::plan::{DronePlan, FormationPlan};
 use showguard_shared::show::{DroneId, Show};
 
@@ -164,6 +164,44 @@ impl PlanOutcome {
     pub fn valid(&self) -> bool {
         self.collision.is_ok() && self.unplaced.is_empty()
     }
+}
+
+/// The in-grid cells on the shell of Chebyshev radius `r` (in lattice steps of `stride`
+/// cells) around `c`: the search order of the parking searches, nearest shells first.
+pub fn shell_cells(grid: &Grid, c: Cell, r: i64, stride: i64) -> impl Iterator<Item = Cell> + '_ {
+    let [nx, ny, nz] = grid.dims();
+    (-r..=r).flat_map(move |dk| {
+        (-r..=r).flat_map(move |dj| {
+            (-r..=r).filter_map(move |di| {
+                if di.abs().max(dj.abs()).max(dk.abs()) != r {
+                    return None;
+                }
+                let (i, j, k) = (
+                    i64::from(c.i) + di * stride,
+                    i64::from(c.j) + dj * stride,
+                    i64::from(c.k) + dk * stride,
+                );
+                let inside = (0..i64::from(nx)).contains(&i)
+                    && (0..i64::from(ny)).contains(&j)
+                    && (0..i64::from(nz)).contains(&k);
+                inside.then_some(Cell {
+                    i: i as u32,
+                    j: j as u32,
+                    k: k as u32,
+                })
+            })
+        })
+    })
+}
+
+/// Whether a body at `p` lies wholly in the parking space.
+pub fn parks_at(grid: &Grid, body: &Body, parking: &ParkingSpace, p: &Point3<f64>) -> bool {
+    if grid.cell_of(p).is_err() {
+        return false;
+    }
+    let mut cells = Vec::new();
+    sphere_cells(grid, p, body.radius, &mut cells);
+    !cells.is_empty() && cells.iter().all(|&c| parking.contains(grid, c))
 }
 
 /// Errors of planning.

@@ -24,16 +24,16 @@
 //! and free to hover there until the parking deadline without meeting a reserved body.
 //! Its safety is `Psafe = e^(−C*)`.
 
-use crate::MotionLimits;
 use crate::reservation::Reservations;
 use crate::risk::RiskField;
+use crate::{MotionLimits, parks_at, shell_cells};
 use nalgebra::{Point3, Vector3};
 use rand::rngs::ChaCha8Rng;
 use rand::{RngExt, SeedableRng};
 use showguard_fusion::ParkingSpace;
 use showguard_shared::Trajectory;
-use showguard_shared::footprint::{Body, sphere_cells};
-use showguard_shared::grid::{Cell, Grid};
+use showguard_shared::footprint::Body;
+use showguard_shared::grid::Grid;
 use showguard_shared::show::DroneId;
 
 /// Knobs of the RRT-DAG.
@@ -183,16 +183,6 @@ fn edge_points(a: &Vertex, b: &Vertex, m: u32, dt: f64) -> Vec<Point3<f64>> {
         .collect()
 }
 
-/// Whether a body at `p` lies wholly in the parking space.
-pub fn parks_at(grid: &Grid, body: &Body, parking: &ParkingSpace, p: &Point3<f64>) -> bool {
-    if grid.cell_of(p).is_err() {
-        return false;
-    }
-    let mut cells = Vec::new();
-    sphere_cells(grid, p, body.radius, &mut cells);
-    !cells.is_empty() && cells.iter().all(|&c| parking.contains(grid, c))
-}
-
 impl Scene<'_> {
     fn conflicts(&self, me: DroneId, step: u32, a: &Point3<f64>, b: &Point3<f64>) -> bool {
         self.reserved
@@ -244,7 +234,6 @@ impl Scene<'_> {
         let Ok(c) = g.cell_of(start) else {
             return Vec::new();
         };
-        let [nx, ny, nz] = g.dims();
         let e = g.spec().cell;
         // Scan shells of a 2-cell lattice: parking cells come in large free regions.
         let stride = 2i64;
@@ -260,40 +249,15 @@ impl Scene<'_> {
                     break;
                 }
             }
-            for dk in -r..=r {
-                for dj in -r..=r {
-                    for di in -r..=r {
-                        if di.abs().max(dj.abs()).max(dk.abs()) != r {
-                            continue;
-                        }
-                        let (i, j, k) = (
-                            i64::from(c.i) + di * stride,
-                            i64::from(c.j) + dj * stride,
-                            i64::from(c.k) + dk * stride,
-                        );
-                        if i < 0
-                            || j < 0
-                            || k < 0
-                            || i >= i64::from(nx)
-                            || j >= i64::from(ny)
-                            || k >= i64::from(nz)
-                        {
-                            continue;
-                        }
-                        let q = g.cell_center(Cell {
-                            i: i as u32,
-                            j: j as u32,
-                            k: k as u32,
-                        });
-                        if parks_at(g, self.body, self.parking, &q)
-                            && self
-                                .reserved
-                                .iter()
-                                .all(|r| r.spacing_ok(&q, self.limits.parking_spacing))
-                        {
-                            out.push(((q - start).norm(), q));
-                        }
-                    }
+            for cell in shell_cells(g, c, r, stride) {
+                let q = g.cell_center(cell);
+                if parks_at(g, self.body, self.parking, &q)
+                    && self
+                        .reserved
+                        .iter()
+                        .all(|r| r.spacing_ok(&q, self.limits.parking_spacing))
+                {
+                    out.push(((q - start).norm(), q));
                 }
             }
         }

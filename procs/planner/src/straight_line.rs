@@ -4,11 +4,14 @@
 //! enforced. It is the yardstick of the RRT-DAG planner.
 
 use crate::risk::RiskField;
-use crate::{MotionLimits, PlanError, PlanOutcome, formation_with_show, straight_move, who_moves};
+use crate::{
+    MotionLimits, PlanError, PlanOutcome, formation_with_show, parks_at, shell_cells, straight_move,
+    who_moves,
+};
 use nalgebra::Point3;
 use showguard_fusion::Fusion;
-use showguard_shared::footprint::{Body, sphere_cells};
-use showguard_shared::grid::{Cell, Grid};
+use showguard_shared::footprint::Body;
+use showguard_shared::grid::Grid;
 use showguard_shared::plan::{DronePlan, FormationPlan};
 use showguard_shared::show::{DroneId, Show};
 
@@ -42,9 +45,7 @@ impl StraightLine {
         taken: &[Point3<f64>],
     ) -> Option<Point3<f64>> {
         let c = grid.cell_of(p).ok()?;
-        let [nx, ny, nz] = grid.dims();
         let mut best: Option<(f64, Point3<f64>)> = None;
-        let mut cells = Vec::new();
         for r in 0..=self.search_radius as i64 {
             // Once a candidate is found, one more shell can still hold a closer one.
             if let Some((d, _)) = best
@@ -52,48 +53,24 @@ impl StraightLine {
             {
                 break;
             }
-            for dk in -r..=r {
-                for dj in -r..=r {
-                    for di in -r..=r {
-                        if di.abs().max(dj.abs()).max(dk.abs()) != r {
-                            continue;
-                        }
-                        let (i, j, k) = (i64::from(c.i) + di, i64::from(c.j) + dj, i64::from(c.k) + dk);
-                        if i < 0
-                            || j < 0
-                            || k < 0
-                            || i >= i64::from(nx)
-                            || j >= i64::from(ny)
-                            || k >= i64::from(nz)
-                        {
-                            continue;
-                        }
-                        let cell = Cell {
-                            i: i as u32,
-                            j: j as u32,
-                            k: k as u32,
-                        };
-                        let Ok(key) = grid.cell_key(cell) else { continue };
-                        if !fusion.parking.contains(grid, key) {
-                            continue;
-                        }
-                        let centre = grid.cell_center(cell);
-                        let d = (centre - p).norm();
-                        if best.is_some_and(|(bd, _)| bd <= d) {
-                            continue;
-                        }
-                        if taken
-                            .iter()
-                            .any(|t| (t - centre).norm() < self.limits.parking_spacing)
-                        {
-                            continue;
-                        }
-                        cells.clear();
-                        sphere_cells(grid, &centre, body.radius, &mut cells);
-                        if cells.iter().all(|&k| fusion.parking.contains(grid, k)) {
-                            best = Some((d, centre));
-                        }
-                    }
+            for cell in shell_cells(grid, c, r, 1) {
+                let Ok(key) = grid.cell_key(cell) else { continue };
+                if !fusion.parking.contains(grid, key) {
+                    continue;
+                }
+                let centre = grid.cell_center(cell);
+                let d = (centre - p).norm();
+                if best.is_some_and(|(bd, _)| bd <= d) {
+                    continue;
+                }
+                if taken
+                    .iter()
+                    .any(|t| (t - centre).norm() < self.limits.parking_spacing)
+                {
+                    continue;
+                }
+                if parks_at(grid, body, &fusion.parking, &centre) {
+                    best = Some((d, centre));
                 }
             }
         }
