@@ -58,6 +58,27 @@ impl FormationPlan {
     ///
     /// Works step by step, so memory stays proportional to one step's footprints.
     pub fn check_collision_free(&self, grid: &Grid, body: &Body) -> Result<(), PlanConflict> {
+        self.check_pairs(grid, body, |_, _| true)
+    }
+
+    /// Like [`check_collision_free`](Self::check_collision_free), but only conflicts that
+    /// involve one of `movers` count: the check of a new plan against the formation it
+    /// joins (whatever the rest of the formation does among itself is not this plan's).
+    pub fn check_collision_free_for(
+        &self,
+        grid: &Grid,
+        body: &Body,
+        movers: &std::collections::HashSet<DroneId>,
+    ) -> Result<(), PlanConflict> {
+        self.check_pairs(grid, body, |a, b| movers.contains(&a) || movers.contains(&b))
+    }
+
+    fn check_pairs(
+        &self,
+        grid: &Grid,
+        body: &Body,
+        counts: impl Fn(DroneId, DroneId) -> bool,
+    ) -> Result<(), PlanConflict> {
         let mut seen = std::collections::HashSet::new();
         for p in &self.plans {
             if !seen.insert(p.drone) {
@@ -90,7 +111,10 @@ impl FormationPlan {
                 })?;
                 for &c in &cells {
                     if let Some(&other) = owner.get(&c) {
-                        if other != p.drone && conflict.is_none_or(|(k, _, _)| c < k) {
+                        if other != p.drone
+                            && counts(other, p.drone)
+                            && conflict.is_none_or(|(k, _, _)| c < k)
+                        {
                             conflict = Some((c, other, p.drone));
                         }
                     } else {
@@ -157,6 +181,33 @@ mod tests {
                 assert_eq!(tile.step, 0);
             }
             other => panic!("expected a collision, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn only_conflicts_of_the_movers_count_in_the_checked_for_variant() {
+        let a = Point3::new(-1.0, 0.0, 10.0);
+        let b = Point3::new(1.0, 0.0, 10.0);
+        // 3 and 7 swap (a conflict between two drones of the rest of the formation);
+        // mover 9 flies clear of both.
+        let mut plan = FormationPlan {
+            plans: vec![
+                line(3, a, b, 1),
+                line(7, b, a, 1),
+                line(9, Point3::new(-5.0, 5.0, 10.0), Point3::new(5.0, 5.0, 10.0), 1),
+            ],
+        };
+        let movers: std::collections::HashSet<DroneId> = [DroneId(9)].into();
+        assert!(plan.check_collision_free(&grid(), &Body::default()).is_err());
+        assert_eq!(
+            plan.check_collision_free_for(&grid(), &Body::default(), &movers),
+            Ok(())
+        );
+        // Now the mover crosses drone 3's path: that one counts.
+        plan.plans[2] = line(9, Point3::new(0.0, -3.0, 10.0), Point3::new(0.0, 3.0, 10.0), 1);
+        match plan.check_collision_free_for(&grid(), &Body::default(), &movers) {
+            Err(PlanConflict::Collision { a, b, .. }) => assert!(a == DroneId(9) || b == DroneId(9)),
+            other => panic!("expected the mover's collision, got {other:?}"),
         }
     }
 

@@ -28,8 +28,14 @@ pub struct Incident<'a> {
     pub step: u32,
     /// Recent telemetry, oldest first, newest (this step's) last.
     pub telemetry: &'a VecDeque<TelemetryFrame>,
-    /// Drones detected as failed in this step.
+    /// Drones detected as failed since the strategy was last called.
     pub newly_detected: &'a [DroneId],
+    /// Every drone detected as failed so far (sorted).
+    pub detected: &'a [DroneId],
+    /// The simulated fleet itself: ground truth (true states, failure modes, and — by
+    /// cloning it and flying the clone on — the future). Only an **oracle** strategy, the
+    /// upper bound of the evaluation, may look; every real strategy uses the telemetry.
+    pub truth: &'a Fleet,
 }
 
 /// A strategy's answer.
@@ -37,14 +43,24 @@ pub struct Incident<'a> {
 pub struct Response {
     /// Plans for the drones that should leave the show trajectory (from the current step on).
     pub plan: Option<FormationPlan>,
+    /// The strategy's own estimate of each planned drone's hit probability
+    /// (`1 − Psafe` of its plan under the strategy's occupancy); a later response
+    /// replaces a drone's earlier estimate.
+    pub hit_probability: Vec<(DroneId, f64)>,
 }
+
+/// Why a strategy could not answer (its own error, boxed: strategies live in other crates).
+pub type StrategyError = Box<dyn std::error::Error + Send + Sync>;
 
 /// An evacuation strategy.
 pub trait Strategy {
     /// Name in reports.
     fn name(&self) -> &str;
-    /// Called at every step in which new failures are detected.
-    fn respond(&mut self, incident: &Incident<'_>) -> Response;
+    /// Called before each scenario with its seed: forget the previous scenario.
+    fn reset(&mut self, _seed: u64) {}
+    /// Called when new failures have been detected (at most every
+    /// [`EvalConfig::replan_interval`]).
+    fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError>;
 }
 
 /// The first baseline: the show just goes on.
@@ -53,11 +69,11 @@ pub struct DoNothing;
 
 impl Strategy for DoNothing {
     fn name(&self) -> &str {
-        "do_nothing"
+        "do-nothing"
     }
 
-    fn respond(&mut self, _incident: &Incident<'_>) -> Response {
-        Response::default()
+    fn respond(&mut self, _incident: &Incident<'_>) -> Result<Response, StrategyError> {
+        Ok(Response::default())
     }
 }
 
@@ -76,6 +92,10 @@ pub struct EvalConfig {
     pub tail: f64,
     /// Steps of telemetry history handed to the strategy.
     pub history: usize,
+    /// Minimum time between two calls of the strategy, s: detections made meanwhile wait
+    /// and are handed over together (the base station's pipeline answers one incident at
+    /// a time). 0 calls the strategy at every step with a new detection.
+    pub replan_interval: f64,
 }
 
 impl Default for EvalConfig {
@@ -87,6 +107,7 @@ impl Default for EvalConfig {
             lead_in: 3.0,
             tail: 5.0,
             history: 30,
+            replan_interval: 0.5,
         }
     }
 }
@@ -96,7 +117,8 @@ impl Default for EvalConfig {
 /// JSON keys (stable): `strategy`, `drones`, `scheduled_failures`, `detected`,
 /// `secondary_hits`, `cascade_failures`, `active_conflicts`, `down`, `planned_drones`,
 /// `parked`, `plan_collision_free`, `plan_valid`, `compute_time_s`, `t_first_onset_s`,
-/// `t_last_down_s`, `t_end_s`, `hits`.
+/// `t_last_down_s`, `t_end_s`, `responses`, `response_ms`, `expected_hits`, `path_m`,
+/// `hits`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Outcome {
     /// Strategy name.
@@ -132,6 +154,16 @@ pub struct Outcome {
     pub t_last_down_s: Option<f64>,
     /// End of the simulation, s.
     pub t_end_s: f64,
+    /// Calls of the strategy.
+    pub responses: usize,
+    /// Wall-clock time of each call, ms.
+    pub response_ms: Vec<f64>,
+    /// Σ of the strategy's own hit-probability estimates of its planned drones (`None`
+    /// when it gave none).
+    pub expected_hits: Option<f64>,
+    /// Length of each planned drone's commanded path (what it was told to fly from its
+    /// first plan on, each plan up to the step a newer one replaced it), m.
+    pub path_m: Vec<f64>,
     /// Every secondary hit.
     pub hits: Vec<Contact>,
 }
@@ -192,6 +224,7 @@ pub fn evaluate<W: Write>(
         )));
     }
     let grid = Grid::new(*show.stage(), cfg.grid).map_err(|e| crate::SimError::Scenario(e.to_string()))?;
+    strategy.reset(scenario.seed);
     let mut params = cfg.params;
     params.wind = scenario.wind;
     let t0 = (scenario.first_onset() - cfg.lead_in).max(0.0);
@@ -222,9 +255,22 @@ pub fn evaluate<W: Write>(
         t_first_onset_s: scenario.first_onset(),
         t_last_down_s: None,
         t_end_s: 0.0,
+        responses: 0,
+        response_ms: Vec::new(),
+        expected_hits: None,
+        path_m: Vec::new(),
         hits: Vec::new(),
     };
     let mut planned: Vec<(DroneId, nalgebra::Point3<f64>)> = Vec::new();
+    // Per planned drone: its current plan and the length already flown on earlier ones.
+    let mut commanded: std::collections::BTreeMap<DroneId, (showguard_shared::Trajectory, f64)> =
+        std::collections::BTreeMap::new();
+    let mut hit_probability: std::collections::BTreeMap<DroneId, f64> = std::collections::BTreeMap::new();
+    let mut detected: Vec<DroneId> = Vec::new();
+    let mut pending: Vec<DroneId> = Vec::new();
+    let mut last_call: Option<f64> = None;
+    // The simulation runs at least until every plan has been flown to its end.
+    let mut plans_until = 0u32;
     let last_step = show.n_steps() as u32 - 1;
     let mut quiet_since: Option<f64> = None;
     while fleet.step_index() < last_step {
@@ -243,19 +289,48 @@ pub fn evaluate<W: Write>(
             frames.pop_front();
         }
         out.detected += newly.len();
-        if !newly.is_empty() {
+        detected.extend_from_slice(&newly);
+        detected.sort();
+        pending.extend_from_slice(&newly);
+        let due = last_call.is_none_or(|t| fleet.time() - t >= cfg.replan_interval - 1e-9);
+        if !pending.is_empty() && due {
+            last_call = Some(fleet.time());
             let incident = Incident {
                 show,
                 grid: &grid,
                 step: fleet.step_index(),
                 telemetry: &frames,
-                newly_detected: &newly,
+                newly_detected: &pending,
+                detected: &detected,
+                truth: &fleet,
             };
             let started = Instant::now();
-            let response = strategy.respond(&incident);
-            out.compute_time_s += started.elapsed().as_secs_f64();
+            let response = strategy.respond(&incident).map_err(|e| {
+                crate::SimError::Strategy(format!("{} at step {}: {e}", strategy.name(), incident.step))
+            })?;
+            let elapsed = started.elapsed().as_secs_f64();
+            pending.clear();
+            out.compute_time_s += elapsed;
+            out.responses += 1;
+            out.response_ms.push(elapsed * 1e3);
+            hit_probability.extend(response.hit_probability);
             if let Some(plan) = response.plan {
-                let ok = plan.check_collision_free(&grid, &cfg.body).is_ok();
+                let movers = plan.plans.iter().map(|p| p.drone).collect();
+                let check = with_formation(&plan, &fleet, &commanded, &detected)
+                    .check_collision_free_for(&grid, &cfg.body, &movers);
+                if let Err(c) = &check {
+                    tracing::warn!(
+                        strategy = strategy.name(),
+                        step = fleet.step_index(),
+                        "plan is not collision-free: {c}"
+                    );
+                }
+                let ok = check.is_ok();
+                plans_until = plan
+                    .plans
+                    .iter()
+                    .map(|p| p.trajectory.end_step())
+                    .fold(plans_until, u32::max);
                 out.plan_collision_free = Some(out.plan_collision_free.unwrap_or(true) && ok);
                 for p in plan.plans {
                     let end = *p
@@ -265,6 +340,11 @@ pub fn evaluate<W: Write>(
                         .unwrap_or(&fleet.states()[p.drone.0 as usize].p);
                     planned.retain(|(d, _)| *d != p.drone);
                     planned.push((p.drone, end));
+                    let start = p.trajectory.start_step();
+                    let flown = commanded.get(&p.drone).map_or(0.0, |(old, before)| {
+                        before + path_length(old, old.start_step(), start)
+                    });
+                    commanded.insert(p.drone, (p.trajectory.clone(), flown));
                     fleet.set_plan(p.drone, p.trajectory);
                 }
             }
@@ -273,7 +353,7 @@ pub fn evaluate<W: Write>(
             tr.record(&fleet)
                 .map_err(|e| crate::SimError::Io(format!("trace: {e}")))?;
         }
-        if fleet.incident_in_progress() {
+        if fleet.incident_in_progress() || fleet.step_index() < plans_until {
             quiet_since = None;
         } else {
             let t = fleet.time();
@@ -300,7 +380,23 @@ pub fn evaluate<W: Write>(
             }
         })
         .fold(None, |m: Option<f64>, t| Some(m.map_or(t, |m| m.max(t))));
+    // A planned drone that then failed on its own (a scheduled failure whose onset came
+    // after its plan) is a failed drone, not a plan that did not park.
+    planned.retain(|(d, _)| !scenario.failures.iter().any(|f| f.drone == *d));
     out.planned_drones = planned.len();
+    for (d, end) in &planned {
+        let i = d.0 as usize;
+        let off = (fleet.states()[i].p - end).norm();
+        if off > 1.0 || !matches!(fleet.status()[i], Status::Active) {
+            tracing::debug!(
+                strategy = strategy.name(),
+                drone = d.0,
+                off_m = off,
+                status = ?fleet.status()[i],
+                "planned drone not parked at the end"
+            );
+        }
+    }
     out.parked = planned
         .iter()
         .filter(|(d, end)| {
@@ -311,5 +407,71 @@ pub fn evaluate<W: Write>(
     out.plan_valid = out
         .plan_collision_free
         .map(|ok| ok && out.parked == out.planned_drones);
+    out.path_m = commanded
+        .values()
+        .map(|(t, before)| before + path_length(t, t.start_step(), t.end_step() + 1))
+        .collect();
+    out.expected_hits = (!hit_probability.is_empty()).then(|| hit_probability.values().sum());
     Ok(out)
+}
+
+/// The plan and every other active drone's current reference (an earlier plan, held at
+/// its last point, or the show) from the plan's first step to its last: the formation the
+/// plan has to be collision-free with.
+fn with_formation(
+    plan: &FormationPlan,
+    fleet: &Fleet,
+    commanded: &std::collections::BTreeMap<DroneId, (showguard_shared::Trajectory, f64)>,
+    detected: &[DroneId],
+) -> FormationPlan {
+    let Some(from) = plan.plans.iter().map(|p| p.trajectory.start_step()).min() else {
+        return plan.clone();
+    };
+    let to = plan
+        .plans
+        .iter()
+        .map(|p| p.trajectory.end_step())
+        .max()
+        .unwrap_or(from);
+    let mut all = plan.clone();
+    let show = fleet.show();
+    for (i, st) in fleet.status().iter().enumerate() {
+        let id = DroneId(i as u32);
+        if !matches!(st, Status::Active)
+            || detected.binary_search(&id).is_ok()
+            || plan.plans.iter().any(|p| p.drone == id)
+        {
+            continue;
+        }
+        let traj = commanded
+            .get(&id)
+            .map_or(&show.drones()[i].trajectory, |(t, _)| t);
+        let pts = (from..=to)
+            .map(|s| {
+                if s < traj.start_step() {
+                    show.drones()[i].trajectory.at_clamped(s)
+                } else {
+                    traj.at_clamped(s)
+                }
+            })
+            .collect();
+        if let Ok(trajectory) = showguard_shared::Trajectory::new(from, pts) {
+            all.plans.push(showguard_shared::plan::DronePlan {
+                drone: id,
+                trajectory,
+            });
+        }
+    }
+    all
+}
+
+/// Length of `traj` between steps `from` and `to` (exclusive; clamped to its samples), m.
+fn path_length(traj: &showguard_shared::Trajectory, from: u32, to: u32) -> f64 {
+    let pts = traj.points();
+    let a = from.saturating_sub(traj.start_step()) as usize;
+    let b = (to.saturating_sub(traj.start_step()) as usize).min(pts.len());
+    if b <= a + 1 {
+        return 0.0;
+    }
+    pts[a..b].windows(2).map(|w| (w[1] - w[0]).norm()).sum()
 }

@@ -81,7 +81,8 @@ pub struct StepEvents {
     pub active_conflicts: Vec<Contact>,
 }
 
-/// The fleet in flight.
+/// The fleet in flight. Cloning it forks the simulation: the clone's future, flown
+/// without interference, is the ground truth an oracle strategy may look at.
 pub struct Fleet {
     show: Arc<Show>,
     params: SimParams,
@@ -98,6 +99,35 @@ pub struct Fleet {
     /// Pairs already counted, so that a long contact counts once.
     hit_pairs: HashSet<(u32, u32)>,
     conflict_pairs: HashSet<(u32, u32)>,
+}
+
+/// An exact copy of a ChaCha stream at its current position (the generator is not
+/// `Clone`): same key, stream and word position.
+fn fork_rng(rng: &ChaCha8Rng) -> ChaCha8Rng {
+    let mut r = ChaCha8Rng::from_seed(rng.get_seed());
+    r.set_stream(rng.get_stream());
+    r.set_word_pos(rng.get_word_pos());
+    r
+}
+
+impl Clone for Fleet {
+    fn clone(&self) -> Self {
+        Self {
+            show: self.show.clone(),
+            params: self.params,
+            body_radius: self.body_radius,
+            rng: fork_rng(&self.rng),
+            wind: self.wind.clone(),
+            step: self.step,
+            states: self.states.clone(),
+            status: self.status.clone(),
+            plans: self.plans.clone(),
+            schedule: self.schedule.clone(),
+            next_failure: self.next_failure,
+            hit_pairs: self.hit_pairs.clone(),
+            conflict_pairs: self.conflict_pairs.clone(),
+        }
+    }
 }
 
 fn min_distance_during_step(a0: &Point3<f64>, a1: &Point3<f64>, b0: &Point3<f64>, b1: &Point3<f64>) -> f64 {

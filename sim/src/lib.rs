@@ -32,4 +32,7 @@ pub enum SimError {
     /// Writing a trace or a dataset failed.
     #[error("{0}")]
     Io(String),
+    /// The strategy under evaluation failed.
+    #[error("strategy {0}")]
+    Strategy(String),
 }

@@ -103,7 +103,9 @@ fn same_seed_same_outcome_other_seed_differs() {
     let run = |seed: u64| {
         let sc = Scenario::random(show.clone(), &params, seed).unwrap();
         let mut o = evaluate::<std::io::Sink>(&sc, &mut DoNothing, &EvalConfig::default(), None).unwrap();
+        // Wall-clock times are the only thing a rerun may change.
         o.compute_time_s = 0.0;
+        o.response_ms.iter_mut().for_each(|t| *t = 0.0);
         (sc.failures.clone(), o)
     };
     let (fa, a) = run(5);

@@ -1,4 +1,4 @@
-//! `showguard eval …`: offline evaluations (`eval predictor`; `eval strategies` later).
+//! `showguard eval …`: offline evaluations (`eval predictor`, `eval strategies`).
 
 use anyhow::{Context, Result};
 use clap::Subcommand;
@@ -43,11 +43,112 @@ pub enum EvalCmd {
         #[arg(long, value_enum, default_value_t)]
         format: Format,
     },
+    /// Every evacuation strategy on the same simulated scenarios, scored on the ground truth.
+    Strategies {
+        /// Scenarios (each flown by every strategy).
+        #[arg(long, default_value_t = 20)]
+        scenarios: usize,
+        /// Drones of the built-in show (ignored with --show).
+        #[arg(long, default_value_t = 500)]
+        drones: usize,
+        /// Failing drones per scenario: a number or a range `LO-HI` (drawn per scenario).
+        #[arg(long, default_value = "10-50")]
+        fallen: String,
+        /// Seed: fully determines the scenarios.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Every scenario clustered (same as --layouts clustered).
+        #[arg(long)]
+        cluster: bool,
+        /// Layouts of the scenarios.
+        #[arg(long, value_enum, default_value_t)]
+        layouts: showguard_supervisor::eval_strategies::Layouts,
+        /// A show file (.skyc or ShowGuard TOML/JSON) instead of the built-in show.
+        #[arg(long)]
+        show: Option<PathBuf>,
+        /// Comma-separated strategies (default: all seven).
+        #[arg(long, value_delimiter = ',')]
+        strategies: Option<Vec<String>>,
+        /// Directory for results.csv, strategies.md and strategies.png.
+        #[arg(long, default_value = "strategies-eval")]
+        out: PathBuf,
+        /// Output format.
+        #[arg(long, value_enum, default_value_t)]
+        format: Format,
+    },
+}
+
+/// `N` or `LO-HI`.
+fn parse_range(s: &str) -> Result<(usize, usize)> {
+    let bad = || anyhow::anyhow!("--fallen {s:?}: expected a number or a range LO-HI");
+    match s.split_once('-') {
+        Some((a, b)) => Ok((
+            a.trim().parse().map_err(|_| bad())?,
+            b.trim().parse().map_err(|_| bad())?,
+        )),
+        None => {
+            let n = s.trim().parse().map_err(|_| bad())?;
+            Ok((n, n))
+        }
+    }
 }
 
 /// Runs an `eval` subcommand.
 pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
     match cmd {
+        EvalCmd::Strategies {
+            scenarios,
+            drones,
+            fallen,
+            seed,
+            cluster,
+            layouts,
+            show,
+            strategies,
+            out,
+            format,
+        } => {
+            use showguard_supervisor::eval_strategies::{self as es, Layouts};
+            let mut c = cfg.clone();
+            c.pipeline.drones = drones;
+            if show.is_some() {
+                c.pipeline.show = show;
+            }
+            let show = std::sync::Arc::new(
+                showguard_shared::showfile::pipeline_show(&c).context("loading the show")?,
+            );
+            let run = es::RunParams {
+                scenarios,
+                fallen: parse_range(&fallen)?,
+                seed,
+                layouts: if cluster { Layouts::Clustered } else { layouts },
+                strategies: strategies.unwrap_or_else(|| {
+                    showguard_supervisor::strategies::NAMES
+                        .iter()
+                        .map(|s| (*s).to_string())
+                        .collect()
+                }),
+            };
+            let bar = indicatif::ProgressBar::new((scenarios * run.strategies.len()) as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{spinner} flights {bar:40} {pos}/{len} {msg} (eta {eta})",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            let report = es::run(show, &c, &run, &bar)?;
+            bar.finish_and_clear();
+            report.write(&out)?;
+            emit(
+                format,
+                &report,
+                &format!(
+                    "{}\nwrote {dir}/results.csv, {dir}/strategies.md and {dir}/strategies.png\n",
+                    report.markdown(),
+                    dir = out.display()
+                ),
+            )?;
+        }
         EvalCmd::Predictor {
             data,
             out,

@@ -9,10 +9,14 @@
 //!   restart semantics, status) and the CLI verbs that drive it.
 //! * [`control`]: the supervisor's control socket (JSON lines) and its client.
 //! * [`plot`]: PNG charts with the embedded font and palette (`eval predictor`).
+//! * [`strategies`]: the evacuation strategies (pipeline in process) of the closed-loop
+//!   evaluation; [`eval_strategies`]: `showguard eval strategies` over many scenarios.
 
 pub mod control;
 pub mod daemon;
+pub mod eval_strategies;
 pub mod output;
 pub mod plot;
 pub mod sim_report;
+pub mod strategies;
 pub mod summary;

@@ -177,6 +177,104 @@ pub fn panels_png(
     Ok(())
 }
 
+/// One bar chart of [`bars_png`]: a value per category.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BarPanel {
+    /// Caption.
+    pub title: String,
+    /// Y axis label (with unit).
+    pub y_label: String,
+    /// Value of each category (same order as the categories).
+    pub values: Vec<f64>,
+}
+
+/// Draws one bar chart per panel, side by side, over the same `categories` (x axis,
+/// labelled `x_label`), each bar in its category's palette colour with its value on top.
+pub fn bars_png(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    categories: &[String],
+    panels: &[BarPanel],
+    size: (u32, u32),
+) -> Result<(), PlotError> {
+    init_fonts()?;
+    let err = |e: String| PlotError::Draw {
+        path: path.display().to_string(),
+        detail: e,
+    };
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let root = root
+        .titled(title, (FAMILY, 24).into_font())
+        .map_err(|e| err(e.to_string()))?;
+    let areas = root.split_evenly((1, panels.len().max(1)));
+    let n = categories.len().max(1);
+    for (panel, area) in panels.iter().zip(areas.iter()) {
+        let top = panel
+            .values
+            .iter()
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(0.0f64, f64::max);
+        let top = if top > 0.0 { top * 1.15 } else { 1.0 };
+        let mut chart = ChartBuilder::on(area)
+            .caption(&panel.title, (FAMILY, 18).into_font())
+            .margin(10)
+            .x_label_area_size(70)
+            .y_label_area_size(60)
+            .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), 0.0f64..top)
+            .map_err(|e| err(e.to_string()))?;
+        let names = categories.to_vec();
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(n)
+            .x_label_formatter(&|x| {
+                let i = x.round();
+                if (x - i).abs() < 1e-6 && i >= 0.0 {
+                    names.get(i as usize).cloned().unwrap_or_default()
+                } else {
+                    String::new()
+                }
+            })
+            .x_desc(x_label)
+            .y_desc(&panel.y_label)
+            .label_style((FAMILY, 12).into_font())
+            .axis_desc_style((FAMILY, 14).into_font())
+            .light_line_style(RGBColor(235, 235, 235))
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        for (i, &v) in panel.values.iter().enumerate() {
+            if !v.is_finite() {
+                continue;
+            }
+            let x = i as f64;
+            let color = PALETTE[i % PALETTE.len()];
+            chart
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(x - 0.35, 0.0), (x + 0.35, v)],
+                    color.filled(),
+                )))
+                .map_err(|e| err(e.to_string()))?;
+            let label = if v.fract().abs() < 1e-9 {
+                format!("{v:.0}")
+            } else {
+                format!("{v:.2}")
+            };
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    label,
+                    (x - 0.2, v + top * 0.02),
+                    (FAMILY, 13).into_font(),
+                )))
+                .map_err(|e| err(e.to_string()))?;
+        }
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -203,7 +203,7 @@ fn sim_run_prints_an_outcome_with_stable_keys() {
     ] {
         assert!(v.get(key).is_some(), "missing key {key}");
     }
-    assert_eq!(v["strategy"], "do_nothing");
+    assert_eq!(v["strategy"], "do-nothing");
     assert_eq!(v["scheduled_failures"], 12);
     assert!(v["down"].as_u64().unwrap() >= 10);
     let table = showguard(&["sim", "run", "--drones", "120", "--fallen", "12", "--seed", "3"]);
@@ -268,4 +268,90 @@ fn sim_dataset_writes_a_file_that_info_reads() {
     let o = showguard(&["sim", "dataset", "info", file.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("version 7"), "{}", stderr(&o));
+}
+
+#[test]
+fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("ev");
+    let args = [
+        "eval",
+        "strategies",
+        "--scenarios",
+        "3",
+        "--drones",
+        "80",
+        "--fallen",
+        "6-10",
+        "--seed",
+        "5",
+        "--cluster",
+        "--out",
+        out.to_str().unwrap(),
+        "--format",
+        "json",
+    ];
+    let o = showguard(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    let rows = v["strategies"].as_array().expect("strategies");
+    let names: Vec<&str> = rows.iter().map(|r| r["strategy"].as_str().unwrap()).collect();
+    assert_eq!(
+        names,
+        [
+            "do-nothing",
+            "hover",
+            "land",
+            "straight-line",
+            "rrt-dag-cv",
+            "rrt-dag-learned",
+            "rrt-dag-oracle"
+        ]
+    );
+    for r in rows {
+        for key in [
+            "strategy",
+            "scenarios",
+            "secondary_hits",
+            "cascades",
+            "valid_rate",
+            "collision_free_rate",
+            "conflicts",
+            "plan_ms_p50",
+            "plan_ms_p99",
+        ] {
+            assert!(r.get(key).is_some(), "missing key {key} in {r}");
+        }
+        assert_eq!(r["scenarios"], 3);
+    }
+    let get = |name: &str| rows.iter().find(|r| r["strategy"] == name).unwrap();
+    let hits = |name: &str| get(name)["secondary_hits"].as_u64().unwrap();
+    assert!(
+        hits("do-nothing") > 0,
+        "clustered failures must hit someone under do-nothing"
+    );
+    assert!(
+        hits("rrt-dag-oracle") < hits("do-nothing") && hits("rrt-dag-learned") < hits("do-nothing"),
+        "planning must beat doing nothing: {v}"
+    );
+    assert!(
+        get("do-nothing")["valid_rate"].is_null(),
+        "do-nothing never plans"
+    );
+    for f in ["results.csv", "strategies.md", "strategies.png"] {
+        assert!(out.join(f).exists(), "{f} not written");
+    }
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    assert_eq!(
+        csv.lines().count(),
+        1 + 3 * 7,
+        "one row per scenario and strategy"
+    );
+    // The seed fully determines the scenarios and the realized outcomes.
+    let again = showguard(&args);
+    let w: serde_json::Value = serde_json::from_str(&stdout(&again)).expect("json");
+    for (a, b) in rows.iter().zip(w["strategies"].as_array().unwrap()) {
+        assert_eq!(a["secondary_hits"], b["secondary_hits"], "{}", a["strategy"]);
+        assert_eq!(a["cascades"], b["cascades"], "{}", a["strategy"]);
+    }
 }

@@ -187,6 +187,12 @@ pub fn fuse(
     .map_err(|_| FusionError::Worker)?;
     let mut per_drone = ra?;
     per_drone.extend(rb.map_err(|_| FusionError::Worker)??);
+    Ok(fuse_parts(grid, t0, per_drone, params))
+}
+
+/// The fusion of fallen drones whose occupancies `Pr_v` ([`fall_occupancy`]) are already
+/// known — a caller that keeps them across incidents only computes the new drones'.
+pub fn fuse_parts(grid: &Grid, t0: u32, per_drone: Vec<(u32, Occupancy)>, params: &FusionParams) -> Fusion {
     let combined = Occupancy::combine(per_drone.iter().map(|(_, o)| o));
     let hit_zone = combined.zone_above(params.hit_threshold);
     let t_end = combined.last_step(grid).unwrap_or(t0).max(t0);
@@ -198,14 +204,14 @@ pub fn fuse(
     let k_lo = (((params.parking_band[0] - z0) / e).ceil().max(0.0) as u32).min(nz - 1);
     let k_hi = layer(params.parking_band[1] - e);
     let blocked = hit_zone.cells(grid);
-    Ok(Fusion {
+    Fusion {
         t0,
         t_end,
         per_drone,
         combined,
         hit_zone,
         parking: ParkingSpace { k_lo, k_hi, blocked },
-    })
+    }
 }
 
 #[cfg(test)]

@@ -1,0 +1,459 @@
+//! `showguard eval strategies`: every evacuation strategy flown on the same simulated
+//! scenarios, scored on the simulator's ground truth.
+//!
+//! The seed fully determines the scenarios: scenario `k` has its own seed (mixed from the
+//! run's seed and `k`), which draws the number of failing drones in the requested range,
+//! the failures and the flight (wind, noise, telemetry). Every strategy of
+//! [`crate::strategies`] flies every scenario; the report sums what happened per strategy
+//! and checks the issue's acceptance (learned RRT-DAG within 10 % of do-nothing's
+//! secondary hits and within the oracle's plus 2 % of do-nothing's).
+
+use crate::plot::{BarPanel, bars_png};
+use crate::strategies::{self, StrategyParams};
+use rand::rngs::ChaCha8Rng;
+use rand::{RngExt, SeedableRng};
+use serde::Serialize;
+use showguard_shared::config::Config;
+use showguard_shared::show::Show;
+use showguard_sim::evaluate::{EvalConfig, Outcome, evaluate};
+use showguard_sim::scenario::{Layout, Scenario, ScenarioParams};
+use std::fmt::Write as _;
+use std::path::Path;
+use std::sync::Arc;
+
+/// Errors of the evaluation.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// Bad arguments.
+    #[error("{0}")]
+    Args(String),
+    /// A strategy cannot be built.
+    #[error(transparent)]
+    Strategy(#[from] strategies::StrategyBuildError),
+    /// A scenario cannot be built or flown.
+    #[error(transparent)]
+    Sim(#[from] showguard_sim::SimError),
+    /// Writing the outputs failed.
+    #[error("writing {path}: {detail}")]
+    Write {
+        /// The file.
+        path: String,
+        /// What failed.
+        detail: String,
+    },
+}
+
+/// Which layouts the scenarios use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Layouts {
+    /// Alternately clustered (even scenarios) and uniform (odd).
+    #[default]
+    Mixed,
+    /// Every scenario clustered (a jammed region).
+    Clustered,
+    /// Every scenario uniform over the fleet.
+    Uniform,
+}
+
+/// What to run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunParams {
+    /// Scenarios.
+    pub scenarios: usize,
+    /// Failing drones per scenario, drawn uniformly in `lo..=hi`.
+    pub fallen: (usize, usize),
+    /// Seed of everything.
+    pub seed: u64,
+    /// Layouts.
+    pub layouts: Layouts,
+    /// Strategy names (see [`strategies::NAMES`]).
+    pub strategies: Vec<String>,
+}
+
+/// Per strategy, summed over the scenarios. JSON keys (stable): `strategy`, `scenarios`,
+/// `secondary_hits`, `cascades`, `hits_vs_do_nothing`, `expected_hits`, `valid_rate`,
+/// `collision_free_rate`, `conflicts`, `mean_path_m`, `plan_ms_p50`, `plan_ms_p99`,
+/// `responses`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StrategySummary {
+    /// Strategy name.
+    pub strategy: String,
+    /// Scenarios flown.
+    pub scenarios: usize,
+    /// Realized secondary hits (a failed drone's body touching an active drone's).
+    pub secondary_hits: usize,
+    /// Active drones knocked out by secondary hits.
+    pub cascades: usize,
+    /// Secondary hits over do-nothing's (`None` without a do-nothing run or hits).
+    pub hits_vs_do_nothing: Option<f64>,
+    /// Σ of the strategy's own hit-probability estimate of its planned drones
+    /// (`1 − Psafe`; `None` for strategies without an occupancy).
+    pub expected_hits: Option<f64>,
+    /// Share of scenarios whose plans were valid (collision-free with the whole formation
+    /// and every planned drone parked at its plan's end); `None` if it never planned.
+    pub valid_rate: Option<f64>,
+    /// Share of scenarios whose plans were collision-free with the whole formation.
+    pub collision_free_rate: Option<f64>,
+    /// Realized contacts between two active drones.
+    pub conflicts: usize,
+    /// Mean commanded path length of a planned drone, m.
+    pub mean_path_m: Option<f64>,
+    /// Time of one call of the strategy (prediction + fusion + planning), p50 ms.
+    pub plan_ms_p50: f64,
+    /// Same, p99 ms.
+    pub plan_ms_p99: f64,
+    /// Calls of the strategy.
+    pub responses: usize,
+}
+
+/// One scenario flown by one strategy (a row of `results.csv`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Row {
+    /// Scenario index.
+    pub scenario: usize,
+    /// Its seed.
+    pub seed: u64,
+    /// Its layout.
+    pub layout: Layout,
+    /// Failures scheduled.
+    pub fallen: usize,
+    /// What happened.
+    pub outcome: Outcome,
+}
+
+/// Whether the issue's acceptance holds on this run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Acceptance {
+    /// do-nothing's secondary hits.
+    pub do_nothing_hits: usize,
+    /// rrt-dag-learned's.
+    pub learned_hits: usize,
+    /// rrt-dag-oracle's.
+    pub oracle_hits: usize,
+    /// learned ≤ 10 % of do-nothing.
+    pub within_10_percent_of_do_nothing: bool,
+    /// learned ≤ oracle + 2 % of do-nothing.
+    pub within_oracle_plus_2_percent: bool,
+    /// Every learned plan valid and collision-free, no active–active conflict.
+    pub learned_all_valid_no_conflicts: bool,
+}
+
+/// The report. JSON: `{"drones", "scenarios", "seed", "fallen", "layouts",
+/// "strategies": [StrategySummary…], "acceptance"}`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    /// Drones in the show.
+    pub drones: usize,
+    /// Scenarios.
+    pub scenarios: usize,
+    /// Seed.
+    pub seed: u64,
+    /// Range of failing drones.
+    pub fallen: [usize; 2],
+    /// Layouts.
+    pub layouts: Layouts,
+    /// Per strategy.
+    pub strategies: Vec<StrategySummary>,
+    /// The acceptance check (when do-nothing, learned and oracle all ran).
+    pub acceptance: Option<Acceptance>,
+    /// Every row (not in the JSON: it is `results.csv`).
+    #[serde(skip)]
+    pub rows: Vec<Row>,
+}
+
+/// FNV-style mix of the run seed and the scenario index.
+fn scenario_seed(seed: u64, k: usize) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64 ^ seed;
+    h = (h ^ k as u64).wrapping_mul(0x100_0000_01b3);
+    h ^ (h >> 31)
+}
+
+/// The `k`-th scenario of a run and its layout.
+pub fn scenario(show: &Arc<Show>, run: &RunParams, k: usize) -> Result<(Scenario, Layout), EvalError> {
+    let seed = scenario_seed(run.seed, k);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (lo, hi) = run.fallen;
+    let fallen = rng.random_range(lo..=hi);
+    let layout = match run.layouts {
+        Layouts::Clustered => Layout::Clustered,
+        Layouts::Uniform => Layout::Uniform,
+        Layouts::Mixed if k.is_multiple_of(2) => Layout::Clustered,
+        Layouts::Mixed => Layout::Uniform,
+    };
+    let params = ScenarioParams {
+        fallen,
+        layout,
+        ..ScenarioParams::default()
+    };
+    Ok((Scenario::random(show.clone(), &params, seed)?, layout))
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+/// Flies every scenario with every strategy; `progress` is told after each flight.
+pub fn run(
+    show: Arc<Show>,
+    cfg: &Config,
+    run: &RunParams,
+    progress: &indicatif::ProgressBar,
+) -> Result<Report, EvalError> {
+    let (lo, hi) = run.fallen;
+    if lo == 0 || lo > hi || hi > show.drones().len() {
+        return Err(EvalError::Args(format!(
+            "--fallen {lo}-{hi}: need 1 ≤ lo ≤ hi ≤ {} (the show's drones)",
+            show.drones().len()
+        )));
+    }
+    if run.scenarios == 0 {
+        return Err(EvalError::Args("--scenarios must be at least 1".into()));
+    }
+    let params = StrategyParams::from_config(cfg);
+    let mut built = run
+        .strategies
+        .iter()
+        .map(|n| strategies::build(n, &params))
+        .collect::<Result<Vec<_>, _>>()?;
+    let eval = EvalConfig {
+        grid: cfg.grid,
+        body: cfg.drone,
+        ..EvalConfig::default()
+    };
+    let mut rows = Vec::new();
+    for k in 0..run.scenarios {
+        let (sc, layout) = scenario(&show, run, k)?;
+        for s in built.iter_mut() {
+            progress.set_message(format!("scenario {k}: {}", s.name()));
+            let outcome = evaluate::<std::io::Sink>(&sc, s.as_mut(), &eval, None)?;
+            rows.push(Row {
+                scenario: k,
+                seed: sc.seed,
+                layout,
+                fallen: sc.failures.len(),
+                outcome,
+            });
+            progress.inc(1);
+        }
+    }
+    Ok(summarize(&show, run, rows))
+}
+
+fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {
+    let mut out: Vec<StrategySummary> = run
+        .strategies
+        .iter()
+        .map(|name| {
+            let mine: Vec<&Outcome> = rows
+                .iter()
+                .filter(|r| &r.outcome.strategy == name)
+                .map(|r| &r.outcome)
+                .collect();
+            let rate = |f: &dyn Fn(&Outcome) -> Option<bool>| {
+                let v: Vec<bool> = mine.iter().filter_map(|o| f(o)).collect();
+                (!v.is_empty()).then(|| v.iter().filter(|b| **b).count() as f64 / v.len() as f64)
+            };
+            let mut ms: Vec<f64> = mine.iter().flat_map(|o| o.response_ms.iter().copied()).collect();
+            ms.sort_by(f64::total_cmp);
+            let paths: Vec<f64> = mine.iter().flat_map(|o| o.path_m.iter().copied()).collect();
+            let expected: Vec<f64> = mine.iter().filter_map(|o| o.expected_hits).collect();
+            StrategySummary {
+                strategy: name.clone(),
+                scenarios: mine.len(),
+                secondary_hits: mine.iter().map(|o| o.secondary_hits).sum(),
+                cascades: mine.iter().map(|o| o.cascade_failures).sum(),
+                hits_vs_do_nothing: None,
+                expected_hits: (!expected.is_empty()).then(|| expected.iter().sum()),
+                valid_rate: rate(&|o| o.plan_valid),
+                collision_free_rate: rate(&|o| o.plan_collision_free),
+                conflicts: mine.iter().map(|o| o.active_conflicts).sum(),
+                mean_path_m: (!paths.is_empty()).then(|| paths.iter().sum::<f64>() / paths.len() as f64),
+                plan_ms_p50: percentile(&ms, 0.5),
+                plan_ms_p99: percentile(&ms, 0.99),
+                responses: ms.len(),
+            }
+        })
+        .collect();
+    let hits_of = |out: &[StrategySummary], name: &str| {
+        out.iter().find(|s| s.strategy == name).map(|s| s.secondary_hits)
+    };
+    if let Some(base) = hits_of(&out, "do-nothing").filter(|h| *h > 0) {
+        for s in &mut out {
+            s.hits_vs_do_nothing = Some(s.secondary_hits as f64 / base as f64);
+        }
+    }
+    let hits = |name: &str| hits_of(&out, name);
+    let acceptance = match (
+        hits("do-nothing"),
+        hits("rrt-dag-learned"),
+        hits("rrt-dag-oracle"),
+    ) {
+        (Some(d), Some(l), Some(o)) => {
+            let learned = out.iter().find(|s| s.strategy == "rrt-dag-learned");
+            let clean = learned.is_some_and(|s| {
+                s.valid_rate.unwrap_or(1.0) == 1.0
+                    && s.collision_free_rate.unwrap_or(1.0) == 1.0
+                    && s.conflicts == 0
+            });
+            Some(Acceptance {
+                do_nothing_hits: d,
+                learned_hits: l,
+                oracle_hits: o,
+                within_10_percent_of_do_nothing: l as f64 <= 0.10 * d as f64,
+                within_oracle_plus_2_percent: l as f64 <= o as f64 + 0.02 * d as f64,
+                learned_all_valid_no_conflicts: clean,
+            })
+        }
+        _ => None,
+    };
+    Report {
+        drones: show.drones().len(),
+        scenarios: run.scenarios,
+        seed: run.seed,
+        fallen: [run.fallen.0, run.fallen.1],
+        layouts: run.layouts,
+        strategies: out,
+        acceptance,
+        rows,
+    }
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or_else(|| "—".into(), |x| format!("{x:.digits$}"))
+}
+
+impl Report {
+    /// The markdown table (also the readable output).
+    pub fn markdown(&self) -> String {
+        let mut s = format!(
+            "# Strategies: {} scenarios, {} drones, {}–{} failing ({:?} layouts), seed {}\n\n",
+            self.scenarios, self.drones, self.fallen[0], self.fallen[1], self.layouts, self.seed
+        );
+        s.push_str(
+            "| strategy | secondary hits | vs do-nothing | cascades | expected hits | valid | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        );
+        for r in &self.strategies {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} |",
+                r.strategy,
+                r.secondary_hits,
+                r.hits_vs_do_nothing
+                    .map_or_else(|| "—".into(), |x| format!("{:.1} %", 100.0 * x)),
+                r.cascades,
+                opt(r.expected_hits, 1),
+                opt(r.valid_rate, 3),
+                opt(r.collision_free_rate, 3),
+                r.conflicts,
+                opt(r.mean_path_m, 1),
+                r.plan_ms_p50,
+                r.plan_ms_p99
+            );
+        }
+        if let Some(a) = &self.acceptance {
+            let mark = |b: bool| if b { "yes" } else { "NO" };
+            let _ = write!(
+                s,
+                "\nAcceptance: rrt-dag-learned {} hits vs do-nothing {} (≤ 10 %: {}), oracle {} (≤ oracle + 2 % of do-nothing: {}); all learned plans valid, collision-free, no active conflicts: {}\n",
+                a.learned_hits,
+                a.do_nothing_hits,
+                mark(a.within_10_percent_of_do_nothing),
+                a.oracle_hits,
+                mark(a.within_oracle_plus_2_percent),
+                mark(a.learned_all_valid_no_conflicts)
+            );
+        }
+        s
+    }
+
+    /// `results.csv`: one row per scenario and strategy.
+    pub fn csv(&self) -> String {
+        let mut s = String::from(
+            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m\n",
+        );
+        let b = |v: Option<bool>| v.map_or(String::new(), |x| x.to_string());
+        for r in &self.rows {
+            let o = &r.outcome;
+            let max_ms = o.response_ms.iter().copied().fold(0.0, f64::max);
+            let path = (!o.path_m.is_empty()).then(|| o.path_m.iter().sum::<f64>() / o.path_m.len() as f64);
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{}",
+                r.scenario,
+                r.seed,
+                match r.layout {
+                    Layout::Clustered => "clustered",
+                    Layout::Uniform => "uniform",
+                },
+                r.fallen,
+                o.strategy,
+                o.detected,
+                o.secondary_hits,
+                o.cascade_failures,
+                o.active_conflicts,
+                o.down,
+                o.planned_drones,
+                o.parked,
+                b(o.plan_collision_free),
+                b(o.plan_valid),
+                o.responses,
+                max_ms,
+                o.expected_hits.map_or(String::new(), |x| format!("{x:.3}")),
+                path.map_or(String::new(), |x| format!("{x:.2}"))
+            );
+        }
+        s
+    }
+
+    /// Writes `results.csv`, `strategies.md` and `strategies.png` into `dir`.
+    pub fn write(&self, dir: &Path) -> Result<(), EvalError> {
+        let w = |path: &Path, detail: String| EvalError::Write {
+            path: path.display().to_string(),
+            detail,
+        };
+        std::fs::create_dir_all(dir).map_err(|e| w(dir, e.to_string()))?;
+        for (name, text) in [("results.csv", self.csv()), ("strategies.md", self.markdown())] {
+            let p = dir.join(name);
+            std::fs::write(&p, text).map_err(|e| w(&p, e.to_string()))?;
+        }
+        let png = dir.join("strategies.png");
+        let names: Vec<String> = self.strategies.iter().map(|s| s.strategy.clone()).collect();
+        let per = |f: &dyn Fn(&StrategySummary) -> f64| self.strategies.iter().map(f).collect::<Vec<f64>>();
+        let k = self.scenarios.max(1) as f64;
+        bars_png(
+            &png,
+            &format!(
+                "Evacuation strategies on {} scenarios ({} drones, {}–{} failing, seed {})",
+                self.scenarios, self.drones, self.fallen[0], self.fallen[1], self.seed
+            ),
+            "strategy",
+            &names,
+            &[
+                BarPanel {
+                    title: "Realized secondary hits per scenario (lower is better)".into(),
+                    y_label: "secondary hits / scenario".into(),
+                    values: per(&|s| s.secondary_hits as f64 / k),
+                },
+                BarPanel {
+                    title: "Cascade failures per scenario".into(),
+                    y_label: "drones knocked out / scenario".into(),
+                    values: per(&|s| s.cascades as f64 / k),
+                },
+                BarPanel {
+                    title: "Planning time per call, p50".into(),
+                    y_label: "ms".into(),
+                    values: per(&|s| s.plan_ms_p50),
+                },
+            ],
+            (1800, 650),
+        )
+        .map_err(|e| w(&png, e.to_string()))?;
+        Ok(())
+    }
+}

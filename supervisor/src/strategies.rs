@@ -1,0 +1,552 @@
+//! The evacuation strategies scored by `showguard eval strategies`.
+//!
+//! Each strategy runs the whole pipeline in process on what the simulated base station
+//! hears (telemetry, detections) and answers with a formation plan the simulated fleet
+//! then flies ([`showguard_sim::evaluate`]):
+//!
+//! | name | occupancy | motion of the drones that must move |
+//! |---|---|---|
+//! | `do-nothing` | — | none: the show goes on ([`showguard_sim::evaluate::DoNothing`]) |
+//! | `hover` | learned | brake at the acceleration limit and hover where they stop |
+//! | `land` | learned | brake, then descend straight down and land |
+//! | `straight-line` | learned | straight line to the nearest free parking cell (no probabilities) |
+//! | `rrt-dag-cv` | constant velocity | RRT-DAG + prioritized merge |
+//! | `rrt-dag-learned` | learned | RRT-DAG + prioritized merge (the product) |
+//! | `rrt-dag-oracle` | ground truth | RRT-DAG + prioritized merge (the upper bound) |
+//!
+//! "Who must move" is the planner's [`who_moves`] on the strategy's own fusion: the
+//! evacuation set (in the hit zone at `t0`) and the detour set (show path enters it).
+//!
+//! Across the calls of one scenario a strategy keeps the rollouts of every fallen drone
+//! (predicted once, when it is first detected) and the plans it already gave; each call
+//! fuses all fallen drones so far and plans against the formation **as commanded** (drones
+//! already sent away are where their plans put them), so a drone parked safely by an
+//! earlier call stays put unless a newer failure threatens it.
+
+use nalgebra::{Point3, Vector3};
+use showguard_fusion::{DroneRollouts, Fusion, FusionParams, fall_occupancy, fuse_parts};
+use showguard_planner::prioritized::RrtDagPlanner;
+use showguard_planner::risk::RiskField;
+use showguard_planner::rrt_dag::RrtDagParams;
+use showguard_planner::straight_line::StraightLine;
+use showguard_planner::{MotionLimits, who_moves};
+use showguard_predictor::baseline::ConstantVelocity;
+use showguard_predictor::learned::Learned;
+use showguard_predictor::{Predictor, RolloutSet, RolloutSpec};
+use showguard_shared::Trajectory;
+use showguard_shared::config::Config;
+use showguard_shared::footprint::Body;
+use showguard_shared::ipc::{IncidentHeader, MAX_FALLEN};
+use showguard_shared::occupancy::Occupancy;
+use showguard_shared::plan::{DronePlan, FormationPlan};
+use showguard_shared::show::{DroneId, Show};
+use showguard_sim::evaluate::{DoNothing, Incident, Response, Strategy, StrategyError};
+use std::collections::BTreeMap;
+
+/// The strategy names of `eval strategies`, in report order.
+pub const NAMES: [&str; 7] = [
+    "do-nothing",
+    "hover",
+    "land",
+    "straight-line",
+    "rrt-dag-cv",
+    "rrt-dag-learned",
+    "rrt-dag-oracle",
+];
+
+/// Errors building a strategy.
+#[derive(Debug, thiserror::Error)]
+pub enum StrategyBuildError {
+    /// A name that is not one of [`NAMES`].
+    #[error("unknown strategy {0:?} (known: {known})", known = NAMES.join(", "))]
+    Unknown(String),
+    /// The learned predictor's weights cannot be loaded.
+    #[error("learned predictor: {0}")]
+    Model(#[from] showguard_predictor::weights::ModelError),
+}
+
+/// Where a strategy's occupancy comes from.
+enum Source {
+    /// A predictor's rollouts from the telemetry.
+    Predicted(Box<dyn Predictor>),
+    /// The ground truth: the future of each fallen drone, flown by a fork of the fleet.
+    Oracle,
+}
+
+/// How the drones that must move, move.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Motion {
+    Hover,
+    Land,
+    StraightLine,
+    RrtDag,
+}
+
+/// The knobs every pipeline strategy shares, from the configuration.
+#[derive(Debug, Clone)]
+pub struct StrategyParams {
+    /// Rollouts per fallen drone.
+    pub rollouts: usize,
+    /// Rollout horizon, steps.
+    pub horizon: usize,
+    /// Radius within which neighbours enter a fallen drone's window, m.
+    pub neighbour_radius: f64,
+    /// Fusion thresholds and parking band.
+    pub fusion: FusionParams,
+    /// The RRT-DAG planner and its merge.
+    pub rrt: RrtDagPlanner,
+    /// The straight-line baseline.
+    pub straight: StraightLine,
+    /// The drone body.
+    pub body: Body,
+}
+
+impl StrategyParams {
+    /// The pipeline's settings (`[pipeline]`, `[planner]`, `[limits]`, `[drone]`).
+    pub fn from_config(cfg: &Config) -> Self {
+        let limits = MotionLimits::from(&cfg.limits);
+        let pc = &cfg.planner;
+        Self {
+            rollouts: cfg.pipeline.rollouts,
+            horizon: (cfg.pipeline.horizon_s / cfg.grid.dt).ceil() as usize,
+            neighbour_radius: cfg.pipeline.neighbour_radius,
+            fusion: FusionParams::default(),
+            rrt: RrtDagPlanner {
+                limits,
+                dag: RrtDagParams {
+                    vertex_budget: pc.vertex_budget,
+                    action_steps: pc.action_steps,
+                    ..RrtDagParams::default()
+                },
+                max_attempts: pc.max_attempts,
+                threads: pc.threads,
+                alpha: pc.alpha,
+                ..RrtDagPlanner::default()
+            },
+            straight: StraightLine {
+                limits,
+                ..StraightLine::default()
+            },
+            body: cfg.drone,
+        }
+    }
+}
+
+/// The strategy called `name` (one of [`NAMES`]).
+pub fn build(name: &str, params: &StrategyParams) -> Result<Box<dyn Strategy>, StrategyBuildError> {
+    let learned =
+        || -> Result<Source, StrategyBuildError> { Ok(Source::Predicted(Box::new(Learned::builtin()?))) };
+    let (motion, source) = match name {
+        "do-nothing" => return Ok(Box::new(DoNothing)),
+        "hover" => (Motion::Hover, learned()?),
+        "land" => (Motion::Land, learned()?),
+        "straight-line" => (Motion::StraightLine, learned()?),
+        "rrt-dag-cv" => (
+            Motion::RrtDag,
+            Source::Predicted(Box::new(ConstantVelocity::default())),
+        ),
+        "rrt-dag-learned" => (Motion::RrtDag, learned()?),
+        "rrt-dag-oracle" => (Motion::RrtDag, Source::Oracle),
+        other => return Err(StrategyBuildError::Unknown(other.to_string())),
+    };
+    let name = NAMES.iter().find(|n| **n == name).copied().unwrap_or("?");
+    Ok(Box::new(PipelineStrategy {
+        name,
+        motion,
+        source,
+        params: params.clone(),
+        seed: 0,
+        occupancy: BTreeMap::new(),
+        commanded: BTreeMap::new(),
+        last: None,
+    }))
+}
+
+/// What one call of a pipeline strategy decided (the newest call is kept for reports).
+#[derive(Debug, Clone)]
+pub struct Decision {
+    /// The fusion of every fallen drone so far.
+    pub fusion: Fusion,
+    /// The drones that had to move.
+    pub movers: usize,
+    /// The plan given.
+    pub plan: FormationPlan,
+}
+
+/// A strategy made of an occupancy source and a motion rule (see the module table).
+pub struct PipelineStrategy {
+    name: &'static str,
+    motion: Motion,
+    source: Source,
+    params: StrategyParams,
+    seed: u64,
+    /// `Pr_v` of every fallen drone so far (from its rollouts when first detected), by
+    /// drone; a drone that has left the stage has an empty one.
+    occupancy: BTreeMap<u32, Occupancy>,
+    /// Plans already given, by drone.
+    commanded: BTreeMap<DroneId, Trajectory>,
+    last: Option<Decision>,
+}
+
+/// FNV-style mix of the scenario seed and the step.
+fn mix(seed: u64, step: u32) -> u64 {
+    let h = (0xcbf2_9ce4_8422_2325u64 ^ seed).wrapping_mul(0x100_0000_01b3) ^ u64::from(step);
+    h.wrapping_mul(0x100_0000_01b3) ^ (h >> 29)
+}
+
+impl PipelineStrategy {
+    /// The newest decision (for reports).
+    pub fn last(&self) -> Option<&Decision> {
+        self.last.as_ref()
+    }
+
+    /// Rollouts for the newly detected drones.
+    fn predict(
+        &mut self,
+        incident: &Incident<'_>,
+        new: &[DroneId],
+    ) -> Result<Vec<RolloutSet>, StrategyError> {
+        match &mut self.source {
+            Source::Predicted(p) => {
+                let mut sets = Vec::new();
+                for chunk in new.chunks(MAX_FALLEN) {
+                    let windows = showguard_telemetry::incident_windows(
+                        incident.telemetry,
+                        chunk,
+                        self.params.neighbour_radius,
+                        8,
+                    );
+                    let mut h = IncidentHeader {
+                        n_fallen: chunk.len() as u32,
+                        t0_step: incident.step,
+                        ..IncidentHeader::default()
+                    };
+                    for (i, d) in chunk.iter().enumerate() {
+                        h.fallen[i] = d.0;
+                    }
+                    let inputs = showguard_predictor::stage::inputs_of(&h, &windows);
+                    let spec = RolloutSpec {
+                        n: self.params.rollouts,
+                        horizon: self.params.horizon,
+                        dt: incident.show.dt(),
+                        seed: mix(self.seed, incident.step),
+                    };
+                    sets.extend(p.predict(&inputs, &spec)?);
+                }
+                Ok(sets)
+            }
+            Source::Oracle => {
+                // Fly a fork of the fleet on: the fallen drones' true futures.
+                let mut fork = incident.truth.clone();
+                let start = fork.step_index();
+                let mut paths: Vec<Vec<Point3<f64>>> =
+                    new.iter().map(|d| vec![fork.states()[d.0 as usize].p]).collect();
+                for _ in 0..self.params.horizon {
+                    fork.advance();
+                    for (path, d) in paths.iter_mut().zip(new) {
+                        path.push(fork.states()[d.0 as usize].p);
+                    }
+                }
+                Ok(new
+                    .iter()
+                    .zip(paths)
+                    .map(|(d, path)| RolloutSet {
+                        drone: d.0,
+                        start_step: start,
+                        paths: vec![path],
+                    })
+                    .collect())
+            }
+        }
+    }
+
+    /// The show as currently commanded: drones already sent away fly their plans (and
+    /// hold the plan's last point afterwards).
+    fn commanded_show(&self, show: &Show) -> Result<Show, StrategyError> {
+        if self.commanded.is_empty() {
+            return Ok(show.clone());
+        }
+        let end = show.n_steps().saturating_sub(1) as u32;
+        let drones = show
+            .drones()
+            .iter()
+            .map(|d| {
+                let Some(plan) = self.commanded.get(&d.id) else {
+                    return Ok(d.clone());
+                };
+                let from = plan.start_step();
+                let pts = (0..=end)
+                    .map(|s| {
+                        if s < from {
+                            d.trajectory.at_clamped(s)
+                        } else {
+                            plan.at_clamped(s)
+                        }
+                    })
+                    .collect();
+                let mut d = d.clone();
+                d.trajectory = Trajectory::new(0, pts)?;
+                Ok(d)
+            })
+            .collect::<Result<Vec<_>, StrategyError>>()?;
+        Ok(Show::new(show.name(), show.dt(), *show.stage(), drones)?)
+    }
+}
+
+/// A drone at `p` with velocity `v` at step `t0` brakes at the acceleration limit; with
+/// `land_z` it then descends straight down to that height (trapezoidal speed profile
+/// within the vertical limits). The trajectory lasts until `until` (at least until it
+/// is at rest).
+fn brake_trajectory(
+    p: Point3<f64>,
+    v: Vector3<f64>,
+    t0: u32,
+    until: u32,
+    dt: f64,
+    lim: &MotionLimits,
+    land_z: Option<f64>,
+) -> Result<Trajectory, showguard_shared::trajectory::TrajectoryError> {
+    let a = lim.max_accel.max(1e-6);
+    let speed = v.norm();
+    let tau = speed / a;
+    let dir = if speed > 1e-9 { v / speed } else { Vector3::zeros() };
+    let braked = |t: f64| {
+        let t = t.min(tau);
+        p + v * t - dir * (0.5 * a * t * t)
+    };
+    let stop = braked(tau);
+    // Vertical descent after the stop: accelerate to the vertical limit, cruise, brake.
+    let descent = land_z.map(|z| (stop.z - z).max(0.0));
+    let vmax = lim.max_speed_z.max(1e-6);
+    let down = |s: f64, d: f64| -> f64 {
+        // Distance covered s seconds into a trapezoidal descent of length d.
+        let ta = vmax / a;
+        let (ta, vpk) = if a * ta * ta > d {
+            ((d / a).sqrt(), (d * a).sqrt())
+        } else {
+            (ta, vmax)
+        };
+        let cruise = (d - a * ta * ta) / vpk;
+        if s <= ta {
+            0.5 * a * s * s
+        } else if s <= ta + cruise {
+            0.5 * a * ta * ta + vpk * (s - ta)
+        } else {
+            let r = (2.0 * ta + cruise - s).max(0.0);
+            d - 0.5 * a * r * r
+        }
+    };
+    let descent_time = descent.map_or(0.0, |d| {
+        if d <= 0.0 {
+            0.0
+        } else {
+            let ta = (vmax / a).min((d / a).sqrt());
+            let vpk = (a * ta).min(vmax);
+            2.0 * ta + (d - a * ta * ta).max(0.0) / vpk
+        }
+    });
+    let total = tau + descent_time;
+    let last = until.max(t0 + (total / dt).ceil() as u32 + 1);
+    let pts = (t0..=last)
+        .map(|s| {
+            let t = f64::from(s - t0) * dt;
+            let mut q = braked(t);
+            if let Some(d) = descent
+                && t > tau
+            {
+                q.z = stop.z - down(t - tau, d).min(d);
+            }
+            q
+        })
+        .collect();
+    Trajectory::new(t0, pts)
+}
+
+impl Strategy for PipelineStrategy {
+    fn name(&self) -> &str {
+        self.name
+    }
+
+    fn reset(&mut self, seed: u64) {
+        self.seed = seed;
+        self.occupancy.clear();
+        self.commanded.clear();
+        self.last = None;
+    }
+
+    fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
+        let new: Vec<DroneId> = incident
+            .detected
+            .iter()
+            .copied()
+            .filter(|d| !self.occupancy.contains_key(&d.0))
+            .collect();
+        let grid = incident.grid;
+        let t0 = incident.step;
+        let started = std::time::Instant::now();
+        let sets = if new.is_empty() {
+            Vec::new()
+        } else {
+            self.predict(incident, &new)?
+        };
+        let body = &self.params.body;
+        let predicted = started.elapsed();
+        for mut set in sets {
+            // Below the ground is on the ground (noisy telemetry of a landed drone); a
+            // rollout that starts off the stage adds no risk to it.
+            let floor = grid.stage().min().z;
+            for path in &mut set.paths {
+                path.iter_mut().for_each(|p| p.z = p.z.max(floor));
+            }
+            set.paths
+                .retain(|path| path.first().is_some_and(|p| grid.stage().contains(p)));
+            let occ = if set.paths.is_empty() {
+                Occupancy::default()
+            } else {
+                let r = DroneRollouts {
+                    drone: set.drone,
+                    start_step: set.start_step,
+                    paths: &set.paths,
+                };
+                fall_occupancy(grid, body, &r)?
+            };
+            self.occupancy.insert(set.drone, occ);
+        }
+        // Tiles before t0 are history: no plan from t0 on can meet them. Drop them from the
+        // kept occupancies (which shrinks the work of every later call).
+        for occ in self.occupancy.values_mut() {
+            if occ.iter().any(|(t, _)| grid.split_tile_key(t).1 < t0) {
+                let mut kept = Occupancy::new();
+                for (t, p) in occ.iter().filter(|(t, _)| grid.split_tile_key(*t).1 >= t0) {
+                    // The probabilities come from a valid occupancy.
+                    let _ = kept.set(t, p);
+                }
+                *occ = kept;
+            }
+        }
+        let parts = self.occupancy.iter().map(|(d, o)| (*d, o.clone())).collect();
+        let fusion = fuse_parts(grid, t0, parts, &self.params.fusion);
+        let fused = started.elapsed();
+        // A drone already commanded away is no longer flying its show: plan around the
+        // formation as commanded.
+        let show = self.commanded_show(incident.show)?;
+        let failed = incident.detected;
+        let seed = mix(self.seed, t0);
+        let (plan, hit, movers) = match self.motion {
+            Motion::RrtDag | Motion::StraightLine => {
+                let out = if self.motion == Motion::RrtDag {
+                    self.params.rrt.plan(&show, grid, body, &fusion, failed, seed)?
+                } else {
+                    self.params.straight.plan(&show, grid, body, &fusion, failed)?
+                };
+                if let Err(c) = &out.collision {
+                    tracing::warn!(
+                        strategy = self.name,
+                        step = t0,
+                        t_end = fusion.t_end,
+                        "planner: not collision-free: {c}"
+                    );
+                }
+                tracing::debug!(
+                    strategy = self.name,
+                    t0,
+                    t_end = fusion.t_end,
+                    plan_end = out.plan.plans.iter().map(|p| p.trajectory.end_step()).max(),
+                    unplaced = out.unplaced.len(),
+                    "planned"
+                );
+                let hit = out.psafe.iter().map(|&(d, p)| (d, 1.0 - p)).collect();
+                (out.plan, hit, out.movers.len())
+            }
+            Motion::Hover | Motion::Land => {
+                let movers = who_moves(&show, grid, body, &fusion, failed);
+                let risk = RiskField::new(grid, body, &fusion.combined);
+                let dt = incident.show.dt();
+                let lim = &self.params.rrt.limits;
+                let ground = incident.show.stage().min().z + body.radius;
+                let mut plans = Vec::new();
+                let mut hit = Vec::new();
+                for &(id, _) in &movers {
+                    let Some(d) = show.drone(id) else { continue };
+                    let p = d.trajectory.at_clamped(t0);
+                    let v = d.trajectory.velocity(t0, dt);
+                    let land = (self.motion == Motion::Land).then_some(ground);
+                    let traj = brake_trajectory(p, v, t0, fusion.t_end, dt, lim, land)?;
+                    hit.push((id, 1.0 - (-risk.trajectory_cost(&traj, t0)).exp()));
+                    plans.push(DronePlan {
+                        drone: id,
+                        trajectory: traj,
+                    });
+                }
+                (FormationPlan { plans }, hit, movers.len())
+            }
+        };
+        tracing::debug!(
+            strategy = self.name,
+            step = t0,
+            new = new.len(),
+            fallen = failed.len(),
+            movers,
+            predict_ms = predicted.as_secs_f64() * 1e3,
+            fuse_ms = (fused - predicted).as_secs_f64() * 1e3,
+            plan_ms = (started.elapsed() - fused).as_secs_f64() * 1e3,
+            "strategy answered"
+        );
+        for p in &plan.plans {
+            self.commanded.insert(p.drone, p.trajectory.clone());
+        }
+        self.last = Some(Decision {
+            fusion,
+            movers,
+            plan: plan.clone(),
+        });
+        Ok(Response {
+            plan: Some(plan),
+            hit_probability: hit,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn braking_stays_within_the_limits_and_comes_to_rest() {
+        let lim = MotionLimits::default();
+        let dt = 0.1;
+        let v = Vector3::new(6.0, -3.0, 1.5);
+        let t = brake_trajectory(Point3::new(0.0, 0.0, 50.0), v, 100, 120, dt, &lim, None).unwrap();
+        let pts = t.points();
+        let vel: Vec<Vector3<f64>> = pts.windows(2).map(|w| (w[1] - w[0]) / dt).collect();
+        assert!((vel[0] - v).norm() < lim.max_accel * dt + 1e-9);
+        for w in vel.windows(2) {
+            assert!(((w[1] - w[0]) / dt).norm() <= lim.max_accel + 1e-6);
+        }
+        assert!(vel.last().unwrap().norm() < 1e-9, "at rest at the end");
+        assert!(t.end_step() >= 120);
+    }
+
+    #[test]
+    fn landing_descends_to_the_ground_within_the_vertical_limit() {
+        let lim = MotionLimits::default();
+        let dt = 0.1;
+        let t = brake_trajectory(
+            Point3::new(0.0, 0.0, 40.0),
+            Vector3::new(2.0, 0.0, 0.0),
+            0,
+            10,
+            dt,
+            &lim,
+            Some(0.3),
+        )
+        .unwrap();
+        let last = *t.points().last().unwrap();
+        assert!((last.z - 0.3).abs() < 1e-6, "landed at {}", last.z);
+        for w in t.points().windows(2) {
+            assert!(((w[1].z - w[0].z) / dt).abs() <= lim.max_speed_z + 1e-6);
+        }
+        // 39.7 m at ≤ 2 m/s takes at least 19.85 s.
+        assert!(f64::from(t.end_step()) * dt >= 19.85);
+    }
+}
