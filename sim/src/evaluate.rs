@@ -47,6 +47,21 @@ pub struct Response {
     /// (`1 − Psafe` of its plan under the strategy's occupancy); a later response
     /// replaces a drone's earlier estimate.
     pub hit_probability: Vec<(DroneId, f64)>,
+    /// The incident's end as the strategy sees it (its fusion's `t_end`): from this step
+    /// on, when no detection is pending, the evaluation asks it to [`recover`](Strategy::recover).
+    pub t_end: Option<u32>,
+}
+
+/// A strategy's recovery: hidden drones (spares, parked drones) that take over vacant
+/// show slots.
+#[derive(Debug, Clone, Default)]
+pub struct Recovery {
+    /// Plans of the drones that move (transit, then the slot's show trajectory).
+    pub plan: FormationPlan,
+    /// The vacant slots the strategy counted.
+    pub vacancies: Vec<DroneId>,
+    /// `(slot, drone, rendezvous step)` of every filled slot.
+    pub assignments: Vec<(DroneId, DroneId, u32)>,
 }
 
 /// Why a strategy could not answer (its own error, boxed: strategies live in other crates).
@@ -61,6 +76,11 @@ pub trait Strategy {
     /// Called when new failures have been detected (at most every
     /// [`EvalConfig::replan_interval`]).
     fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError>;
+    /// Called once the incident is over (the newest response's `t_end` has passed and no
+    /// detection is pending). The default is "no recovery": the show goes on with holes.
+    fn recover(&mut self, _incident: &Incident<'_>) -> Result<Option<Recovery>, StrategyError> {
+        Ok(None)
+    }
 }
 
 /// The first baseline: the show just goes on.
@@ -107,7 +127,7 @@ impl Default for EvalConfig {
             lead_in: 3.0,
             tail: 5.0,
             history: 30,
-            replan_interval: 0.5,
+            replan_interval: 1.0,
         }
     }
 }
@@ -118,7 +138,7 @@ impl Default for EvalConfig {
 /// `secondary_hits`, `cascade_failures`, `active_conflicts`, `down`, `planned_drones`,
 /// `parked`, `plan_collision_free`, `plan_valid`, `compute_time_s`, `t_first_onset_s`,
 /// `t_last_down_s`, `t_end_s`, `responses`, `response_ms`, `expected_hits`, `path_m`,
-/// `hits`.
+/// `vacancies`, `refilled`, `recovery_collision_free`, `recovery_s`, `hits`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Outcome {
     /// Strategy name.
@@ -139,7 +159,8 @@ pub struct Outcome {
     pub down: usize,
     /// Drones that received a plan.
     pub planned_drones: usize,
-    /// Planned drones at their plan's final point (within 1 m, still active) at the end.
+    /// Planned drones at their plan's final point (within 1 m, still active) when the plan
+    /// ends (the incident's `t_end`).
     pub parked: usize,
     /// Whether every plan the strategy returned passed `check_collision_free` (`None`
     /// without plans).
@@ -164,6 +185,17 @@ pub struct Outcome {
     /// Length of each planned drone's commanded path (what it was told to fly from its
     /// first plan on, each plan up to the step a newer one replaced it), m.
     pub path_m: Vec<f64>,
+    /// Vacant show slots after the incident (fallen and parked visible drones, or the
+    /// strategy's own count when it recovers).
+    pub vacancies: usize,
+    /// Slots refilled: the assigned drone is active and on the slot's show position
+    /// (within 1.5 m) at the end.
+    pub refilled: usize,
+    /// Whether the recovery plan was collision-free with the whole formation (`None`
+    /// without recovery).
+    pub recovery_collision_free: Option<bool>,
+    /// Time from the incident's `t_end` until the last slot is refilled, s.
+    pub recovery_s: Option<f64>,
     /// Every secondary hit.
     pub hits: Vec<Contact>,
 }
@@ -259,8 +291,17 @@ pub fn evaluate<W: Write>(
         response_ms: Vec::new(),
         expected_hits: None,
         path_m: Vec::new(),
+        vacancies: 0,
+        refilled: 0,
+        recovery_collision_free: None,
+        recovery_s: None,
         hits: Vec::new(),
     };
+    let mut recover_at: Option<u32> = None;
+    let mut recovered_at: Option<u32> = None;
+    let mut recovery: Option<Recovery> = None;
+    // Per planned drone: the step its plan ends (parked by then) and whether it was.
+    let mut parked_at: std::collections::BTreeMap<DroneId, (u32, bool)> = std::collections::BTreeMap::new();
     let mut planned: Vec<(DroneId, nalgebra::Point3<f64>)> = Vec::new();
     // Per planned drone: its current plan and the length already flown on earlier ones.
     let mut commanded: std::collections::BTreeMap<DroneId, (showguard_shared::Trajectory, f64)> =
@@ -277,6 +318,23 @@ pub fn evaluate<W: Write>(
         let ev = fleet.advance();
         out.secondary_hits += ev.secondary_hits.len();
         out.active_conflicts += ev.active_conflicts.len();
+        for c in &ev.active_conflicts {
+            let state = |d: DroneId| {
+                commanded.get(&d).map_or("show".to_string(), |(t, _)| {
+                    format!("plan {}..{}", t.start_step(), t.end_step())
+                })
+            };
+            tracing::debug!(
+                strategy = strategy.name(),
+                step = fleet.step_index(),
+                a = c.a.0,
+                b = c.b.0,
+                a_on = state(c.a),
+                b_on = state(c.b),
+                distance = c.distance,
+                "active-active conflict"
+            );
+        }
         out.cascade_failures += ev
             .failed
             .iter()
@@ -314,6 +372,9 @@ pub fn evaluate<W: Write>(
             out.responses += 1;
             out.response_ms.push(elapsed * 1e3);
             hit_probability.extend(response.hit_probability);
+            if let Some(t) = response.t_end {
+                recover_at = Some(recover_at.map_or(t, |r| r.max(t)));
+            }
             if let Some(plan) = response.plan {
                 let movers = plan.plans.iter().map(|p| p.drone).collect();
                 let check = with_formation(&plan, &fleet, &commanded, &detected)
@@ -340,6 +401,7 @@ pub fn evaluate<W: Write>(
                         .unwrap_or(&fleet.states()[p.drone.0 as usize].p);
                     planned.retain(|(d, _)| *d != p.drone);
                     planned.push((p.drone, end));
+                    parked_at.insert(p.drone, (p.trajectory.end_step(), false));
                     let start = p.trajectory.start_step();
                     let flown = commanded.get(&p.drone).map_or(0.0, |(old, before)| {
                         before + path_length(old, old.start_step(), start)
@@ -347,6 +409,67 @@ pub fn evaluate<W: Write>(
                     commanded.insert(p.drone, (p.trajectory.clone(), flown));
                     fleet.set_plan(p.drone, p.trajectory);
                 }
+            }
+        }
+        // Evacuees and detoured drones are judged parked where their plan ends.
+        let now = fleet.step_index();
+        for (d, end) in &planned {
+            if let Some((at, ok)) = parked_at.get_mut(d)
+                && *at == now
+            {
+                let i = d.0 as usize;
+                *ok =
+                    matches!(fleet.status()[i], Status::Active) && (fleet.states()[i].p - end).norm() <= 1.0;
+            }
+        }
+        if let Some(t) = recover_at
+            && now >= t
+            && pending.is_empty()
+            && recovered_at.is_none_or(|r| r < t)
+        {
+            recovered_at = Some(t);
+            let incident = Incident {
+                show,
+                grid: &grid,
+                step: now,
+                telemetry: &frames,
+                newly_detected: &[],
+                detected: &detected,
+                truth: &fleet,
+            };
+            let rec = strategy.recover(&incident).map_err(|e| {
+                crate::SimError::Strategy(format!("{} recovery at step {now}: {e}", strategy.name()))
+            })?;
+            if out.path_m.is_empty() {
+                // Evacuation paths end where recovery begins.
+                out.path_m = commanded
+                    .values()
+                    .map(|(t, before)| before + path_length(t, t.start_step(), now + 1))
+                    .collect();
+            }
+            if let Some(rec) = rec {
+                let movers = rec.plan.plans.iter().map(|p| p.drone).collect();
+                let check = with_formation(&rec.plan, &fleet, &commanded, &detected)
+                    .check_collision_free_for(&grid, &cfg.body, &movers);
+                if let Err(c) = &check {
+                    tracing::warn!(
+                        strategy = strategy.name(),
+                        step = now,
+                        "recovery is not collision-free: {c}"
+                    );
+                }
+                out.recovery_collision_free =
+                    Some(out.recovery_collision_free.unwrap_or(true) && check.is_ok());
+                let back = rec.assignments.iter().map(|a| a.2).max().unwrap_or(now);
+                plans_until = plans_until.max(back + (2.0 / show.dt()).ceil() as u32);
+                for p in &rec.plan.plans {
+                    let flown = commanded.get(&p.drone).map_or(0.0, |(old, before)| {
+                        before + path_length(old, old.start_step(), now)
+                    });
+                    commanded.insert(p.drone, (p.trajectory.clone(), flown));
+                    fleet.set_plan(p.drone, p.trajectory.clone());
+                }
+                recovery = Some(rec);
             }
         }
         if let Some(tr) = trace.as_deref_mut() {
@@ -384,33 +507,64 @@ pub fn evaluate<W: Write>(
     // after its plan) is a failed drone, not a plan that did not park.
     planned.retain(|(d, _)| !scenario.failures.iter().any(|f| f.drone == *d));
     out.planned_drones = planned.len();
-    for (d, end) in &planned {
-        let i = d.0 as usize;
-        let off = (fleet.states()[i].p - end).norm();
-        if off > 1.0 || !matches!(fleet.status()[i], Status::Active) {
+    let end_step = fleet.step_index();
+    match &recovery {
+        Some(rec) => {
+            out.vacancies = rec.vacancies.len();
+            out.refilled = rec
+                .assignments
+                .iter()
+                .filter(|(slot, d, _)| {
+                    let i = d.0 as usize;
+                    matches!(fleet.status()[i], Status::Active)
+                        && (fleet.states()[i].p
+                            - show.drones()[slot.0 as usize].trajectory.at_clamped(end_step))
+                        .norm()
+                            <= 1.5
+                })
+                .count();
+            let t_end = recover_at.unwrap_or(end_step);
+            out.recovery_s = rec
+                .assignments
+                .iter()
+                .map(|a| f64::from(a.2.saturating_sub(t_end)) * show.dt())
+                .fold(None, |m: Option<f64>, t| Some(m.map_or(t, |m| m.max(t))));
+        }
+        None => {
+            // No recovery: every fallen or moved visible drone leaves a hole.
+            out.vacancies = show
+                .drones()
+                .iter()
+                .filter(|d| {
+                    !d.hidden
+                        && (!matches!(fleet.status()[d.id.0 as usize], Status::Active)
+                            || commanded.contains_key(&d.id))
+                })
+                .count();
+        }
+    }
+    for (d, _) in &planned {
+        if !parked_at.get(d).is_some_and(|(_, ok)| *ok) {
             tracing::debug!(
                 strategy = strategy.name(),
                 drone = d.0,
-                off_m = off,
-                status = ?fleet.status()[i],
-                "planned drone not parked at the end"
+                "planned drone not parked when its plan ended"
             );
         }
     }
     out.parked = planned
         .iter()
-        .filter(|(d, end)| {
-            let i = d.0 as usize;
-            matches!(fleet.status()[i], Status::Active) && (fleet.states()[i].p - end).norm() <= 1.0
-        })
+        .filter(|(d, _)| parked_at.get(d).is_some_and(|(_, ok)| *ok))
         .count();
     out.plan_valid = out
         .plan_collision_free
         .map(|ok| ok && out.parked == out.planned_drones);
-    out.path_m = commanded
-        .values()
-        .map(|(t, before)| before + path_length(t, t.start_step(), t.end_step() + 1))
-        .collect();
+    if recovered_at.is_none() {
+        out.path_m = commanded
+            .values()
+            .map(|(t, before)| before + path_length(t, t.start_step(), t.end_step() + 1))
+            .collect();
+    }
     out.expected_hits = (!hit_probability.is_empty()).then(|| hit_probability.values().sum());
     Ok(out)
 }

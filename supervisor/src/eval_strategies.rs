@@ -74,7 +74,8 @@ pub struct RunParams {
 /// Per strategy, summed over the scenarios. JSON keys (stable): `strategy`, `scenarios`,
 /// `secondary_hits`, `cascades`, `hits_vs_do_nothing`, `expected_hits`, `valid_rate`,
 /// `collision_free_rate`, `conflicts`, `mean_path_m`, `plan_ms_p50`, `plan_ms_p99`,
-/// `responses`.
+/// `responses`, `vacancies_refilled_rate`, `recovery_collision_free_rate`,
+/// `recovery_s_p50`, `recovery_s_max`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct StrategySummary {
     /// Strategy name.
@@ -105,6 +106,14 @@ pub struct StrategySummary {
     pub plan_ms_p99: f64,
     /// Calls of the strategy.
     pub responses: usize,
+    /// Share of the vacant show slots refilled by recovery (0 without recovery).
+    pub vacancies_refilled_rate: Option<f64>,
+    /// Share of scenarios whose recovery plan was collision-free with the formation.
+    pub recovery_collision_free_rate: Option<f64>,
+    /// Time from `t_end` until the last slot is refilled, p50 over scenarios, s.
+    pub recovery_s_p50: Option<f64>,
+    /// Same, maximum, s.
+    pub recovery_s_max: Option<f64>,
 }
 
 /// One scenario flown by one strategy (a row of `results.csv`).
@@ -262,6 +271,9 @@ fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {
             ms.sort_by(f64::total_cmp);
             let paths: Vec<f64> = mine.iter().flat_map(|o| o.path_m.iter().copied()).collect();
             let expected: Vec<f64> = mine.iter().filter_map(|o| o.expected_hits).collect();
+            let vacancies: usize = mine.iter().map(|o| o.vacancies).sum();
+            let mut rec_s: Vec<f64> = mine.iter().filter_map(|o| o.recovery_s).collect();
+            rec_s.sort_by(f64::total_cmp);
             StrategySummary {
                 strategy: name.clone(),
                 scenarios: mine.len(),
@@ -276,6 +288,11 @@ fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {
                 plan_ms_p50: percentile(&ms, 0.5),
                 plan_ms_p99: percentile(&ms, 0.99),
                 responses: ms.len(),
+                vacancies_refilled_rate: (vacancies > 0)
+                    .then(|| mine.iter().map(|o| o.refilled).sum::<usize>() as f64 / vacancies as f64),
+                recovery_collision_free_rate: rate(&|o| o.recovery_collision_free),
+                recovery_s_p50: (!rec_s.is_empty()).then(|| percentile(&rec_s, 0.5)),
+                recovery_s_max: rec_s.last().copied(),
             }
         })
         .collect();
@@ -335,13 +352,13 @@ impl Report {
             self.scenarios, self.drones, self.fallen[0], self.fallen[1], self.layouts, self.seed
         );
         s.push_str(
-            "| strategy | secondary hits | vs do-nothing | cascades | expected hits | valid | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 |\n\
-             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+            "| strategy | secondary hits | vs do-nothing | cascades | expected hits | valid | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | recovery collision-free | recovery s p50 | recovery s max |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for r in &self.strategies {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} |",
                 r.strategy,
                 r.secondary_hits,
                 r.hits_vs_do_nothing
@@ -353,7 +370,12 @@ impl Report {
                 r.conflicts,
                 opt(r.mean_path_m, 1),
                 r.plan_ms_p50,
-                r.plan_ms_p99
+                r.plan_ms_p99,
+                r.vacancies_refilled_rate
+                    .map_or_else(|| "—".into(), |x| format!("{:.1} %", 100.0 * x)),
+                opt(r.recovery_collision_free_rate, 3),
+                opt(r.recovery_s_p50, 1),
+                opt(r.recovery_s_max, 1)
             );
         }
         if let Some(a) = &self.acceptance {
@@ -375,7 +397,7 @@ impl Report {
     /// `results.csv`: one row per scenario and strategy.
     pub fn csv(&self) -> String {
         let mut s = String::from(
-            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m\n",
+            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m,vacancies,refilled,recovery_collision_free,recovery_s\n",
         );
         let b = |v: Option<bool>| v.map_or(String::new(), |x| x.to_string());
         for r in &self.rows {
@@ -384,7 +406,7 @@ impl Report {
             let path = (!o.path_m.is_empty()).then(|| o.path_m.iter().sum::<f64>() / o.path_m.len() as f64);
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{}",
                 r.scenario,
                 r.seed,
                 match r.layout {
@@ -405,7 +427,11 @@ impl Report {
                 o.responses,
                 max_ms,
                 o.expected_hits.map_or(String::new(), |x| format!("{x:.3}")),
-                path.map_or(String::new(), |x| format!("{x:.2}"))
+                path.map_or(String::new(), |x| format!("{x:.2}")),
+                o.vacancies,
+                o.refilled,
+                b(o.recovery_collision_free),
+                o.recovery_s.map_or(String::new(), |x| format!("{x:.2}"))
             );
         }
         s
@@ -451,7 +477,7 @@ impl Report {
                     values: per(&|s| s.plan_ms_p50),
                 },
             ],
-            (1800, 650),
+            (1400, 1200),
         )
         .map_err(|e| w(&png, e.to_string()))?;
         Ok(())

@@ -188,7 +188,7 @@ pub struct BarPanel {
     pub values: Vec<f64>,
 }
 
-/// Draws one bar chart per panel, side by side, over the same `categories` (x axis,
+/// Draws one bar chart per panel, one above the other, over the same `categories` (x axis,
 /// labelled `x_label`), each bar in its category's palette colour with its value on top.
 pub fn bars_png(
     path: &Path,
@@ -208,7 +208,7 @@ pub fn bars_png(
     let root = root
         .titled(title, (FAMILY, 24).into_font())
         .map_err(|e| err(e.to_string()))?;
-    let areas = root.split_evenly((1, panels.len().max(1)));
+    let areas = root.split_evenly((panels.len().max(1), 1));
     let n = categories.len().max(1);
     for (panel, area) in panels.iter().zip(areas.iter()) {
         let top = panel
@@ -221,7 +221,7 @@ pub fn bars_png(
         let mut chart = ChartBuilder::on(area)
             .caption(&panel.title, (FAMILY, 18).into_font())
             .margin(10)
-            .x_label_area_size(70)
+            .x_label_area_size(50)
             .y_label_area_size(60)
             .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), 0.0f64..top)
             .map_err(|e| err(e.to_string()))?;
@@ -265,7 +265,7 @@ pub fn bars_png(
             chart
                 .draw_series(std::iter::once(Text::new(
                     label,
-                    (x - 0.2, v + top * 0.02),
+                    (x - 0.2, v + top * 0.06),
                     (FAMILY, 13).into_font(),
                 )))
                 .map_err(|e| err(e.to_string()))?;

@@ -40,7 +40,7 @@ use showguard_shared::ipc::{IncidentHeader, MAX_FALLEN};
 use showguard_shared::occupancy::Occupancy;
 use showguard_shared::plan::{DronePlan, FormationPlan};
 use showguard_shared::show::{DroneId, Show};
-use showguard_sim::evaluate::{DoNothing, Incident, Response, Strategy, StrategyError};
+use showguard_sim::evaluate::{DoNothing, Incident, Recovery, Response, Strategy, StrategyError};
 use std::collections::BTreeMap;
 
 /// The strategy names of `eval strategies`, in report order.
@@ -503,7 +503,40 @@ impl Strategy for PipelineStrategy {
         Ok(Response {
             plan: Some(plan),
             hit_probability: hit,
+            t_end: Some(self.last.as_ref().map_or(t0, |d| d.fusion.t_end)),
         })
+    }
+
+    fn recover(&mut self, incident: &Incident<'_>) -> Result<Option<Recovery>, StrategyError> {
+        let show = incident.show;
+        let t_end = incident.step;
+        let Some(frame) = incident.telemetry.back() else {
+            return Ok(None);
+        };
+        let active = |d: DroneId| incident.detected.binary_search(&d).is_err() && !frame.failed[d.0 as usize];
+        // Parked drones: every drone sent away that is still flying (all dark now).
+        let parked: Vec<DroneId> = self.commanded.keys().copied().filter(|d| active(*d)).collect();
+        let vacancies = showguard_recovery::vacancies(show, incident.detected, &parked);
+        let hidden: Vec<(DroneId, Point3<f64>)> = show
+            .drones()
+            .iter()
+            .filter(|d| (d.hidden && active(d.id)) || parked.contains(&d.id))
+            .map(|d| (d.id, frame.poses[d.id.0 as usize].p))
+            .collect();
+        let plan =
+            showguard_recovery::nearest_hidden(show, t_end, &vacancies, &hidden, &self.params.rrt.limits)?;
+        for a in &plan.assignments {
+            self.commanded.insert(a.hidden, a.trajectory.clone());
+        }
+        Ok(Some(Recovery {
+            plan: plan.formation(),
+            vacancies,
+            assignments: plan
+                .assignments
+                .iter()
+                .map(|a| (a.slot, a.hidden, a.rendezvous_step))
+                .collect(),
+        }))
     }
 }
 
