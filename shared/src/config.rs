@@ -152,6 +152,36 @@ pub struct Config {
     pub telemetry: TelemetryConfig,
     /// The planner stage's RRT-DAG and merge.
     pub planner: PlannerConfig,
+    /// The recovery stage's assignment and transits.
+    pub recovery: RecoveryConfig,
+}
+
+/// The recovery stage: which assignment, and the transits' budget.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecoveryConfig {
+    /// `bottleneck` (the product: earliest full recovery), `greedy` (nearest spare, the
+    /// baseline) or `off` (no recovery).
+    pub assigner: String,
+    /// Longest transit to a rendezvous, s.
+    pub max_transit_s: f64,
+    /// How much later than its earliest rendezvous a transit may arrive to avoid a
+    /// conflict, s.
+    pub retime_s: f64,
+    /// Head start of the plan, wall-clock seconds: the plan starts this long after the
+    /// fleet snapshot it is made from (covers planning and transport).
+    pub lead_s: f64,
+}
+
+impl Default for RecoveryConfig {
+    fn default() -> Self {
+        Self {
+            assigner: "bottleneck".into(),
+            max_transit_s: 60.0,
+            retime_s: 3.0,
+            lead_s: 0.3,
+        }
+    }
 }
 
 /// The planner stage: which planner, and the RRT-DAG's budget.
@@ -511,6 +541,33 @@ impl Config {
                 pl.alpha.to_string(),
                 "must be a positive number",
             ));
+        }
+        let rc = &self.recovery;
+        let recovery_bad = |key: &'static str, value: String, reason: &'static str| ConfigError::Invalid {
+            origin: origin.into(),
+            key,
+            value,
+            reason,
+        };
+        if !matches!(rc.assigner.as_str(), "bottleneck" | "greedy" | "off") {
+            return Err(recovery_bad(
+                "recovery.assigner",
+                rc.assigner.clone(),
+                "must be `bottleneck`, `greedy` or `off`",
+            ));
+        }
+        for (key, v) in [
+            ("recovery.max_transit_s", rc.max_transit_s),
+            ("recovery.retime_s", rc.retime_s),
+            ("recovery.lead_s", rc.lead_s),
+        ] {
+            if !(v.is_finite() && (0.0..=3600.0).contains(&v)) {
+                return Err(recovery_bad(
+                    key,
+                    v.to_string(),
+                    "must be between 0 and 3600 seconds",
+                ));
+            }
         }
         if !matches!(p.source.as_str(), "sim" | "mavlink") {
             return Err(ConfigError::Invalid {

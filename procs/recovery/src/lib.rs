@@ -1,22 +1,263 @@
-//! Recovery stage.
+//! Recovery: hidden spares take over the missing drones and the show goes on.
 //!
 //! After `t_end` every fallen drone has landed or left the stage. Recovery brings the
-//! picture back: the show slots of the fallen drones (and of drones still parked) are
-//! **vacancies**; hidden (LED-off) spares and parked drones are the **hidden set**; each
-//! vacancy gets a hidden drone that flies to a rendezvous on the slot's trajectory, lights
-//! up and flies the slot from there on.
+//! picture back:
 //!
-//! [`nearest_hidden`] is the baseline assignment (greedy: each vacancy, in order, takes the
-//! nearest free hidden drone). The bottleneck assignment with rendezvous optimisation and
-//! the collision-free transit merge arrive with the recovery issue.
+//! * **Vacancies** ([`vacancies`]) are the show slots (assigned trajectories from `t_end`
+//!   on) of the fallen drones and of the drones still parked.
+//! * The **hidden set** ([`HiddenDrone`]) is the show's LED-off spares plus the parked
+//!   drones (all parked drones are dark), each with its position and velocity at the
+//!   plan's start and what it flies when it gets no slot (`idle`: its show trajectory, or
+//!   hovering at its parking point).
+//! * **Assignment** ([`assign`]): every pair gets the earliest rendezvous step on the
+//!   slot's future trajectory that a transit within the speed and acceleration limits
+//!   reaches ([`transit`]); [`Assigner::Bottleneck`] fills the most vacancies, then
+//!   minimises the latest rendezvous (the time until the whole picture is back), then the
+//!   total travel (Kuhn–Munkres of the `pathfinding` crate); [`Assigner::Greedy`] is the
+//!   nearest-free-drone baseline. A parked drone returns to its own slot when that is best
+//!   for the whole assignment, not by rule.
+//! * **Merge** ([`plan_recovery`]): transits are fixed one by one, latest rendezvous
+//!   first, against the planner's space-time reservation table
+//!   ([`showguard_planner::reservation::Reservations`]) holding the drones that keep
+//!   flying, the hidden drones that stay idle, the transits already fixed and the slot
+//!   trajectories still to be joined. A conflicting transit is re-timed (a later
+//!   rendezvous on the same slot), then detoured through a waypoint; when nothing fits,
+//!   the pair is forbidden and the vacancy is assigned again in the next round. The final
+//!   plan is verified once more; an assignment still in conflict is dropped, so the
+//!   reported plan is collision-free ([`RecoveryPlan::collision`] says so).
+//! * **LEDs**: a hidden drone is dark in transit and lit from its rendezvous on
+//!   ([`Assignment::lit_from_step`]). On the `recovery` topic (the same `PlanHeader` /
+//!   `PlanPoint` layout as `plan`, which has no LED field) the lit step is implied: a
+//!   drone is lit from the first step from which its plan coincides, sample for sample,
+//!   with a show slot's trajectory to the end ([`lit_from`]); the fleet recovers it with
+//!   the show it flies.
+//!
+//! A slot nobody can reach before the show ends (or within
+//! [`RecoveryParams::max_transit_s`]) is reported unfilled.
 
-use nalgebra::Point3;
-
+pub mod assign;
+pub mod bench;
 pub mod stage;
-use showguard_planner::{MotionLimits, PlanError, straight_move};
+pub mod sweep;
+pub mod transit;
+
+use assign::{Cost, CostTable};
+use nalgebra::{Point3, Vector3};
+use serde::{Deserialize, Serialize};
+use showguard_planner::MotionLimits;
+use showguard_planner::reservation::Reservations;
 use showguard_shared::Trajectory;
-use showguard_shared::plan::{DronePlan, FormationPlan};
+use showguard_shared::footprint::Body;
+use showguard_shared::grid::{Grid, Tile};
+use showguard_shared::plan::{DronePlan, FormationPlan, PlanConflict};
 use showguard_shared::show::{DroneId, Show};
+use std::collections::HashSet;
+use transit::{Leg, Transit, assemble};
+
+/// Errors of recovery planning.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RecoveryError {
+    /// A vacancy names a drone the show does not have.
+    #[error("vacancy {0} is not a drone of the show")]
+    UnknownSlot(DroneId),
+    /// A drone appears twice among the hidden drones.
+    #[error("hidden drone {0} is listed twice")]
+    DuplicateHidden(DroneId),
+    /// The plan starts before `t_end`.
+    #[error("the plan starts at step {start}, before t_end (step {t_end})")]
+    StartBeforeEnd {
+        /// First step of the plan.
+        start: u32,
+        /// End of the incident.
+        t_end: u32,
+    },
+    /// The bench's show or grid cannot be built.
+    #[error("bench setup: {0}")]
+    Setup(String),
+    /// A non-finite input value.
+    #[error("{0} is not finite")]
+    NotFinite(String),
+    /// A planned trajectory that is not valid.
+    #[error("planned trajectory of drone {drone}: {source}")]
+    Trajectory {
+        /// The drone.
+        drone: DroneId,
+        /// What is wrong.
+        source: showguard_shared::trajectory::TrajectoryError,
+    },
+}
+
+/// A drone of the hidden set.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HiddenDrone {
+    /// The drone.
+    pub id: DroneId,
+    /// Position at the plan's start step.
+    pub p: Point3<f64>,
+    /// Velocity at the plan's start step, m/s.
+    pub v: Vector3<f64>,
+    /// For a parked drone, its own show slot (a vacancy); `None` for a spare.
+    pub own_slot: Option<DroneId>,
+    /// What it flies when it gets no slot, from the plan's start on (a spare: its show
+    /// trajectory; a parked drone: hovering at its parking point).
+    pub idle: Trajectory,
+}
+
+/// Everything recovery planning needs.
+#[derive(Debug, Clone)]
+pub struct RecoveryInput<'a> {
+    /// The show (slot trajectories).
+    pub show: &'a Show,
+    /// The grid of the collision checks.
+    pub grid: &'a Grid,
+    /// The drone body.
+    pub body: Body,
+    /// Speed and acceleration limits of the transits.
+    pub limits: MotionLimits,
+    /// End of the incident: every fallen drone is down.
+    pub t_end: u32,
+    /// First step of the recovery plans (`≥ t_end`; later when the plan is made after
+    /// `t_end`).
+    pub start: u32,
+    /// The vacant slots.
+    pub vacancies: Vec<DroneId>,
+    /// The hidden set.
+    pub hidden: Vec<HiddenDrone>,
+    /// Every other drone still in the air, with what it flies from `start` on.
+    pub keep_flying: Vec<DronePlan>,
+}
+
+impl<'a> RecoveryInput<'a> {
+    /// The input of an incident flown as planned: vacancies from `fallen` and `parked`,
+    /// spares where the show has them at `start`, parked drones hovering at their parking
+    /// point, every other visible drone that did not fall flying its show.
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_incident(
+        show: &'a Show,
+        grid: &'a Grid,
+        body: Body,
+        limits: MotionLimits,
+        t_end: u32,
+        start: u32,
+        fallen: &[DroneId],
+        parked: &[(DroneId, Point3<f64>)],
+    ) -> Result<Self, RecoveryError> {
+        let parked_ids: Vec<DroneId> = parked.iter().map(|(d, _)| *d).collect();
+        let vac = vacancies(show, fallen, &parked_ids);
+        let dt = show.dt();
+        let last = show.n_steps().saturating_sub(1) as u32;
+        let mut hidden = Vec::new();
+        let mut keep_flying = Vec::new();
+        for d in show.drones() {
+            if fallen.contains(&d.id) || parked_ids.contains(&d.id) {
+                continue;
+            }
+            let Some(rest) = d
+                .trajectory
+                .window(start.min(d.trajectory.end_step()), d.trajectory.end_step())
+            else {
+                continue;
+            };
+            if d.hidden {
+                hidden.push(HiddenDrone {
+                    id: d.id,
+                    p: d.trajectory.at_clamped(start),
+                    v: d.trajectory.velocity(start.saturating_sub(1), dt),
+                    own_slot: None,
+                    idle: rest,
+                });
+            } else {
+                keep_flying.push(DronePlan {
+                    drone: d.id,
+                    trajectory: rest,
+                });
+            }
+        }
+        for &(id, p) in parked {
+            let len = (last.max(start) - start + 1) as usize;
+            let idle = Trajectory::hover(start, p, len)
+                .map_err(|source| RecoveryError::Trajectory { drone: id, source })?;
+            hidden.push(HiddenDrone {
+                id,
+                p,
+                v: Vector3::zeros(),
+                own_slot: show.drone(id).filter(|d| !d.hidden).map(|d| d.id),
+                idle,
+            });
+        }
+        Ok(Self {
+            show,
+            grid,
+            body,
+            limits,
+            t_end,
+            start,
+            vacancies: vac,
+            hidden,
+            keep_flying,
+        })
+    }
+}
+
+/// How hidden drones are assigned to vacancies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Assigner {
+    /// Most vacancies filled, then the earliest full recovery, then the least travel.
+    #[default]
+    Bottleneck,
+    /// Each vacancy in id order takes the nearest free hidden drone that can reach it.
+    Greedy,
+    /// No recovery: every vacancy stays empty.
+    Off,
+}
+
+impl Assigner {
+    /// The name used in configs and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Bottleneck => "bottleneck",
+            Self::Greedy => "greedy",
+            Self::Off => "off",
+        }
+    }
+
+    /// Parses [`Assigner::name`].
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "bottleneck" => Some(Self::Bottleneck),
+            "greedy" => Some(Self::Greedy),
+            "off" | "none" => Some(Self::Off),
+            _ => None,
+        }
+    }
+}
+
+/// Tuning of recovery planning.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecoveryParams {
+    /// The assignment.
+    pub assigner: Assigner,
+    /// Longest transit considered, s (a rendezvous later than this after the start is
+    /// out of reach).
+    pub max_transit_s: f64,
+    /// How much later than its earliest rendezvous a conflicting transit may arrive, s.
+    pub retime_s: f64,
+    /// Assignment rounds (each re-assigns the vacancies whose transits found no room).
+    pub max_rounds: u32,
+}
+
+impl Default for RecoveryParams {
+    fn default() -> Self {
+        Self {
+            assigner: Assigner::Bottleneck,
+            max_transit_s: 60.0,
+            retime_s: 3.0,
+            max_rounds: 4,
+        }
+    }
+}
 
 /// One vacancy filled by one hidden drone.
 #[derive(Debug, Clone, PartialEq)]
@@ -25,23 +266,84 @@ pub struct Assignment {
     pub slot: DroneId,
     /// The hidden drone that takes it over.
     pub hidden: DroneId,
+    /// Whether the hidden drone is a parked drone going back to its own slot.
+    pub own_slot: bool,
     /// Step at which it joins the slot's trajectory.
     pub rendezvous_step: u32,
-    /// Its plan: transit to the rendezvous, then the slot's trajectory to the show's end.
+    /// First step with its LEDs on (the rendezvous: dark in transit).
+    pub lit_from_step: u32,
+    /// Its plan from the start step: transit, then exactly the slot's samples to the end.
     pub trajectory: Trajectory,
+    /// Transit time, s.
+    pub transit_s: f64,
+    /// Length of the transit, m.
+    pub travel_m: f64,
 }
 
-/// A recovery plan: assignments and the slots nobody can reach before the show ends.
-#[derive(Debug, Clone, PartialEq, Default)]
+/// Figures of a recovery plan.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct RecoveryMetrics {
+    /// Vacancies.
+    pub vacancies: usize,
+    /// Vacancies filled.
+    pub filled: usize,
+    /// `filled / vacancies` (1 when there are none).
+    pub fill_rate: f64,
+    /// Time from `t_end` until the last filled slot is back, s (0 with nothing filled).
+    pub recovery_s: f64,
+    /// Per assignment, time from `t_end` until its slot is back, s (assignment order).
+    pub recovery_s_each: Vec<f64>,
+    /// Longest transit, s.
+    pub max_transit_s: f64,
+    /// Sum of the transits' lengths, m.
+    pub total_travel_m: f64,
+    /// Latest rendezvous of the assignment before the merge, s after `t_end` (what the
+    /// assigner optimised; the merge may delay some arrivals).
+    pub assigned_recovery_s: f64,
+    /// Vacancies the assigner filled before the merge.
+    pub assigned: usize,
+    /// Transits that arrive later than their earliest rendezvous (re-timed or detoured).
+    pub retimed: usize,
+    /// Assignment rounds run.
+    pub rounds: u32,
+}
+
+impl RecoveryMetrics {
+    /// Whether this plan is at least as good as `other`: more vacancies filled, or as many
+    /// and a recovery no later (within `eps` seconds).
+    pub fn no_worse_than(&self, other: &Self, eps: f64) -> bool {
+        self.filled > other.filled
+            || (self.filled == other.filled && self.recovery_s <= other.recovery_s + eps)
+    }
+}
+
+/// A recovery plan.
+#[derive(Debug, Clone, PartialEq)]
 pub struct RecoveryPlan {
+    /// The assigner that made it.
+    pub assigner: Assigner,
+    /// End of the incident.
+    pub t_end: u32,
+    /// First step of the plans.
+    pub start: u32,
     /// Filled vacancies.
     pub assignments: Vec<Assignment>,
     /// Vacancies left empty.
     pub unfilled: Vec<DroneId>,
+    /// New plans of idle parked drones whose hovering would meet a show trajectory later
+    /// (they land, dark); published with the assignments.
+    pub idle_moves: Vec<DronePlan>,
+    /// Collision check of the whole recovery formation: the assigned drones' plans, the
+    /// idle hidden drones and every drone that keeps flying, from the start to the show's
+    /// end.
+    pub collision: Result<(), PlanConflict>,
+    /// Figures.
+    pub metrics: RecoveryMetrics,
 }
 
 impl RecoveryPlan {
-    /// The plans of the assigned hidden drones.
+    /// The plans of the assigned hidden drones and the idle moves (what the recovery topic
+    /// carries).
     pub fn formation(&self) -> FormationPlan {
         FormationPlan {
             plans: self
@@ -51,8 +353,38 @@ impl RecoveryPlan {
                     drone: a.hidden,
                     trajectory: a.trajectory.clone(),
                 })
+                .chain(self.idle_moves.iter().cloned())
                 .collect(),
         }
+    }
+
+    /// The whole formation from the start: the assigned drones, the idle hidden drones
+    /// and the drones that keep flying (for an independent collision check).
+    pub fn merged_formation(&self, input: &RecoveryInput<'_>) -> FormationPlan {
+        let mut f = self.formation();
+        let taken: HashSet<DroneId> = self
+            .assignments
+            .iter()
+            .map(|a| a.hidden)
+            .chain(self.idle_moves.iter().map(|m| m.drone))
+            .collect();
+        f.plans.extend(
+            input
+                .hidden
+                .iter()
+                .filter(|h| !taken.contains(&h.id))
+                .map(|h| DronePlan {
+                    drone: h.id,
+                    trajectory: h.idle.clone(),
+                }),
+        );
+        f.plans.extend(input.keep_flying.iter().cloned());
+        f
+    }
+
+    /// Whether the plan is collision-free and fills every vacancy.
+    pub fn complete(&self) -> bool {
+        self.collision.is_ok() && self.unfilled.is_empty()
     }
 }
 
@@ -70,125 +402,654 @@ pub fn vacancies(show: &Show, fallen: &[DroneId], parked: &[DroneId]) -> Vec<Dro
     v
 }
 
-/// Earliest step at which a drone at `p` (at `t_end`) can meet the slot's trajectory,
-/// flying straight at the horizontal speed limit (vertical limit respected too); `None`
-/// if the show ends first.
-fn rendezvous(show: &Show, slot: DroneId, p: &Point3<f64>, t_end: u32, lim: &MotionLimits) -> Option<u32> {
-    let traj = &show.drone(slot)?.trajectory;
-    let dt = show.dt();
-    (t_end..=traj.end_step()).find(|&s| {
-        let q = traj.at_clamped(s);
-        let d = q - p;
-        let need = (d.xy().norm() / (0.9 * lim.max_speed_xy)).max(d.z.abs() / (0.9 * lim.max_speed_z));
-        // Time to accelerate and brake at the limit, on top of cruising.
-        let ramp = lim.max_speed_xy / lim.max_accel;
-        f64::from(s - t_end) * dt >= need + ramp
+/// The step from which `plan` flies `slot` sample for sample to the plan's end (within
+/// `tol` metres, for plans that went through `f32`), if its last sample is on the slot.
+pub fn lit_from(plan: &Trajectory, slot: &Trajectory, tol: f64) -> Option<u32> {
+    let same = |s: u32| match (plan.at(s), slot.at(s)) {
+        (Some(a), Some(b)) => (a - b).norm() <= tol,
+        _ => false,
+    };
+    let end = plan.end_step();
+    if !same(end) {
+        return None;
+    }
+    let mut s = end;
+    while s > plan.start_step() && same(s - 1) {
+        s -= 1;
+    }
+    Some(s)
+}
+
+/// A pair under consideration: vacancy row, hidden column, the transit and where it
+/// arrives.
+struct Candidate {
+    row: usize,
+    col: usize,
+    rendezvous: u32,
+    earliest: u32,
+    transit: Transit,
+    trajectory: Trajectory,
+}
+
+/// Reserves `traj` over `from..=to` when it is defined there.
+fn reserve(table: &mut Reservations, owner: DroneId, traj: &Trajectory, from: u32, to: u32) {
+    if traj.end_step() >= from && traj.start_step() <= to {
+        table.reserve(owner, traj, from, to);
+    }
+}
+
+/// The first conflict of `traj` over `from..=to` in any of `tables`.
+fn first_conflict(
+    tables: &[&Reservations],
+    me: DroneId,
+    traj: &Trajectory,
+    from: u32,
+    to: u32,
+) -> Option<(u32, DroneId)> {
+    let from = from.max(traj.start_step());
+    let to = to.min(traj.end_step());
+    (from..=to).find_map(|s| {
+        let a = traj.at(s)?;
+        let b = traj.at(s + 1).unwrap_or(a);
+        tables
+            .iter()
+            .find_map(|t| t.conflicts(me, s, &a, &b))
+            .map(|o| (s, o))
     })
 }
 
-/// Greedy nearest-hidden-drone baseline.
-///
-/// `hidden` are the available drones with their position at `t_end`.
-pub fn nearest_hidden(
-    show: &Show,
-    t_end: u32,
-    vacancies: &[DroneId],
-    hidden: &[(DroneId, Point3<f64>)],
-    lim: &MotionLimits,
-) -> Result<RecoveryPlan, PlanError> {
-    let mut free: Vec<(DroneId, Point3<f64>)> = hidden.to_vec();
-    let mut plan = RecoveryPlan::default();
-    for &slot in vacancies {
-        let Some(d) = show.drone(slot) else {
-            plan.unfilled.push(slot);
-            continue;
-        };
-        let target = d.trajectory.at_clamped(t_end);
-        let best = free
+/// Plans the recovery of `input` with `params`.
+pub fn plan_recovery(
+    input: &RecoveryInput<'_>,
+    params: &RecoveryParams,
+) -> Result<RecoveryPlan, RecoveryError> {
+    check_input(input)?;
+    let show = input.show;
+    let dt = show.dt();
+    let start = input.start;
+    let slots: Vec<&Trajectory> = input
+        .vacancies
+        .iter()
+        .map(|&id| {
+            show.drone(id)
+                .map(|d| &d.trajectory)
+                .ok_or(RecoveryError::UnknownSlot(id))
+        })
+        .collect::<Result<_, _>>()?;
+    let max_transit = (params.max_transit_s.max(0.0) / dt).round() as u32;
+    let retime = (params.retime_s.max(0.0) / dt).round() as u32;
+    let legs: Vec<Vec<Leg<'_>>> = slots
+        .iter()
+        .map(|slot| {
+            input
+                .hidden
+                .iter()
+                .map(|h| Leg {
+                    p: h.p,
+                    v: h.v,
+                    slot,
+                    start,
+                })
+                .collect()
+        })
+        .collect();
+    let clock = std::time::Instant::now();
+    let (idles, idle_conflict) = choose_idles(input, &slots)?;
+    tracing::debug!(
+        ms = clock.elapsed().as_secs_f64() * 1e3,
+        "idle plans of the parked drones"
+    );
+    let mut table = cost_table(input, &legs, start.saturating_add(max_transit));
+    tracing::debug!(ms = clock.elapsed().as_secs_f64() * 1e3, "cost table");
+    let (rows, cols) = (table.rows, table.cols);
+    let distance = |r: usize, c: usize| (input.hidden[c].p - slots[r].at_clamped(start)).norm();
+    let assign = |t: &CostTable| match params.assigner {
+        Assigner::Bottleneck => assign::bottleneck(t),
+        Assigner::Greedy => assign::greedy(t, distance),
+        Assigner::Off => Vec::new(),
+    };
+    // Every drone that keeps flying, over the transit window (rebuilt if it grows).
+    let mut accepted: Vec<Candidate> = Vec::new();
+    let mut first_assignment: Option<(usize, Option<u32>)> = None;
+    let mut rounds = 0u32;
+    let mut keep_table: Option<(u32, Reservations)> = None;
+    while rounds < params.max_rounds.max(1) {
+        rounds += 1;
+        // The vacancies and drones still free.
+        let mut t = table.clone();
+        for a in &accepted {
+            for c in 0..cols {
+                t.forbid(a.row, c);
+            }
+            for r in 0..rows {
+                t.forbid(r, a.col);
+            }
+        }
+        let pairs = assign(&t);
+        if first_assignment.is_none() {
+            first_assignment = Some((pairs.len(), assign::latest(&t, &pairs)));
+        }
+        if pairs.is_empty() {
+            break;
+        }
+        let busy: HashSet<usize> = accepted
             .iter()
-            .enumerate()
-            .min_by(|a, b| (a.1.1 - target).norm().total_cmp(&(b.1.1 - target).norm()))
-            .map(|(i, _)| i);
-        let Some(i) = best else {
-            plan.unfilled.push(slot);
-            continue;
+            .map(|a| a.col)
+            .chain(pairs.iter().map(|p| p.1))
+            .collect();
+        // The window in which transits fly.
+        let latest = pairs
+            .iter()
+            .filter_map(|&(r, c)| t.get(r, c))
+            .map(|x| x.step)
+            .max()
+            .unwrap_or(start);
+        let window_end = accepted
+            .iter()
+            .map(|a| a.rendezvous)
+            .max()
+            .unwrap_or(start)
+            .max(latest.saturating_add(retime))
+            .saturating_add(1);
+        if keep_table.as_ref().is_none_or(|(end, _)| *end < window_end) {
+            let mut k = Reservations::new(input.grid, &input.body);
+            for p in &input.keep_flying {
+                reserve(&mut k, p.drone, &p.trajectory, start, window_end);
+            }
+            k.seal();
+            keep_table = Some((window_end, k));
+        }
+        let Some((_, keep)) = keep_table.as_ref() else {
+            break;
         };
-        let (hid, p) = free[i];
-        let Some(meet) = rendezvous(show, slot, &p, t_end, lim) else {
-            plan.unfilled.push(slot);
-            continue;
-        };
-        free.swap_remove(i);
-        let q = d.trajectory.at_clamped(meet);
-        let transit = straight_move(hid, p, q, t_end, meet, show.dt(), lim)?;
-        // Transit up to the step before the rendezvous, then exactly the slot's samples.
-        let mut pts = transit.points()[..((meet - t_end) as usize).min(transit.len())].to_vec();
-        pts.extend((meet..=d.trajectory.end_step()).map(|s| d.trajectory.at_clamped(s)));
-        let trajectory =
-            Trajectory::new(t_end, pts).map_err(|source| PlanError::Trajectory { drone: hid, source })?;
-        plan.assignments.push(Assignment {
-            slot,
-            hidden: hid,
-            rendezvous_step: meet,
-            trajectory,
-        });
+        let mut idle = keep.empty_like();
+        for (c, h) in input.hidden.iter().enumerate() {
+            if !busy.contains(&c) {
+                reserve(&mut idle, h.id, &idles[c], start, window_end);
+            }
+        }
+        idle.seal();
+        let mut fixed = keep.empty_like();
+        for a in &accepted {
+            reserve(
+                &mut fixed,
+                input.hidden[a.col].id,
+                &a.trajectory,
+                start,
+                window_end,
+            );
+        }
+        fixed.seal();
+        // The slots still to be joined, from their earliest rendezvous.
+        let mut pending = keep.empty_like();
+        for &(r, c) in &pairs {
+            if let Some(x) = t.get(r, c) {
+                reserve(&mut pending, input.hidden[c].id, slots[r], x.step, window_end);
+            }
+        }
+        pending.seal();
+        // Latest rendezvous first: the bottleneck keeps its slot time.
+        let mut order: Vec<(usize, usize, u32)> = pairs
+            .iter()
+            .filter_map(|&(r, c)| t.get(r, c).map(|x| (r, c, x.step)))
+            .collect();
+        order.sort_by(|a, b| b.2.cmp(&a.2).then(a.0.cmp(&b.0)));
+        let mut failed = 0usize;
+        for (r, c, earliest) in order {
+            let me = input.hidden[c].id;
+            let tables = [&idle, &fixed, &pending, keep];
+            let found = merge_one(
+                input,
+                &legs[r][c],
+                slots[r],
+                me,
+                earliest,
+                retime,
+                window_end,
+                &tables,
+            )?;
+            match found {
+                Some((rendezvous, transit, trajectory)) => {
+                    reserve(&mut fixed, me, &trajectory, start, window_end);
+                    fixed.seal();
+                    accepted.push(Candidate {
+                        row: r,
+                        col: c,
+                        rendezvous,
+                        earliest,
+                        transit,
+                        trajectory,
+                    });
+                }
+                None => {
+                    tracing::debug!(slot = %input.vacancies[r], hidden = %me, "no conflict-free transit; pair forbidden");
+                    table.forbid(r, c);
+                    failed += 1;
+                }
+            }
+        }
+        if failed == 0 {
+            break;
+        }
     }
+    tracing::debug!(
+        ms = clock.elapsed().as_secs_f64() * 1e3,
+        rounds,
+        "assigned and merged"
+    );
+    // Final check; an assignment still in conflict (with a drone that fell back to idle)
+    // is dropped and its drone goes idle, until none is left in conflict.
+    let keep = keep_table.map(|(end, k)| (end, k));
+    let mut collision = verify(input, &idles, &accepted, keep.as_ref());
+    while let Err((conflict, culprit)) = &collision {
+        let Some(i) = culprit.and_then(|d| accepted.iter().position(|a| input.hidden[a.col].id == d)) else {
+            tracing::warn!("recovery formation not collision-free: {conflict}");
+            break;
+        };
+        let a = accepted.remove(i);
+        tracing::debug!(slot = %input.vacancies[a.row], "assignment dropped in the final check: {conflict}");
+        collision = verify(input, &idles, &accepted, keep.as_ref());
+    }
+    if collision.is_ok()
+        && let Some(c) = idle_conflict
+    {
+        tracing::warn!("an idle parked drone meets a show trajectory: {c}");
+        collision = Err((c, None));
+    }
+    let collision = collision.map_err(|(c, _)| c);
+    tracing::debug!(ms = clock.elapsed().as_secs_f64() * 1e3, "verified");
+    let first = first_assignment.unwrap_or((0, None));
+    let taken: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
+    let idle_moves: Vec<DronePlan> = input
+        .hidden
+        .iter()
+        .zip(&idles)
+        .enumerate()
+        .filter(|(c, (h, idle))| !taken.contains(c) && h.idle != **idle)
+        .map(|(_, (h, idle))| DronePlan {
+            drone: h.id,
+            trajectory: idle.clone(),
+        })
+        .collect();
+    let mut plan = finish(input, params.assigner, accepted, first, rounds, collision);
+    plan.idle_moves = idle_moves;
     Ok(plan)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use showguard_shared::showgen::{GenerateParams, generate};
+/// Rejects inputs the planner cannot work with.
+fn check_input(input: &RecoveryInput<'_>) -> Result<(), RecoveryError> {
+    if input.start < input.t_end {
+        return Err(RecoveryError::StartBeforeEnd {
+            start: input.start,
+            t_end: input.t_end,
+        });
+    }
+    let mut seen = HashSet::new();
+    for h in &input.hidden {
+        if !seen.insert(h.id) {
+            return Err(RecoveryError::DuplicateHidden(h.id));
+        }
+        if !(h.p.coords.iter().all(|x| x.is_finite()) && h.v.iter().all(|x| x.is_finite())) {
+            return Err(RecoveryError::NotFinite(format!(
+                "the state of hidden drone {}",
+                h.id
+            )));
+        }
+    }
+    let l = &input.limits;
+    if ![l.max_speed_xy, l.max_speed_z, l.max_accel]
+        .iter()
+        .all(|x| x.is_finite() && *x > 0.0)
+    {
+        return Err(RecoveryError::NotFinite(
+            "a motion limit (or it is not positive)".into(),
+        ));
+    }
+    Ok(())
+}
 
-    #[test]
-    fn spares_fill_the_vacancies_and_join_the_slot() {
-        let show = generate(&GenerateParams {
-            drones: 60,
-            seed: 2,
-            ..GenerateParams::default()
-        })
-        .unwrap();
-        let t_end = (show.n_steps() / 2) as u32;
-        let fallen = [DroneId(3), DroneId(10)];
-        let vac = vacancies(&show, &fallen, &[]);
-        assert_eq!(vac, fallen);
-        let hidden: Vec<_> = show
-            .drones()
+/// The cost of every (vacancy, hidden) pair, on both cores.
+fn cost_table(input: &RecoveryInput<'_>, legs: &[Vec<Leg<'_>>], last: u32) -> CostTable {
+    let dt = input.show.dt();
+    let (rows, cols) = (legs.len(), input.hidden.len());
+    let row_costs = |r: usize| -> Vec<Option<Cost>> {
+        legs[r]
             .iter()
-            .filter(|d| d.hidden)
-            .map(|d| (d.id, d.trajectory.at_clamped(t_end)))
-            .collect();
-        let lim = MotionLimits::default();
-        let plan = nearest_hidden(&show, t_end, &vac, &hidden, &lim).unwrap();
-        assert_eq!(plan.assignments.len(), 2);
-        assert!(plan.unfilled.is_empty());
-        for a in &plan.assignments {
-            let slot = &show.drone(a.slot).unwrap().trajectory;
-            assert!(show.drone(a.hidden).unwrap().hidden);
-            assert_eq!(a.trajectory.start_step(), t_end);
-            assert_eq!(a.trajectory.end_step(), slot.end_step());
-            // From the rendezvous on it flies the slot exactly.
-            for s in a.rendezvous_step..=slot.end_step() {
-                assert_eq!(a.trajectory.at(s), slot.at(s));
-            }
-            // Transit within the speed limit.
-            for w in a.trajectory.points()[..=(a.rendezvous_step - t_end) as usize].windows(2) {
-                let v = (w[1] - w[0]) / show.dt();
-                assert!(v.xy().norm() <= 8.0 + 1e-6 && v.z.abs() <= 2.0 + 1e-6);
+            .map(|leg| {
+                leg.earliest(last, dt, &input.limits, input.grid)
+                    .map(|(step, travel)| Cost { step, travel })
+            })
+            .collect()
+    };
+    let half = rows / 2;
+    let parallel = std::thread::scope(|s| {
+        let h = s.spawn(|| (half..rows).map(row_costs).collect::<Vec<_>>());
+        let mut a: Vec<Vec<Option<Cost>>> = (0..half).map(row_costs).collect();
+        h.join().map(|b| {
+            a.extend(b);
+            a
+        })
+    });
+    let per_row = parallel.unwrap_or_else(|_| (0..rows).map(row_costs).collect());
+    CostTable {
+        rows,
+        cols,
+        cells: per_row.into_iter().flatten().collect(),
+    }
+}
+
+/// Finds a conflict-free transit of `me` to its slot: the earliest rendezvous, later ones
+/// up to `retime` steps, then detours through waypoints.
+#[allow(clippy::too_many_arguments)]
+fn merge_one(
+    input: &RecoveryInput<'_>,
+    leg: &Leg<'_>,
+    slot: &Trajectory,
+    me: DroneId,
+    earliest: u32,
+    retime: u32,
+    window_end: u32,
+    tables: &[&Reservations],
+) -> Result<Option<(u32, Transit, Trajectory)>, RecoveryError> {
+    let dt = input.show.dt();
+    let lim = &input.limits;
+    let last = earliest.saturating_add(retime).min(slot.end_step());
+    let try_transit = |r: u32, tr: Transit| -> Result<Option<(u32, Transit, Trajectory)>, RecoveryError> {
+        let traj = assemble(me, &tr, input.start, r, slot, dt)?;
+        Ok(
+            first_conflict(tables, me, &traj, input.start, window_end.max(r + 1))
+                .is_none()
+                .then_some((r, tr, traj)),
+        )
+    };
+    for r in earliest..=last {
+        if let Some(tr) = leg.direct(r, dt, lim, input.grid)
+            && let Some(found) = try_transit(r, tr)?
+        {
+            return Ok(Some(found));
+        }
+    }
+    // Detours: through a point beside, above or below the straight line's midpoint.
+    let offsets = [
+        Vector3::new(0.0, 0.0, 3.0),
+        Vector3::new(0.0, 0.0, -3.0),
+        Vector3::new(0.0, 4.0, 0.0),
+        Vector3::new(0.0, -4.0, 0.0),
+        Vector3::new(4.0, 0.0, 0.0),
+        Vector3::new(-4.0, 0.0, 0.0),
+    ];
+    for r in (earliest..=last).step_by(((retime / 3).max(1)) as usize) {
+        let (q, _) = leg.target(r, dt);
+        let mid = leg.p + (q - leg.p) * 0.5;
+        for off in &offsets {
+            if let Some(tr) = leg.via(r, mid + off, dt, lim, input.grid)
+                && let Some(found) = try_transit(r, tr)?
+            {
+                return Ok(Some(found));
             }
         }
     }
+    Ok(None)
+}
 
-    #[test]
-    fn no_hidden_drone_leaves_the_vacancy_unfilled() {
-        let show = generate(&GenerateParams {
-            drones: 20,
-            seed: 1,
-            ..GenerateParams::default()
+/// The idle plan of every hidden drone: its own, except for a parked drone whose
+/// hovering would meet a show trajectory (of the drones that keep flying, the idle spares
+/// or any vacant slot) before the show ends; it lands straight down instead, if that is
+/// clear. Returns the plans and the first conflict no choice avoids.
+#[allow(clippy::type_complexity)]
+fn choose_idles(
+    input: &RecoveryInput<'_>,
+    slots: &[&Trajectory],
+) -> Result<(Vec<Trajectory>, Option<PlanConflict>), RecoveryError> {
+    let mut idles: Vec<Trajectory> = input.hidden.iter().map(|h| h.idle.clone()).collect();
+    let parked: Vec<usize> = (0..input.hidden.len())
+        .filter(|&c| input.hidden[c].own_slot.is_some())
+        .collect();
+    if parked.is_empty() {
+        return Ok((idles, None));
+    }
+    let start = input.start;
+    let end = input
+        .keep_flying
+        .iter()
+        .map(|p| p.trajectory.end_step())
+        .chain(input.hidden.iter().map(|h| h.idle.end_step()))
+        .chain(slots.iter().map(|t| t.end_step()))
+        .max()
+        .unwrap_or(start);
+    let shows = input
+        .keep_flying
+        .iter()
+        .map(|p| (p.drone, &p.trajectory))
+        .chain(
+            input
+                .hidden
+                .iter()
+                .filter(|h| h.own_slot.is_none())
+                .map(|h| (h.id, &h.idle)),
+        )
+        .chain(input.vacancies.iter().zip(slots).map(|(id, t)| (*id, *t)));
+    let index = sweep::SweepIndex::new(input.grid, &input.body, shows, start, end);
+    let mut chosen: Vec<(DroneId, Trajectory)> = Vec::new();
+    let mut unresolved = None;
+    let dt = input.show.dt();
+    let ground = input.grid.stage().min().z + input.body.radius + 0.2;
+    for &c in &parked {
+        let h = &input.hidden[c];
+        let land_to = Point3::new(h.p.x, h.p.y, ground.min(h.p.z));
+        let landing = showguard_planner::straight_move(h.id, h.p, land_to, start, end, dt, &input.limits)
+            .map_err(|e| RecoveryError::Setup(e.to_string()))?;
+        let mut first_hit = None;
+        let mut pick = None;
+        for option in [h.idle.clone(), landing] {
+            let others = sweep::SweepIndex::new(
+                input.grid,
+                &input.body,
+                chosen.iter().map(|(id, t)| (*id, t)),
+                start,
+                end,
+            );
+            let hit = index
+                .first_conflict(h.id, &option)
+                .or_else(|| others.first_conflict(h.id, &option));
+            match hit {
+                None => {
+                    pick = Some(option);
+                    break;
+                }
+                Some(x) => {
+                    first_hit.get_or_insert(x);
+                }
+            }
+        }
+        match pick {
+            Some(t) => idles[c] = t,
+            None => {
+                if let Some((step, other)) = first_hit
+                    && unresolved.is_none()
+                {
+                    let at = h.idle.at_clamped(step);
+                    unresolved = Some(match input.grid.cell_of(&at) {
+                        Ok(cell) => PlanConflict::Collision {
+                            a: other,
+                            b: h.id,
+                            tile: Tile { cell, step },
+                        },
+                        Err(source) => PlanConflict::OutOfStage {
+                            drone: h.id,
+                            step,
+                            source,
+                        },
+                    });
+                }
+            }
+        }
+        chosen.push((h.id, idles[c].clone()));
+    }
+    Ok((idles, unresolved))
+}
+
+/// Checks the recovery formation over the transit window: every assigned plan and every
+/// idle hidden drone against everything else (before the window every plan is checked
+/// long-range by [`choose_idles`]; after it every assigned drone flies a show slot, and
+/// show slots keep apart by construction). Returns the conflict and the assigned drone in
+/// it, if one is.
+fn verify(
+    input: &RecoveryInput<'_>,
+    idles: &[Trajectory],
+    accepted: &[Candidate],
+    keep: Option<&(u32, Reservations)>,
+) -> Result<(), (PlanConflict, Option<DroneId>)> {
+    let start = input.start;
+    let window_end = accepted
+        .iter()
+        .map(|a| a.rendezvous)
+        .max()
+        .unwrap_or(start)
+        .saturating_add(1);
+    let built;
+    let keep = match keep {
+        Some((end, k)) if *end >= window_end => k,
+        _ => {
+            let mut k = Reservations::new(input.grid, &input.body);
+            for p in &input.keep_flying {
+                reserve(&mut k, p.drone, &p.trajectory, start, window_end);
+            }
+            k.seal();
+            built = k;
+            &built
+        }
+    };
+    let assigned: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
+    let mut rest = keep.empty_like();
+    for (c, h) in input.hidden.iter().enumerate() {
+        if !assigned.contains(&c) {
+            reserve(&mut rest, h.id, &idles[c], start, window_end);
+        }
+    }
+    for a in accepted {
+        reserve(
+            &mut rest,
+            input.hidden[a.col].id,
+            &a.trajectory,
+            start,
+            window_end,
+        );
+    }
+    rest.seal();
+    let is_assigned = |d: DroneId| accepted.iter().any(|a| input.hidden[a.col].id == d);
+    let collision = |me: DroneId, other: DroneId, traj: &Trajectory, step: u32| {
+        let cell = input
+            .grid
+            .cell_of(&traj.at_clamped(step))
+            .map_err(|source| PlanConflict::OutOfStage {
+                drone: me,
+                step,
+                source,
+            });
+        match cell {
+            Ok(cell) => PlanConflict::Collision {
+                a: other,
+                b: me,
+                tile: Tile { cell, step },
+            },
+            Err(e) => e,
+        }
+    };
+    for a in accepted {
+        let me = input.hidden[a.col].id;
+        if let Some((step, other)) = first_conflict(&[keep, &rest], me, &a.trajectory, start, window_end) {
+            return Err((collision(me, other, &a.trajectory, step), Some(me)));
+        }
+    }
+    for (c, h) in input.hidden.iter().enumerate() {
+        if assigned.contains(&c) {
+            continue;
+        }
+        if let Some((step, other)) = first_conflict(&[keep, &rest], h.id, &idles[c], start, window_end) {
+            return Err((
+                collision(h.id, other, &idles[c], step),
+                is_assigned(other).then_some(other),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Builds the plan and its figures from the accepted transits.
+#[allow(clippy::too_many_arguments)]
+fn finish(
+    input: &RecoveryInput<'_>,
+    assigner: Assigner,
+    mut accepted: Vec<Candidate>,
+    first: (usize, Option<u32>),
+    rounds: u32,
+    collision: Result<(), PlanConflict>,
+) -> RecoveryPlan {
+    let dt = input.show.dt();
+    accepted.sort_by_key(|a| input.vacancies[a.row]);
+    let since_end = |step: u32| f64::from(step.saturating_sub(input.t_end)) * dt;
+    let assignments: Vec<Assignment> = accepted
+        .iter()
+        .map(|a| {
+            let h = &input.hidden[a.col];
+            Assignment {
+                slot: input.vacancies[a.row],
+                hidden: h.id,
+                own_slot: h.own_slot == Some(input.vacancies[a.row]),
+                rendezvous_step: a.rendezvous,
+                lit_from_step: a.rendezvous,
+                trajectory: a.trajectory.clone(),
+                transit_s: f64::from(a.rendezvous - input.start) * dt,
+                travel_m: a.transit.length(),
+            }
         })
-        .unwrap();
-        let plan = nearest_hidden(&show, 100, &[DroneId(0)], &[], &MotionLimits::default()).unwrap();
-        assert_eq!(plan.unfilled, vec![DroneId(0)]);
+        .collect();
+    let filled: HashSet<usize> = accepted.iter().map(|a| a.row).collect();
+    let retimed = accepted
+        .iter()
+        .filter(|a| a.rendezvous != a.earliest || a.transit.pieces.len() > 1)
+        .count();
+    let unfilled: Vec<DroneId> = (0..input.vacancies.len())
+        .filter(|r| !filled.contains(r))
+        .map(|r| input.vacancies[r])
+        .collect();
+    let each: Vec<f64> = assignments.iter().map(|a| since_end(a.rendezvous_step)).collect();
+    let n = input.vacancies.len();
+    let metrics = RecoveryMetrics {
+        vacancies: n,
+        filled: assignments.len(),
+        fill_rate: if n == 0 {
+            1.0
+        } else {
+            assignments.len() as f64 / n as f64
+        },
+        recovery_s: each.iter().copied().fold(0.0, f64::max),
+        max_transit_s: assignments.iter().map(|a| a.transit_s).fold(0.0, f64::max),
+        total_travel_m: assignments.iter().map(|a| a.travel_m).sum(),
+        recovery_s_each: each,
+        assigned_recovery_s: first.1.map_or(0.0, since_end),
+        assigned: first.0,
+        retimed,
+        rounds,
+    };
+    tracing::info!(
+        assigner = assigner.name(),
+        vacancies = n,
+        filled = metrics.filled,
+        recovery_s = metrics.recovery_s,
+        retimed,
+        collision_free = collision.is_ok(),
+        "recovery planned"
+    );
+    RecoveryPlan {
+        assigner,
+        t_end: input.t_end,
+        start: input.start,
+        assignments,
+        unfilled,
+        idle_moves: Vec::new(),
+        collision,
+        metrics,
     }
 }

@@ -1,91 +1,296 @@
-//! The recovery stage process: formation plan in, recovery plan out (after `t_end`).
+//! The recovery stage process: formation plan in, recovery plan out, **after `t_end`**.
+//!
+//! A formation plan is held until the fleet (topic `fleet`) reaches its `t_end`; then the
+//! recovery plan is made from the fleet as it is (drones reported failed or down since
+//! are vacancies too and no longer hidden) and starts `recovery.lead_s` wall-clock seconds
+//! of show time after that snapshot, from the hidden drones' references (spares on their
+//! show trajectory, parked drones hovering where their plan ends), so a transit continues
+//! what the drone flies without a jump. Without fleet snapshots for 2 s the plan is made
+//! anyway, from `t_end`.
+//!
+//! The plan goes out on `recovery` in the `plan` layout: per drone its transit and then
+//! the slot's samples; the LEDs come on where the plan joins the slot (see
+//! [`crate::lit_from`]). `n_unplaced` is the number of vacancies left unfilled,
+//! `collision_free` the merged formation's check, `valid` both.
 
-use crate::{nearest_hidden, vacancies};
+use crate::{Assigner, HiddenDrone, RecoveryInput, RecoveryParams, plan_recovery, vacancies};
+use nalgebra::Vector3;
 use showguard_planner::MotionLimits;
+use showguard_shared::Trajectory;
 use showguard_shared::config::Config;
+use showguard_shared::grid::Grid;
 use showguard_shared::ipc::{
-    MAX_FALLEN, PlanHeader, PlanPoint, monotonic_ns, plan_point_count, plans_of, topic, write_plan_points,
+    DroneSample, FleetHeader, MAX_FALLEN, PlanHeader, PlanPoint, monotonic_ns, plan_point_count, plans_of,
+    status, topic, write_plan_points,
 };
+use showguard_shared::plan::DronePlan;
 use showguard_shared::runtime::{Runtime, StageError, Wake};
-use showguard_shared::show::DroneId;
+use showguard_shared::show::{DroneId, Show};
 use showguard_shared::showfile::pipeline_show;
-use std::time::Duration;
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+/// A formation plan waiting for its `t_end`.
+struct Pending {
+    first: u64,
+    header: PlanHeader,
+    received: Instant,
+}
+
+/// What the stage knows of the fleet.
+#[derive(Default)]
+struct FleetView {
+    step: Option<u32>,
+    status: Vec<u8>,
+    seen: Option<Instant>,
+}
+
+/// What the stage has sent drones to fly: parked drones (from the formation plans) and
+/// drones that took over a slot (from its own recovery plans).
+#[derive(Default)]
+struct Flying {
+    parked: BTreeMap<DroneId, Trajectory>,
+    /// Hidden drone → (slot, its plan).
+    took_over: BTreeMap<DroneId, (DroneId, Trajectory)>,
+}
+
+/// The recovery parameters of the config.
+pub fn params_of(cfg: &Config) -> RecoveryParams {
+    RecoveryParams {
+        assigner: Assigner::from_name(&cfg.recovery.assigner).unwrap_or_default(),
+        max_transit_s: cfg.recovery.max_transit_s,
+        retime_s: cfg.recovery.retime_s,
+        ..RecoveryParams::default()
+    }
+}
+
+/// Builds the input of a recovery planned at `start` for an incident that ended at
+/// `t_end`: `fallen` from the plan header, the fleet's statuses, the drones parked and
+/// those that took over slots before.
+fn input_of<'a>(
+    show: &'a Show,
+    grid: &'a Grid,
+    cfg: &Config,
+    t_end: u32,
+    start: u32,
+    fallen: &[DroneId],
+    fleet: &FleetView,
+    flying: &Flying,
+) -> Result<RecoveryInput<'a>, crate::RecoveryError> {
+    let dt = show.dt();
+    let gone = |d: DroneId| {
+        fallen.contains(&d)
+            || fleet
+                .status
+                .get(d.0 as usize)
+                .is_some_and(|&s| s == status::FAILED || s == status::DOWN)
+    };
+    let parked: Vec<DroneId> = flying.parked.keys().copied().filter(|&d| !gone(d)).collect();
+    let mut out_of_show: Vec<DroneId> = show.drones().iter().map(|d| d.id).filter(|&d| gone(d)).collect();
+    // A slot taken over earlier is vacant again only if its new drone is gone.
+    let mut taken: BTreeMap<DroneId, DroneId> = BTreeMap::new();
+    for (&h, (slot, _)) in &flying.took_over {
+        if !gone(h) {
+            taken.insert(*slot, h);
+        } else {
+            out_of_show.push(*slot);
+        }
+    }
+    let vac: Vec<DroneId> = vacancies(show, &out_of_show, &parked)
+        .into_iter()
+        .filter(|s| !taken.contains_key(s))
+        .collect();
+    let last = show.n_steps().saturating_sub(1) as u32;
+    let hover_len = (last.max(start) - start + 1) as usize;
+    let mut hidden = Vec::new();
+    let mut keep_flying = Vec::new();
+    for d in show.drones() {
+        if gone(d.id) {
+            continue;
+        }
+        let rest = |t: &Trajectory| t.window(start.min(t.end_step()), t.end_step());
+        if let Some((_, plan)) = flying.took_over.get(&d.id) {
+            if let Some(w) = rest(plan) {
+                keep_flying.push(DronePlan {
+                    drone: d.id,
+                    trajectory: w,
+                });
+            }
+        } else if let Some(plan) = flying.parked.get(&d.id) {
+            let p = plan.at_clamped(start);
+            let idle = Trajectory::hover(start, p, hover_len)
+                .map_err(|source| crate::RecoveryError::Trajectory { drone: d.id, source })?;
+            hidden.push(HiddenDrone {
+                id: d.id,
+                p,
+                v: Vector3::zeros(),
+                own_slot: (!d.hidden).then_some(d.id),
+                idle,
+            });
+        } else if let Some(w) = rest(&d.trajectory) {
+            if d.hidden {
+                hidden.push(HiddenDrone {
+                    id: d.id,
+                    p: d.trajectory.at_clamped(start),
+                    v: d.trajectory.velocity(start.saturating_sub(1), dt),
+                    own_slot: None,
+                    idle: w,
+                });
+            } else {
+                keep_flying.push(DronePlan {
+                    drone: d.id,
+                    trajectory: w,
+                });
+            }
+        }
+    }
+    Ok(RecoveryInput {
+        show,
+        grid,
+        body: cfg.drone,
+        limits: MotionLimits::from(&cfg.limits),
+        t_end,
+        start,
+        vacancies: vac,
+        hidden,
+        keep_flying,
+    })
+}
 
 /// Runs the stage until SIGTERM.
 pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut rt = Runtime::new("recovery")?;
     let show = pipeline_show(cfg).map_err(|e| rt.fail(e))?;
-    let limits = MotionLimits::from(&cfg.limits);
-    let input = rt.bus().subscriber::<PlanHeader, PlanPoint>(topic::PLAN)?;
+    let grid = Grid::new(*show.stage(), cfg.grid).map_err(|e| rt.fail(e))?;
+    let params = params_of(cfg);
+    let plans_in = rt.bus().subscriber::<PlanHeader, PlanPoint>(topic::PLAN)?;
+    let fleet_in = rt.bus().subscriber::<FleetHeader, DroneSample>(topic::FLEET)?;
     let cap = &cfg.pipeline.capacity;
     let output = rt
         .bus()
         .publisher::<PlanHeader, PlanPoint>(topic::RECOVERY, cap.max_drones * cap.max_steps * 4)?;
+    let dt = show.dt();
+    let lead_steps = (cfg.recovery.lead_s * cfg.pipeline.speed.max(0.0) / dt).ceil() as u32 + 1;
     let mut seq = 0u64;
-    rt.run(&[input.listener()], Duration::from_millis(200), |rt, wake| {
-        match wake {
-            Wake::Tick => output.refresh()?,
-            Wake::Input(_) => {
-                // Answer only the newest pending incident; it covers the older ones.
-                if let Some((first, h, items)) =
-                    rt.take_newest(&input, |h| (h.incident_id, h.first_incident_id))?
-                {
-                    let transit_ns = h.transit_ns + monotonic_ns().saturating_sub(h.stamp_ns);
-                    let nf = (h.n_fallen as usize).min(MAX_FALLEN);
-                    let fallen: Vec<DroneId> = h.fallen[..nf].iter().map(|&d| DroneId(d)).collect();
-                    let plans = plans_of(&items);
-                    let parked: Vec<DroneId> = plans.iter().map(|(d, _)| DroneId(*d)).collect();
-                    let vac = vacancies(&show, &fallen, &parked);
-                    // Hidden set: the spares that did not fail, where the show has them at
-                    // t_end, and the parked drones where their plan ends.
-                    let mut hidden: Vec<(DroneId, nalgebra::Point3<f64>)> = show
-                        .drones()
-                        .iter()
-                        .filter(|d| d.hidden && !fallen.contains(&d.id) && !parked.contains(&d.id))
-                        .map(|d| (d.id, d.trajectory.at_clamped(h.t_end_step)))
-                        .collect();
-                    hidden.extend(
-                        plans
-                            .iter()
-                            .map(|(d, t)| (DroneId(*d), t.at_clamped(h.t_end_step))),
-                    );
-                    let plan = nearest_hidden(&show, h.t_end_step, &vac, &hidden, &limits)
-                        .map_err(|e| rt.fail(e))?;
-                    let formation = plan.formation();
-                    let n_points = plan_point_count(&formation);
-                    seq += 1;
-                    let mut out = PlanHeader {
-                        incident_id: h.incident_id,
-                        first_incident_id: first,
-                        seq,
-                        answers_seq: h.seq,
-                        t0_step: h.t_end_step,
-                        t_end_step: h.t_end_step,
-                        n_drones: formation.plans.len() as u32,
-                        n_points: n_points as u32,
-                        n_unplaced: plan.unfilled.len() as u32,
-                        n_fallen: h.n_fallen,
-                        fallen: h.fallen,
-                        detected_ns: h.detected_ns,
-                        transit_ns,
-                        ..PlanHeader::default()
-                    };
-                    output.send_with(n_points, |items| {
-                        write_plan_points(&formation, items);
-                        out.stamp_ns = monotonic_ns();
-                        out
-                    })?;
-                    rt.mark_answered(h.incident_id);
-                    rt.count_out(out.stamp_ns.saturating_sub(h.stamp_ns));
-                    tracing::info!(
-                        incident = h.incident_id,
-                        filled = plan.assignments.len(),
-                        unfilled = plan.unfilled.len(),
-                        "recovery plan published"
-                    );
+    let mut pending: Option<Pending> = None;
+    let mut fleet = FleetView::default();
+    let mut flying = Flying::default();
+    rt.run(
+        &[plans_in.listener(), fleet_in.listener()],
+        Duration::from_millis(100),
+        |rt, wake| {
+            if let Wake::Tick = wake {
+                output.refresh()?;
+            }
+            if matches!(wake, Wake::Input(1) | Wake::Tick) {
+                let snaps = fleet_in.take_all_in_place()?;
+                if let Some(last) = snaps.last() {
+                    let step = last.header().step;
+                    // A new episode of the simulated fleet: the old plans are gone.
+                    if fleet.step.is_some_and(|s| step + 10 < s) {
+                        flying = Flying::default();
+                    }
+                    fleet.step = Some(step);
+                    fleet.status.clear();
+                    fleet.status.extend(last.iter().map(|d| d.status));
+                    fleet.seen = Some(Instant::now());
                 }
             }
-        }
-        Ok(())
-    })
+            // Answer only the newest pending incident; it covers the older ones.
+            if let Some((first, h, items)) =
+                rt.take_newest(&plans_in, |h| (h.incident_id, h.first_incident_id))?
+            {
+                for (d, t) in plans_of(&items) {
+                    flying.parked.insert(DroneId(d), t);
+                }
+                let first = pending.as_ref().map_or(first, |p| p.first.min(first));
+                pending = Some(Pending {
+                    first,
+                    header: h,
+                    received: Instant::now(),
+                });
+            }
+            let Some(p) = pending.as_ref() else {
+                return Ok(());
+            };
+            let h = p.header;
+            let now_step = match fleet.step {
+                Some(s) if fleet.seen.is_some_and(|t| t.elapsed() < Duration::from_secs(2)) => {
+                    if s < h.t_end_step {
+                        return Ok(());
+                    }
+                    s + lead_steps
+                }
+                // No fleet: plan from t_end once the fleet should be there.
+                _ => {
+                    let wait =
+                        f64::from(h.t_end_step.saturating_sub(h.t0_step)) * dt / cfg.pipeline.speed.max(1e-3);
+                    if p.received.elapsed().as_secs_f64() < wait.max(2.0) {
+                        return Ok(());
+                    }
+                    h.t_end_step
+                }
+            };
+            let first = p.first;
+            pending = None;
+            let transit_ns = h.transit_ns + monotonic_ns().saturating_sub(h.stamp_ns);
+            let nf = (h.n_fallen as usize).min(MAX_FALLEN);
+            let fallen: Vec<DroneId> = h.fallen[..nf].iter().map(|&d| DroneId(d)).collect();
+            let start = now_step.max(h.t_end_step);
+            let input = input_of(&show, &grid, cfg, h.t_end_step, start, &fallen, &fleet, &flying)
+                .map_err(|e| rt.fail(e))?;
+            let plan = plan_recovery(&input, &params).map_err(|e| rt.fail(e))?;
+            for a in &plan.assignments {
+                flying.parked.remove(&a.hidden);
+                flying.took_over.insert(a.hidden, (a.slot, a.trajectory.clone()));
+            }
+            let formation = plan.formation();
+            let n_points = plan_point_count(&formation);
+            seq += 1;
+            let collision_free = u8::from(plan.collision.is_ok());
+            let mut out = PlanHeader {
+                incident_id: h.incident_id,
+                first_incident_id: first,
+                seq,
+                answers_seq: h.seq,
+                t0_step: start,
+                t_end_step: h.t_end_step,
+                n_drones: formation.plans.len() as u32,
+                n_points: n_points as u32,
+                collision_free,
+                valid: collision_free & u8::from(plan.unfilled.is_empty()),
+                n_unplaced: plan.unfilled.len() as u32,
+                n_fallen: h.n_fallen,
+                fallen: h.fallen,
+                detected_ns: h.detected_ns,
+                transit_ns,
+                ..PlanHeader::default()
+            };
+            output.send_with(n_points, |items| {
+                write_plan_points(&formation, items);
+                out.stamp_ns = monotonic_ns();
+                out
+            })?;
+            rt.mark_answered(h.incident_id);
+            rt.count_out(out.stamp_ns.saturating_sub(h.stamp_ns));
+            rt.set_counters([
+                ("vacancies", plan.metrics.vacancies as u64),
+                ("filled", plan.metrics.filled as u64),
+                ("recovery_ms", (plan.metrics.recovery_s * 1e3).round() as u64),
+                ("collision_free", u64::from(collision_free)),
+            ]);
+            tracing::info!(
+                incident = h.incident_id,
+                t_end = h.t_end_step,
+                start,
+                vacancies = plan.metrics.vacancies,
+                filled = plan.metrics.filled,
+                unfilled = plan.unfilled.len(),
+                recovery_s = plan.metrics.recovery_s,
+                collision_free = plan.collision.is_ok(),
+                "recovery plan published"
+            );
+            Ok(())
+        },
+    )
 }

@@ -1,0 +1,172 @@
+//! Long-horizon checks of a few trajectories against many: the idle plans of parked
+//! drones against every show trajectory still flown, to the show's end.
+//!
+//! The reservation table is built for the short transit window; a table of every drone to
+//! the show's end would cost far more than the rest of recovery planning. Here each of
+//! the many trajectories gets one bounding box per chunk of steps; a pair is compared step
+//! by step only in the chunks where its boxes come close, with the same semantics as the
+//! reservation table and `FormationPlan::check_collision_free` (the swept capsules of a
+//! step share a cell).
+
+use nalgebra::Point3;
+use showguard_planner::reservation::segment_distance;
+use showguard_shared::Trajectory;
+use showguard_shared::footprint::{Body, capsule_cells};
+use showguard_shared::grid::{CellKey, Grid};
+use showguard_shared::show::DroneId;
+
+/// Steps per chunk.
+const CHUNK: u32 = 32;
+
+/// Axis-aligned box.
+#[derive(Debug, Clone, Copy)]
+struct Aabb {
+    lo: Point3<f64>,
+    hi: Point3<f64>,
+}
+
+impl Aabb {
+    fn of(points: impl Iterator<Item = Point3<f64>>) -> Option<Self> {
+        let mut b: Option<Self> = None;
+        for p in points {
+            let x = b.get_or_insert(Self { lo: p, hi: p });
+            x.lo = x.lo.inf(&p);
+            x.hi = x.hi.sup(&p);
+        }
+        b
+    }
+
+    fn near(&self, o: &Self, d: f64) -> bool {
+        (0..3).all(|a| self.lo[a] - d <= o.hi[a] && o.lo[a] - d <= self.hi[a])
+    }
+}
+
+/// Chunked bounding boxes of many trajectories.
+pub struct SweepIndex<'a> {
+    from: u32,
+    to: u32,
+    items: Vec<(DroneId, &'a Trajectory, Vec<Option<Aabb>>)>,
+    grid: Grid,
+    body: Body,
+}
+
+impl<'a> SweepIndex<'a> {
+    /// Indexes `items` over steps `from..=to` (each step's box covers the segment to the
+    /// next sample).
+    pub fn new(
+        grid: &Grid,
+        body: &Body,
+        items: impl IntoIterator<Item = (DroneId, &'a Trajectory)>,
+        from: u32,
+        to: u32,
+    ) -> Self {
+        let n_chunks = ((to.saturating_sub(from)) / CHUNK + 1) as usize;
+        let items = items
+            .into_iter()
+            .map(|(id, t)| {
+                let boxes = (0..n_chunks)
+                    .map(|c| {
+                        let a = from + c as u32 * CHUNK;
+                        let b = (a + CHUNK).min(to.saturating_add(1));
+                        Aabb::of((a..=b).filter_map(|s| t.at(s)))
+                    })
+                    .collect();
+                (id, t, boxes)
+            })
+            .collect();
+        Self {
+            from,
+            to,
+            items,
+            grid: *grid,
+            body: *body,
+        }
+    }
+
+    /// The first step and drone (other than `me`) whose swept body shares a cell with
+    /// `traj`'s during a step of `from..=to`.
+    pub fn first_conflict(&self, me: DroneId, traj: &Trajectory) -> Option<(u32, DroneId)> {
+        let near = 2.0 * self.body.radius + 3f64.sqrt() * self.grid.spec().cell;
+        let n_chunks = ((self.to.saturating_sub(self.from)) / CHUNK + 1) as usize;
+        let mut mine = Vec::new();
+        let mut theirs = Vec::new();
+        let mut best: Option<(u32, DroneId)> = None;
+        for c in 0..n_chunks {
+            let a = self.from + c as u32 * CHUNK;
+            let b = (a + CHUNK).min(self.to.saturating_add(1));
+            let Some(bx) = Aabb::of((a..=b).filter_map(|s| traj.at(s))) else {
+                continue;
+            };
+            for (id, t, boxes) in &self.items {
+                if *id == me || !boxes[c].is_some_and(|o| o.near(&bx, near)) {
+                    continue;
+                }
+                for s in a..b.min(self.to + 1) {
+                    if best.is_some_and(|(bs, _)| bs <= s) {
+                        break;
+                    }
+                    let (Some(p0), Some(q0)) = (traj.at(s), t.at(s)) else {
+                        continue;
+                    };
+                    let p1 = traj.at(s + 1).unwrap_or(p0);
+                    let q1 = t.at(s + 1).unwrap_or(q0);
+                    if segment_distance(&p0, &p1, &q0, &q1) > near {
+                        continue;
+                    }
+                    mine.clear();
+                    theirs.clear();
+                    capsule_cells(&self.grid, &p0, &p1, self.body.radius, &mut mine);
+                    capsule_cells(&self.grid, &q0, &q1, self.body.radius, &mut theirs);
+                    if intersect(&mine, &theirs) {
+                        best = Some((s, *id));
+                        break;
+                    }
+                }
+            }
+            if best.is_some() {
+                return best;
+            }
+        }
+        best
+    }
+}
+
+fn intersect(a: &[CellKey], b: &[CellKey]) -> bool {
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        match a[i].cmp(&b[j]) {
+            std::cmp::Ordering::Less => i += 1,
+            std::cmp::Ordering::Greater => j += 1,
+            std::cmp::Ordering::Equal => return true,
+        }
+    }
+    false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use showguard_shared::grid::{GridSpec, Stage};
+
+    #[test]
+    fn finds_the_crossing_far_in_the_future_and_nothing_else() {
+        let g = Grid::new(
+            Stage::new([-20.0, -20.0, 0.0], [20.0, 20.0, 30.0]).unwrap(),
+            GridSpec::default(),
+        )
+        .unwrap();
+        // A drone that flies through the hover point at step 300.
+        let pts = (0..=400)
+            .map(|s| Point3::new(-15.0 + 0.1 * f64::from(s) * 0.5, 0.0, 10.0))
+            .collect();
+        let mover = Trajectory::new(0, pts).unwrap();
+        let hover = Trajectory::hover(0, Point3::new(0.0, 0.0, 10.0), 401).unwrap();
+        let far = Trajectory::hover(0, Point3::new(0.0, 5.0, 10.0), 401).unwrap();
+        let idx = SweepIndex::new(&g, &Body::default(), [(DroneId(1), &mover)], 0, 400);
+        let (s, who) = idx.first_conflict(DroneId(2), &hover).unwrap();
+        assert_eq!(who, DroneId(1));
+        assert!((260..=300).contains(&s), "{s}");
+        assert_eq!(idx.first_conflict(DroneId(3), &far), None);
+        assert_eq!(idx.first_conflict(DroneId(1), &mover), None);
+    }
+}

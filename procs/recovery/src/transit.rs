@@ -1,0 +1,328 @@
+//! Transits: how a hidden drone flies from where it is to a rendezvous on a slot's
+//! trajectory within the speed and acceleration limits.
+//!
+//! A transit is one cubic Hermite curve (or two joined at a detour waypoint) from the
+//! hidden drone's position and velocity at the plan's start to the slot's position **and
+//! velocity** at the rendezvous, so the drone arrives already flying the slot: no jump in
+//! position or velocity at either end (the same one-action edges as the planner's
+//! RRT-DAG). On a cubic Hermite curve the acceleration is linear in time, so its largest
+//! norm is at one of the two ends (exact); the speed is a quadratic curve, checked at 17
+//! points against 95 % of the limits (the ends are the show's own velocities).
+
+use crate::RecoveryError;
+use nalgebra::{Point3, Vector3};
+use showguard_planner::MotionLimits;
+use showguard_shared::Trajectory;
+use showguard_shared::grid::Grid;
+use showguard_shared::show::DroneId;
+
+/// Share of the speed limits an interior point of a transit may use.
+const SPEED_MARGIN: f64 = 0.95;
+/// Share of the acceleration limit a transit may use.
+const ACCEL_MARGIN: f64 = 0.9;
+/// Speed samples per Hermite piece (τ = 0, 1/16, …, 1).
+const SPEED_SAMPLES: u32 = 16;
+
+/// One cubic Hermite piece: from `(p, v)` to `(q, u)` in `t` seconds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hermite {
+    /// Start position.
+    pub p: Point3<f64>,
+    /// Start velocity, m/s.
+    pub v: Vector3<f64>,
+    /// End position.
+    pub q: Point3<f64>,
+    /// End velocity, m/s.
+    pub u: Vector3<f64>,
+    /// Duration, s (> 0).
+    pub t: f64,
+}
+
+impl Hermite {
+    /// Position at time `s ∈ [0, t]`.
+    pub fn at(&self, s: f64) -> Point3<f64> {
+        let x = (s / self.t).clamp(0.0, 1.0);
+        let (x2, x3) = (x * x, x * x * x);
+        let h00 = 2.0 * x3 - 3.0 * x2 + 1.0;
+        let h10 = x3 - 2.0 * x2 + x;
+        let h01 = -2.0 * x3 + 3.0 * x2;
+        let h11 = x3 - x2;
+        Point3::from(
+            self.p.coords * h00 + self.v * (h10 * self.t) + self.q.coords * h01 + self.u * (h11 * self.t),
+        )
+    }
+
+    /// Velocity at normalised time `x ∈ [0, 1]`, m/s.
+    fn velocity(&self, x: f64) -> Vector3<f64> {
+        let d = self.q - self.p;
+        d * (6.0 * x * (1.0 - x) / self.t)
+            + self.v * (3.0 * x * x - 4.0 * x + 1.0)
+            + self.u * (3.0 * x * x - 2.0 * x)
+    }
+
+    /// The larger acceleration norm of the two ends (the largest of the piece), m/s².
+    pub fn max_accel(&self) -> f64 {
+        let d = self.q - self.p;
+        let t = self.t;
+        let a0 = (d * (6.0 / t) - self.v * 4.0 - self.u * 2.0) / t;
+        let a1 = (d * (-6.0 / t) + self.v * 2.0 + self.u * 4.0) / t;
+        a0.norm().max(a1.norm())
+    }
+
+    /// Whether the piece keeps within `lim` (speed at the interior samples, acceleration
+    /// everywhere) and inside the grid.
+    pub fn within(&self, lim: &MotionLimits, grid: &Grid) -> bool {
+        if !(self.t > 0.0) || self.max_accel() > ACCEL_MARGIN * lim.max_accel {
+            return false;
+        }
+        let (vxy, vz) = (SPEED_MARGIN * lim.max_speed_xy, SPEED_MARGIN * lim.max_speed_z);
+        for k in 1..SPEED_SAMPLES {
+            let x = f64::from(k) / f64::from(SPEED_SAMPLES);
+            let w = self.velocity(x);
+            if w.xy().norm() > vxy || w.z.abs() > vz {
+                return false;
+            }
+        }
+        (0..=4).all(|k| grid.cell_of(&self.at(self.t * f64::from(k) / 4.0)).is_ok())
+    }
+
+    /// Necessary condition for [`Hermite::within`], a few flops: the average velocity and
+    /// the velocity change fit the limits.
+    pub fn may_fit(
+        p: &Point3<f64>,
+        v: &Vector3<f64>,
+        q: &Point3<f64>,
+        u: &Vector3<f64>,
+        t: f64,
+        lim: &MotionLimits,
+    ) -> bool {
+        let d = q - p;
+        d.xy().norm() <= SPEED_MARGIN * lim.max_speed_xy * t
+            && d.z.abs() <= SPEED_MARGIN * lim.max_speed_z * t
+            && (u - v).norm() <= ACCEL_MARGIN * lim.max_accel * t
+    }
+
+    /// Arc length, m (16 chords).
+    pub fn length(&self) -> f64 {
+        let mut len = 0.0;
+        let mut prev = self.p;
+        for k in 1..=16 {
+            let q = self.at(self.t * f64::from(k) / 16.0);
+            len += (q - prev).norm();
+            prev = q;
+        }
+        len
+    }
+}
+
+/// A transit: Hermite pieces flown one after the other from the plan's start step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Transit {
+    /// The pieces (one, or two through a detour waypoint).
+    pub pieces: Vec<Hermite>,
+}
+
+impl Transit {
+    /// Total duration, s.
+    pub fn duration(&self) -> f64 {
+        self.pieces.iter().map(|h| h.t).sum()
+    }
+
+    /// Position `s` seconds after the start.
+    pub fn at(&self, mut s: f64) -> Point3<f64> {
+        for h in &self.pieces {
+            if s <= h.t {
+                return h.at(s);
+            }
+            s -= h.t;
+        }
+        self.pieces.last().map_or_else(Point3::origin, |h| h.q)
+    }
+
+    /// Arc length, m.
+    pub fn length(&self) -> f64 {
+        self.pieces.iter().map(Hermite::length).sum()
+    }
+
+    /// Whether every piece is within the limits and the grid.
+    pub fn within(&self, lim: &MotionLimits, grid: &Grid) -> bool {
+        self.pieces.iter().all(|h| h.within(lim, grid))
+    }
+}
+
+/// The state a hidden drone starts its transit from, and the slot it flies to.
+#[derive(Debug, Clone, Copy)]
+pub struct Leg<'a> {
+    /// Position at the plan's start step.
+    pub p: Point3<f64>,
+    /// Velocity there, m/s.
+    pub v: Vector3<f64>,
+    /// The slot's trajectory.
+    pub slot: &'a Trajectory,
+    /// The plan's start step.
+    pub start: u32,
+}
+
+impl Leg<'_> {
+    /// Slot position and velocity at `step` (velocity of the step ending there when the
+    /// slot has no later sample, so the drone arrives as the slot does).
+    pub fn target(&self, step: u32, dt: f64) -> (Point3<f64>, Vector3<f64>) {
+        let q = self.slot.at_clamped(step);
+        let u = if self.slot.at(step.saturating_add(1)).is_some() {
+            self.slot.velocity(step, dt)
+        } else {
+            Vector3::zeros()
+        };
+        (q, u)
+    }
+
+    /// The direct transit arriving at `step`, if it keeps within the limits.
+    pub fn direct(&self, step: u32, dt: f64, lim: &MotionLimits, grid: &Grid) -> Option<Transit> {
+        if step <= self.start {
+            return None;
+        }
+        let t = f64::from(step - self.start) * dt;
+        let (q, u) = self.target(step, dt);
+        if !Hermite::may_fit(&self.p, &self.v, &q, &u, t, lim) {
+            return None;
+        }
+        let h = Hermite {
+            p: self.p,
+            v: self.v,
+            q,
+            u,
+            t,
+        };
+        h.within(lim, grid).then(|| Transit { pieces: vec![h] })
+    }
+
+    /// A transit arriving at `step` through `waypoint` (halfway in time, flown at the
+    /// average velocity of the whole transit), if it keeps within the limits.
+    pub fn via(
+        &self,
+        step: u32,
+        waypoint: Point3<f64>,
+        dt: f64,
+        lim: &MotionLimits,
+        grid: &Grid,
+    ) -> Option<Transit> {
+        if step < self.start + 2 {
+            return None;
+        }
+        let t = f64::from(step - self.start) * dt;
+        let (q, u) = self.target(step, dt);
+        let mid_v = (q - self.p) / t;
+        let a = Hermite {
+            p: self.p,
+            v: self.v,
+            q: waypoint,
+            u: mid_v,
+            t: t / 2.0,
+        };
+        let b = Hermite {
+            p: waypoint,
+            v: mid_v,
+            q,
+            u,
+            t: t / 2.0,
+        };
+        let tr = Transit { pieces: vec![a, b] };
+        tr.within(lim, grid).then_some(tr)
+    }
+
+    /// The earliest step in `start + 1 ..= last` at which a direct transit reaches the
+    /// slot, with the straight-line distance to the rendezvous point.
+    pub fn earliest(&self, last: u32, dt: f64, lim: &MotionLimits, grid: &Grid) -> Option<(u32, f64)> {
+        let last = last.min(self.slot.end_step());
+        ((self.start + 1)..=last).find_map(|s| {
+            let t = f64::from(s - self.start) * dt;
+            let (q, u) = self.target(s, dt);
+            if !Hermite::may_fit(&self.p, &self.v, &q, &u, t, lim) {
+                return None;
+            }
+            let h = Hermite {
+                p: self.p,
+                v: self.v,
+                q,
+                u,
+                t,
+            };
+            h.within(lim, grid).then(|| (s, (q - self.p).norm()))
+        })
+    }
+}
+
+/// The hidden drone's plan: the transit sampled at every step from `start` up to the step
+/// before `rendezvous`, then exactly the slot's samples from `rendezvous` to its end.
+pub fn assemble(
+    drone: DroneId,
+    transit: &Transit,
+    start: u32,
+    rendezvous: u32,
+    slot: &Trajectory,
+    dt: f64,
+) -> Result<Trajectory, RecoveryError> {
+    let mut pts: Vec<Point3<f64>> = (start..rendezvous)
+        .map(|s| transit.at(f64::from(s - start) * dt))
+        .collect();
+    pts.extend((rendezvous..=slot.end_step()).filter_map(|s| slot.at(s)));
+    Trajectory::new(start, pts).map_err(|source| RecoveryError::Trajectory { drone, source })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use showguard_shared::grid::{GridSpec, Stage};
+
+    fn grid() -> Grid {
+        Grid::new(
+            Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 40.0]).unwrap(),
+            GridSpec::default(),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn hermite_meets_both_ends_and_its_acceleration_peaks_at_an_end() {
+        let h = Hermite {
+            p: Point3::new(0.0, 0.0, 10.0),
+            v: Vector3::new(1.0, 0.0, 0.0),
+            q: Point3::new(10.0, 5.0, 12.0),
+            u: Vector3::new(0.0, 1.0, 0.0),
+            t: 6.0,
+        };
+        assert!((h.at(0.0) - h.p).norm() < 1e-12);
+        assert!((h.at(6.0) - h.q).norm() < 1e-12);
+        // Second differences inside never exceed the end value (acceleration is linear).
+        let dt = 0.01;
+        let peak = (1..599)
+            .map(|k| {
+                let s = f64::from(k) * dt;
+                ((h.at(s + dt).coords - h.at(s).coords * 2.0 + h.at(s - dt).coords) / (dt * dt)).norm()
+            })
+            .fold(0.0, f64::max);
+        assert!(peak <= h.max_accel() + 1e-3, "{peak} > {}", h.max_accel());
+        assert!(h.length() >= (h.q - h.p).norm());
+    }
+
+    #[test]
+    fn earliest_rendezvous_of_a_hovering_slot_respects_the_speed_limit() {
+        let g = grid();
+        let slot = Trajectory::hover(0, Point3::new(20.0, 0.0, 10.0), 400).unwrap();
+        let leg = Leg {
+            p: Point3::new(0.0, 0.0, 10.0),
+            v: Vector3::zeros(),
+            slot: &slot,
+            start: 0,
+        };
+        let lim = MotionLimits::default();
+        let (s, d) = leg.earliest(399, 0.1, &lim, &g).unwrap();
+        assert!((d - 20.0).abs() < 1e-9);
+        // 20 m at ≤ 8 m/s takes ≥ 2.5 s; a Hermite curve peaks at 1.5× its average speed.
+        let t = f64::from(s) * 0.1;
+        assert!(t >= 20.0 * 1.5 / (0.95 * 8.0) - 0.1, "{t}");
+        assert!(leg.direct(s - 1, 0.1, &lim, &g).is_none());
+        // Out of reach before the slot ends.
+        assert!(leg.earliest(20, 0.1, &lim, &g).is_none());
+    }
+}
