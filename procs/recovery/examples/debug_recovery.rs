@@ -1,20 +1,31 @@
-//! Debug helper: plans the bench incident once and prints the collision result.
+//! Debug helper: plans one synthetic incident with both assigners and prints the result.
+//! Arguments: show seed, visible drones, spares, t_end fraction, fallen, parked, seed.
 use showguard_recovery::*;
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
         .with_writer(std::io::stderr)
         .init();
-    let p = bench::BenchParams::default();
+    let a: Vec<String> = std::env::args().skip(1).collect();
+    let num = |i: usize, d: f64| a.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(d);
     let show = showguard_shared::showgen::generate(&showguard_shared::showgen::GenerateParams {
-        drones: p.drones,
-        spares: Some(p.spares),
-        seed: p.seed,
+        drones: num(1, 500.0) as usize,
+        spares: Some(num(2, 125.0) as usize),
+        seed: num(0, 1.0) as u64,
         ..Default::default()
     })?;
     let grid = showguard_shared::grid::Grid::new(*show.stage(), Default::default())?;
-    let t_end = (show.n_steps() / 2) as u32;
-    let (fallen, parked) = bench::synthetic_incident(&show, t_end, p.fallen, p.parked, p.seed);
+    let n = show.n_steps() as f64;
+    let t_end = a
+        .get(3)
+        .map_or(show.n_steps() / 2, |_| (n * (0.2 + 0.6 * num(3, 0.5))) as usize) as u32;
+    let (fallen, parked) = bench::synthetic_incident(
+        &show,
+        t_end,
+        num(4, 25.0) as usize,
+        num(5, 25.0) as usize,
+        num(6, 1.0) as u64,
+    );
     let input = RecoveryInput::from_incident(
         &show,
         &grid,
@@ -34,7 +45,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 ..Default::default()
             },
         )?;
-        println!("{a:?} {:?} {:?} {:?}", t.elapsed(), plan.collision, plan.metrics);
+        println!(
+            "{a:?} {:?} {:?} {:?} unfilled {:?}",
+            t.elapsed(),
+            plan.collision,
+            plan.metrics,
+            plan.unfilled
+        );
         let t = std::time::Instant::now();
         println!(
             "shared check {:?} {:?}",

@@ -306,6 +306,9 @@ pub struct RecoveryMetrics {
     pub retimed: usize,
     /// Assignment rounds run.
     pub rounds: u32,
+    /// The bottleneck assignment's merge ended later than the greedy assignment's, whose
+    /// plan was kept (see [`plan_recovery`]).
+    pub greedy_fallback: bool,
 }
 
 impl RecoveryMetrics {
@@ -459,10 +462,48 @@ fn first_conflict(
 }
 
 /// Plans the recovery of `input` with `params`.
+///
+/// With [`Assigner::Bottleneck`], when the merge had to delay arrivals past the
+/// assignment's bottleneck (transits re-timed around other drones), the greedy assignment
+/// is merged as well and the better plan is kept (more vacancies filled, then the earlier
+/// full recovery); [`RecoveryMetrics::greedy_fallback`] tells which.
 pub fn plan_recovery(
     input: &RecoveryInput<'_>,
     params: &RecoveryParams,
 ) -> Result<RecoveryPlan, RecoveryError> {
+    let plan = plan_with(input, params)?;
+    let m = &plan.metrics;
+    if params.assigner != Assigner::Bottleneck || m.recovery_s <= m.assigned_recovery_s + 1e-9 {
+        return Ok(plan);
+    }
+    let greedy = plan_with(
+        input,
+        &RecoveryParams {
+            assigner: Assigner::Greedy,
+            ..*params
+        },
+    )?;
+    let better = greedy.collision.is_ok()
+        && (greedy.metrics.filled > m.filled
+            || (greedy.metrics.filled == m.filled && greedy.metrics.recovery_s < m.recovery_s - 1e-9));
+    if !better {
+        return Ok(plan);
+    }
+    tracing::debug!(
+        bottleneck_s = m.recovery_s,
+        greedy_s = greedy.metrics.recovery_s,
+        "merged greedy plan kept"
+    );
+    let mut out = greedy;
+    out.assigner = Assigner::Bottleneck;
+    out.metrics.assigned = m.assigned;
+    out.metrics.assigned_recovery_s = m.assigned_recovery_s;
+    out.metrics.greedy_fallback = true;
+    Ok(out)
+}
+
+/// [`plan_recovery`] with one assigner, no fallback.
+fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<RecoveryPlan, RecoveryError> {
     check_input(input)?;
     let show = input.show;
     let dt = show.dt();
@@ -525,9 +566,25 @@ pub fn plan_recovery(
                 t.forbid(r, a.col);
             }
         }
-        let pairs = assign(&t);
+        let mut pairs = assign(&t);
         if first_assignment.is_none() {
             first_assignment = Some((pairs.len(), assign::latest(&t, &pairs)));
+        }
+        // A parked drone with nowhere to wait takes a slot it can reach, from a drone that
+        // can wait.
+        let stuck = |c: usize| idle_conflict[c].is_some();
+        for c in (0..cols).filter(|&c| stuck(c)) {
+            if pairs.iter().any(|p| p.1 == c) {
+                continue;
+            }
+            let best = (0..rows)
+                .filter(|&r| t.get(r, c).is_some())
+                .filter(|&r| pairs.iter().find(|p| p.0 == r).is_none_or(|p| !stuck(p.1)))
+                .min_by_key(|&r| t.get(r, c).map_or(u32::MAX, |x| x.step));
+            if let Some(r) = best {
+                pairs.retain(|p| p.0 != r);
+                pairs.push((r, c));
+            }
         }
         if pairs.is_empty() {
             break;
@@ -650,16 +707,19 @@ pub fn plan_recovery(
         tracing::debug!(slot = %input.vacancies[a.row], "assignment dropped in the final check: {conflict}");
         collision = verify(input, &idles, &accepted, keep.as_ref());
     }
+    let taken: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
     if collision.is_ok()
         && let Some(c) = idle_conflict
+            .iter()
+            .enumerate()
+            .find_map(|(c, x)| x.as_ref().filter(|_| !taken.contains(&c)))
     {
         tracing::warn!("an idle parked drone meets a show trajectory: {c}");
-        collision = Err((c, None));
+        collision = Err((c.clone(), None));
     }
     let collision = collision.map_err(|(c, _)| c);
     tracing::debug!(ms = clock.elapsed().as_secs_f64() * 1e3, "verified");
     let first = first_assignment.unwrap_or((0, None));
-    let taken: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
     let idle_moves: Vec<DronePlan> = input
         .hidden
         .iter()
@@ -762,13 +822,6 @@ fn merge_one(
                 .then_some((r, tr, traj)),
         )
     };
-    for r in earliest..=last {
-        if let Some(tr) = leg.direct(r, dt, lim, input.grid)
-            && let Some(found) = try_transit(r, tr)?
-        {
-            return Ok(Some(found));
-        }
-    }
     // Detours: through a point beside, above or below the straight line's midpoint.
     let offsets = [
         Vector3::new(0.0, 0.0, 3.0),
@@ -777,8 +830,21 @@ fn merge_one(
         Vector3::new(0.0, -4.0, 0.0),
         Vector3::new(4.0, 0.0, 0.0),
         Vector3::new(-4.0, 0.0, 0.0),
+        Vector3::new(0.0, 0.0, 6.0),
+        Vector3::new(0.0, 0.0, -6.0),
+        Vector3::new(6.0, 6.0, 0.0),
+        Vector3::new(-6.0, 6.0, 0.0),
     ];
-    for r in (earliest..=last).step_by(((retime / 3).max(1)) as usize) {
+    for r in earliest..=last {
+        if let Some(tr) = leg.direct(r, dt, lim, input.grid) {
+            let traj = assemble(me, &tr, input.start, r, slot, dt)?;
+            match first_conflict(tables, me, &traj, input.start, window_end.max(r + 1)) {
+                None => return Ok(Some((r, tr, traj))),
+                Some((step, other)) => {
+                    tracing::trace!(drone = %me, r, step, other = %other, "transit conflict")
+                }
+            }
+        }
         let (q, _) = leg.target(r, dt);
         let mid = leg.p + (q - leg.p) * 0.5;
         for off in &offsets {
@@ -800,13 +866,14 @@ fn merge_one(
 fn choose_idles(
     input: &RecoveryInput<'_>,
     slots: &[&Trajectory],
-) -> Result<(Vec<Trajectory>, Option<PlanConflict>), RecoveryError> {
+) -> Result<(Vec<Trajectory>, Vec<Option<PlanConflict>>), RecoveryError> {
     let mut idles: Vec<Trajectory> = input.hidden.iter().map(|h| h.idle.clone()).collect();
+    let mut unresolved = vec![None; input.hidden.len()];
     let parked: Vec<usize> = (0..input.hidden.len())
         .filter(|&c| input.hidden[c].own_slot.is_some())
         .collect();
     if parked.is_empty() {
-        return Ok((idles, None));
+        return Ok((idles, unresolved));
     }
     let start = input.start;
     let end = input
@@ -831,17 +898,25 @@ fn choose_idles(
         .chain(input.vacancies.iter().zip(slots).map(|(id, t)| (*id, *t)));
     let index = sweep::SweepIndex::new(input.grid, &input.body, shows, start, end);
     let mut chosen: Vec<(DroneId, Trajectory)> = Vec::new();
-    let mut unresolved = None;
     let dt = input.show.dt();
-    let ground = input.grid.stage().min().z + input.body.radius + 0.2;
+    let (lo, hi) = (input.grid.stage().min(), input.grid.stage().max());
+    let margin = input.body.radius + 0.5;
     for &c in &parked {
         let h = &input.hidden[c];
-        let land_to = Point3::new(h.p.x, h.p.y, ground.min(h.p.z));
-        let landing = showguard_planner::straight_move(h.id, h.p, land_to, start, end, dt, &input.limits)
-            .map_err(|e| RecoveryError::Setup(e.to_string()))?;
+        // Hover, land straight down, climb to the ceiling, back off to the stage's rear edge.
+        let mut options = vec![h.idle.clone()];
+        for to in [
+            Point3::new(h.p.x, h.p.y, (lo.z + margin).min(h.p.z)),
+            Point3::new(h.p.x, h.p.y, (hi.z - margin).max(h.p.z)),
+            Point3::new(h.p.x, (hi.y - margin).max(h.p.y), h.p.z),
+        ] {
+            let m = showguard_planner::straight_move(h.id, h.p, to, start, end, dt, &input.limits)
+                .map_err(|e| RecoveryError::Setup(e.to_string()))?;
+            options.push(m);
+        }
         let mut first_hit = None;
         let mut pick = None;
-        for option in [h.idle.clone(), landing] {
+        for option in options {
             let others = sweep::SweepIndex::new(
                 input.grid,
                 &input.body,
@@ -865,11 +940,9 @@ fn choose_idles(
         match pick {
             Some(t) => idles[c] = t,
             None => {
-                if let Some((step, other)) = first_hit
-                    && unresolved.is_none()
-                {
+                if let Some((step, other)) = first_hit {
                     let at = h.idle.at_clamped(step);
-                    unresolved = Some(match input.grid.cell_of(&at) {
+                    unresolved[c] = Some(match input.grid.cell_of(&at) {
                         Ok(cell) => PlanConflict::Collision {
                             a: other,
                             b: h.id,
@@ -1032,6 +1105,7 @@ fn finish(
         assigned: first.0,
         retimed,
         rounds,
+        greedy_fallback: false,
     };
     tracing::info!(
         assigner = assigner.name(),

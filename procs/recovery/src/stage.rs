@@ -183,9 +183,10 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 output.refresh()?;
             }
             if matches!(wake, Wake::Input(1) | Wake::Tick) {
-                let snaps = fleet_in.take_all_in_place()?;
-                if let Some(last) = snaps.last() {
-                    let step = last.header().step;
+                // Copies: the newest snapshot wins, none stays borrowed.
+                let snaps = fleet_in.take_all()?;
+                if let Some((fh, last)) = snaps.last() {
+                    let step = fh.step;
                     // A new episode of the simulated fleet: the old plans are gone.
                     if fleet.step.is_some_and(|s| step + 10 < s) {
                         flying = Flying::default();
@@ -239,7 +240,9 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             let start = now_step.max(h.t_end_step);
             let input = input_of(&show, &grid, cfg, h.t_end_step, start, &fallen, &fleet, &flying)
                 .map_err(|e| rt.fail(e))?;
+            let clock = Instant::now();
             let plan = plan_recovery(&input, &params).map_err(|e| rt.fail(e))?;
+            let plan_ms = clock.elapsed().as_secs_f64() * 1e3;
             for a in &plan.assignments {
                 flying.parked.remove(&a.hidden);
                 flying.took_over.insert(a.hidden, (a.slot, a.trajectory.clone()));
@@ -288,6 +291,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 unfilled = plan.unfilled.len(),
                 recovery_s = plan.metrics.recovery_s,
                 collision_free = plan.collision.is_ok(),
+                plan_ms,
                 "recovery plan published"
             );
             Ok(())

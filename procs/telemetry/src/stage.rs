@@ -1,5 +1,16 @@
 //! The telemetry stage process: flies the simulated fleet in real time, publishes fleet
 //! snapshots and incidents, and hands the plans it receives to the fleet.
+//!
+//! **Formation error.** Every tick the stage compares the picture the audience sees with
+//! the show's: each visible slot is shown by its own drone while that drone flies the show
+//! (not failed, no ShowGuard plan), or by the drone a recovery plan sent to it once that
+//! drone's LEDs are on; a slot shown by nobody is *missing*. A recovery plan lights a
+//! drone from the first step from which its plan coincides with a visible slot's show
+//! trajectory to the plan's end (the recovery topic's LED convention, see
+//! `showguard_recovery::lit_from`). The counters in the stage status: `formation_slots`,
+//! `formation_missing`, `formation_off` (shown more than [`OFF_M`] from the picture),
+//! `formation_rms_mm` and `formation_max_mm` (true position of the showing drone to the
+//! slot's picture point, over the shown slots), `recovery_lit`, `formation_step`.
 
 use crate::incident_windows;
 use showguard_shared::config::Config;
@@ -22,6 +33,83 @@ use std::time::Duration;
 const MAX_NEIGHBOURS: usize = 8;
 /// Seconds of quiet after an incident before the next one starts (with `repeat`).
 const QUIET_S: f64 = 10.0;
+/// A shown slot further than this from its picture point counts in `formation_off`, m.
+pub const OFF_M: f64 = 1.0;
+/// Tolerance of the recovery topic's LED convention (positions went through `f32`), m.
+const LIT_TOL_M: f64 = 1e-3;
+
+/// The step from which `plan` flies a visible slot of `show` sample for sample to its end,
+/// with the slot: where a recovery drone lights up and which slot it shows.
+fn lit_slot(show: &Show, plan: &showguard_shared::Trajectory) -> Option<(DroneId, u32)> {
+    let end = plan.end_step();
+    let last = plan.at(end)?;
+    let slot = show.drones().iter().filter(|d| !d.hidden).find(|d| {
+        d.trajectory
+            .at(end)
+            .is_some_and(|q| (q - last).norm() <= LIT_TOL_M)
+    })?;
+    let same = |s: u32| match (plan.at(s), slot.trajectory.at(s)) {
+        (Some(a), Some(b)) => (a - b).norm() <= LIT_TOL_M,
+        _ => false,
+    };
+    let mut s = end;
+    while s > plan.start_step() && same(s - 1) {
+        s -= 1;
+    }
+    Some((slot.id, s))
+}
+
+/// The formation error of the fleet at its current step (see the module docs).
+fn formation_counters(
+    show: &Show,
+    fleet: &Fleet,
+    planned: &[bool],
+    lit: &std::collections::BTreeMap<DroneId, (DroneId, u32)>,
+) -> [(&'static str, u64); 7] {
+    let step = fleet.step_index();
+    let mut shown_by: Vec<Option<usize>> = vec![None; show.drones().len()];
+    let mut n_lit = 0u64;
+    for (&hidden, &(slot, from)) in lit {
+        if step >= from
+            && matches!(fleet.status().get(hidden.0 as usize), Some(Status::Active))
+            && let Some(x) = shown_by.get_mut(slot.0 as usize)
+        {
+            *x = Some(hidden.0 as usize);
+            n_lit += 1;
+        }
+    }
+    let (mut slots, mut missing, mut off, mut sum2, mut max) = (0u64, 0u64, 0u64, 0.0f64, 0.0f64);
+    for d in show.drones().iter().filter(|d| !d.hidden) {
+        let i = d.id.0 as usize;
+        slots += 1;
+        let own = matches!(fleet.status()[i], Status::Active) && !planned[i];
+        let Some(by) = shown_by[i].or(own.then_some(i)) else {
+            missing += 1;
+            continue;
+        };
+        let e = (fleet.states()[by].p - d.trajectory.at_clamped(step)).norm();
+        if e > OFF_M {
+            off += 1;
+        }
+        sum2 += e * e;
+        max = max.max(e);
+    }
+    let shown = slots - missing;
+    let rms = if shown > 0 {
+        (sum2 / shown as f64).sqrt()
+    } else {
+        0.0
+    };
+    [
+        ("formation_slots", slots),
+        ("formation_missing", missing),
+        ("formation_off", off),
+        ("formation_rms_mm", (rms * 1e3).round() as u64),
+        ("formation_max_mm", (max * 1e3).round() as u64),
+        ("recovery_lit", n_lit),
+        ("formation_step", u64::from(step)),
+    ]
+}
 
 /// One simulated incident in flight.
 struct Episode {
@@ -101,6 +189,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
     let tick = Duration::from_secs_f64(show.dt() / p.speed);
     let hidden: Vec<u8> = show.drones().iter().map(|d| u8::from(d.hidden)).collect();
     let mut planned = vec![false; show.drones().len()];
+    // Recovery drones: hidden drone → (slot it shows, step its LEDs come on).
+    let mut lit: std::collections::BTreeMap<DroneId, (DroneId, u32)> = std::collections::BTreeMap::new();
     rt.run(
         &[plans_in.listener(), recovery_in.listener()],
         tick,
@@ -114,6 +204,18 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             if let Some(slot) = planned.get_mut(d as usize) {
                                 *slot = true;
                             }
+                            if i == 1 {
+                                match lit_slot(&show, &traj) {
+                                    Some(x) => {
+                                        lit.insert(DroneId(d), x);
+                                    }
+                                    None => {
+                                        lit.remove(&DroneId(d));
+                                    }
+                                }
+                            } else {
+                                lit.remove(&DroneId(d));
+                            }
                             ep.fleet.set_plan(DroneId(d), traj);
                         }
                     }
@@ -123,8 +225,11 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         seed += 1;
                         ep = episode(&show, cfg, seed).map_err(|m| rt.fail(m))?;
                         planned.iter_mut().for_each(|x| *x = false);
+                        lit.clear();
                     }
                     ep.fleet.advance();
+                    let counters = formation_counters(&show, &ep.fleet, &planned, &lit);
+                    rt.set_counters(counters);
                     let (frame, newly) = ep.telemetry.observe(&ep.fleet);
                     ep.frames.push_back(frame);
                     while ep.frames.len() > p.window_steps {
@@ -206,6 +311,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                                 seed += 1;
                                 ep = episode(&show, cfg, seed).map_err(|m| rt.fail(m))?;
                                 planned.iter_mut().for_each(|x| *x = false);
+                                lit.clear();
                             }
                         }
                     }
