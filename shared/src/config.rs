@@ -168,8 +168,9 @@ pub struct RecoveryConfig {
     /// How much later than its earliest rendezvous a transit may arrive to avoid a
     /// conflict, s.
     pub retime_s: f64,
-    /// Head start of the plan, wall-clock seconds: the plan starts this long after the
-    /// fleet snapshot it is made from (covers planning and transport).
+    /// Head start of the plan, wall-clock seconds: the plan starts this long (or twice the
+    /// last planning time, if longer) after the fleet snapshot it is made from (covers
+    /// planning and transport).
     pub lead_s: f64,
 }
 
@@ -179,7 +180,7 @@ impl Default for RecoveryConfig {
             assigner: "bottleneck".into(),
             max_transit_s: 60.0,
             retime_s: 3.0,
-            lead_s: 0.3,
+            lead_s: 1.0,
         }
     }
 }

@@ -119,14 +119,15 @@ fn after_an_incident_the_recovery_plan_comes_after_t_end_and_the_picture_comes_b
         "recovery plan: incident {}, t_end {}, start {}, fleet at {fleet_step}, {} drones, {} unfilled, collision-free {}; at arrival {before:?}",
         h.incident_id, h.t_end_step, h.t0_step, h.n_drones, h.n_unplaced, h.collision_free
     );
-    // It comes after t_end: the fleet has reached t_end, and the plan starts after it.
+    // It comes after t_end: the fleet has reached t_end, and the plan starts after it and
+    // (within 1/3 s of slack for a loaded machine) after its own arrival.
     assert!(
         fleet_step >= h.t_end_step,
         "plan arrived at fleet step {fleet_step} before t_end {}",
         h.t_end_step
     );
     assert!(
-        h.t0_step >= h.t_end_step && h.t0_step + 20 >= fleet_step,
+        h.t0_step >= h.t_end_step && h.t0_step + 10 >= fleet_step,
         "plan starts at {} (fleet at {fleet_step}):\n{}",
         h.t0_step,
         logs()

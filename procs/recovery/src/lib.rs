@@ -338,8 +338,13 @@ pub struct RecoveryPlan {
     pub idle_moves: Vec<DronePlan>,
     /// Collision check of the whole recovery formation: the assigned drones' plans, the
     /// idle hidden drones and every drone that keeps flying, from the start to the show's
-    /// end.
+    /// end, except [`RecoveryPlan::inherited`].
     pub collision: Result<(), PlanConflict>,
+    /// Conflicts already there at the plan's first step, between drones whose every plan
+    /// is at that place then (a drone parked where the show flies right after `t_end`),
+    /// and the same pairs' conflicts during the next second while they separate: no
+    /// recovery plan can avoid them; they are reported, not counted in `collision`.
+    pub inherited: Vec<PlanConflict>,
     /// Figures.
     pub metrics: RecoveryMetrics,
 }
@@ -422,6 +427,11 @@ pub fn lit_from(plan: &Trajectory, slot: &Trajectory, tol: f64) -> Option<u32> {
     }
     Some(s)
 }
+
+/// Steps after the start during which a pair already in conflict at the start step is
+/// still counted as inherited (the time two drones need to separate: about 1 s at the
+/// acceleration limit for the few metres of a shared cell).
+const INHERITED_STEPS: u32 = 10;
 
 /// A pair under consideration: vacancy row, hidden column, the transit and where it
 /// arrives.
@@ -708,6 +718,14 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
         collision = verify(input, &idles, &accepted, keep.as_ref());
     }
     let taken: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
+    let inherited = collision.as_ref().map(Vec::clone).unwrap_or_default();
+    if !inherited.is_empty() {
+        tracing::warn!(
+            n = inherited.len(),
+            "conflicts at the plan's start between drones no plan can move in time: {}",
+            inherited[0]
+        );
+    }
     if collision.is_ok()
         && let Some(c) = idle_conflict
             .iter()
@@ -717,7 +735,7 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
         tracing::warn!("an idle parked drone meets a show trajectory: {c}");
         collision = Err((c.clone(), None));
     }
-    let collision = collision.map_err(|(c, _)| c);
+    let collision = collision.map(|_| ()).map_err(|(c, _)| c);
     tracing::debug!(ms = clock.elapsed().as_secs_f64() * 1e3, "verified");
     let first = first_assignment.unwrap_or((0, None));
     let idle_moves: Vec<DronePlan> = input
@@ -733,6 +751,7 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
         .collect();
     let mut plan = finish(input, params.assigner, accepted, first, rounds, collision);
     plan.idle_moves = idle_moves;
+    plan.inherited = inherited;
     Ok(plan)
 }
 
@@ -924,9 +943,24 @@ fn choose_idles(
                 start,
                 end,
             );
-            let hit = index
-                .first_conflict(h.id, &option)
-                .or_else(|| others.first_conflict(h.id, &option));
+            // A conflict of a pair already in conflict at the start step, while the two
+            // separate, is inherited (see `RecoveryPlan::inherited`).
+            let mut from = start;
+            let mut at_start: Vec<DroneId> = Vec::new();
+            let hit = loop {
+                let Some(ahead) = option.window(from, option.end_step()) else {
+                    break None;
+                };
+                let hit = index
+                    .first_conflict(h.id, &ahead)
+                    .or_else(|| others.first_conflict(h.id, &ahead));
+                match hit {
+                    Some((step, other)) if step == start => at_start.push(other),
+                    Some((step, other)) if step <= start + INHERITED_STEPS && at_start.contains(&other) => {}
+                    found => break found,
+                }
+                from = hit.map_or(from, |(step, _)| step + 1);
+            };
             match hit {
                 None => {
                     pick = Some(option);
@@ -972,7 +1006,7 @@ fn verify(
     idles: &[Trajectory],
     accepted: &[Candidate],
     keep: Option<&(u32, Reservations)>,
-) -> Result<(), (PlanConflict, Option<DroneId>)> {
+) -> Result<Vec<PlanConflict>, (PlanConflict, Option<DroneId>)> {
     let start = input.start;
     let window_end = accepted
         .iter()
@@ -1029,9 +1063,29 @@ fn verify(
             Err(e) => e,
         }
     };
+    // Conflicts at the start step between drones whose every plan is there then are
+    // inherited; the check goes on from the next step.
+    let mut inherited = Vec::new();
+    let mut check = |me: DroneId, traj: &Trajectory| -> Option<(u32, DroneId)> {
+        let mut from = start;
+        let mut at_start: Vec<DroneId> = Vec::new();
+        loop {
+            match first_conflict(&[keep, &rest], me, traj, from, window_end) {
+                Some((step, other)) if step == start && !is_assigned(other) => {
+                    inherited.push(collision(me, other, traj, step));
+                    at_start.push(other);
+                    from = step + 1;
+                }
+                Some((step, other)) if step <= start + INHERITED_STEPS && at_start.contains(&other) => {
+                    from = step + 1;
+                }
+                found => return found,
+            }
+        }
+    };
     for a in accepted {
         let me = input.hidden[a.col].id;
-        if let Some((step, other)) = first_conflict(&[keep, &rest], me, &a.trajectory, start, window_end) {
+        if let Some((step, other)) = check(me, &a.trajectory) {
             return Err((collision(me, other, &a.trajectory, step), Some(me)));
         }
     }
@@ -1039,14 +1093,14 @@ fn verify(
         if assigned.contains(&c) {
             continue;
         }
-        if let Some((step, other)) = first_conflict(&[keep, &rest], h.id, &idles[c], start, window_end) {
+        if let Some((step, other)) = check(h.id, &idles[c]) {
             return Err((
                 collision(h.id, other, &idles[c], step),
                 is_assigned(other).then_some(other),
             ));
         }
     }
-    Ok(())
+    Ok(inherited)
 }
 
 /// Builds the plan and its figures from the accepted transits.
@@ -1123,6 +1177,7 @@ fn finish(
         assignments,
         unfilled,
         idle_moves: Vec::new(),
+        inherited: Vec::new(),
         collision,
         metrics,
     }

@@ -3,7 +3,7 @@
 //! A formation plan is held until the fleet (topic `fleet`) reaches its `t_end`; then the
 //! recovery plan is made from the fleet as it is (drones reported failed or down since
 //! are vacancies too and no longer hidden) and starts `recovery.lead_s` wall-clock seconds
-//! of show time after that snapshot, from the hidden drones' references (spares on their
+//! (or twice the last planning time, if longer) after that snapshot, from the hidden drones' references (spares on their
 //! show trajectory, parked drones hovering where their plan ends), so a transit continues
 //! what the drone flies without a jump. Without fleet snapshots for 2 s the plan is made
 //! anyway, from `t_end`.
@@ -170,7 +170,9 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
         .bus()
         .publisher::<PlanHeader, PlanPoint>(topic::RECOVERY, cap.max_drones * cap.max_steps * 4)?;
     let dt = show.dt();
-    let lead_steps = (cfg.recovery.lead_s * cfg.pipeline.speed.max(0.0) / dt).ceil() as u32 + 1;
+    let speed = cfg.pipeline.speed.max(0.0);
+    // Head start: the configured one, or twice the last planning time if longer.
+    let mut last_plan_s = 0.0f64;
     let mut seq = 0u64;
     let mut pending: Option<Pending> = None;
     let mut fleet = FleetView::default();
@@ -220,7 +222,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     if s < h.t_end_step {
                         return Ok(());
                     }
-                    s + lead_steps
+                    let lead_s = cfg.recovery.lead_s.max(2.0 * last_plan_s);
+                    s + (lead_s * speed / dt).ceil() as u32 + 1
                 }
                 // No fleet: plan from t_end once the fleet should be there.
                 _ => {
@@ -243,6 +246,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             let clock = Instant::now();
             let plan = plan_recovery(&input, &params).map_err(|e| rt.fail(e))?;
             let plan_ms = clock.elapsed().as_secs_f64() * 1e3;
+            last_plan_s = plan_ms / 1e3;
             for a in &plan.assignments {
                 flying.parked.remove(&a.hidden);
                 flying.took_over.insert(a.hidden, (a.slot, a.trajectory.clone()));
@@ -281,6 +285,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 ("filled", plan.metrics.filled as u64),
                 ("recovery_ms", (plan.metrics.recovery_s * 1e3).round() as u64),
                 ("collision_free", u64::from(collision_free)),
+                ("inherited_conflicts", plan.inherited.len() as u64),
+                ("plan_ms", plan_ms.round() as u64),
             ]);
             tracing::info!(
                 incident = h.incident_id,
