@@ -65,6 +65,9 @@ pub struct BenchRow {
     pub p50_ms: f64,
     /// 99th percentile planning time, ms.
     pub p99_ms: f64,
+    /// Median CPU time of the process per plan (both threads), ms: an upper bound of the
+    /// wall time on two idle cores, useful when the machine is shared.
+    pub cpu_p50_ms: f64,
     /// Vacancies filled.
     pub filled: usize,
     /// Time from `t_end` until the last filled slot is back, s.
@@ -154,6 +157,13 @@ pub fn synthetic_incident(
     (fallen_ids, parked_ids)
 }
 
+/// CPU time of this process so far, ms.
+fn cpu_ms() -> Option<f64> {
+    nix::time::clock_gettime(nix::time::ClockId::CLOCK_PROCESS_CPUTIME_ID)
+        .ok()
+        .map(|t| t.tv_sec() as f64 * 1e3 + t.tv_nsec() as f64 / 1e6)
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return 0.0;
@@ -192,14 +202,20 @@ pub fn bench(params: &BenchParams) -> Result<BenchReport, RecoveryError> {
             ..RecoveryParams::default()
         };
         let mut ms = Vec::with_capacity(params.repeats.max(1));
+        let mut cpu = Vec::with_capacity(params.repeats.max(1));
         let mut last = None;
         for _ in 0..params.repeats.max(1) {
+            let c = cpu_ms();
             let t = Instant::now();
             let plan = plan_recovery(&input, &rp)?;
             ms.push(t.elapsed().as_secs_f64() * 1e3);
+            if let (Some(a), Some(b)) = (c, cpu_ms()) {
+                cpu.push(b - a);
+            }
             last = Some(plan);
         }
         ms.sort_by(f64::total_cmp);
+        cpu.sort_by(f64::total_cmp);
         let Some(plan) = last else { continue };
         rows.push(BenchRow {
             method: assigner.name().into(),
@@ -208,6 +224,7 @@ pub fn bench(params: &BenchParams) -> Result<BenchReport, RecoveryError> {
             repeats: ms.len(),
             p50_ms: percentile(&ms, 0.5),
             p99_ms: percentile(&ms, 0.99),
+            cpu_p50_ms: percentile(&cpu, 0.5),
             filled: plan.metrics.filled,
             bottleneck_s: plan.metrics.recovery_s,
             assigned_bottleneck_s: plan.metrics.assigned_recovery_s,

@@ -433,6 +433,10 @@ pub fn lit_from(plan: &Trajectory, slot: &Trajectory, tol: f64) -> Option<u32> {
 /// acceleration limit for the few metres of a shared cell).
 const INHERITED_STEPS: u32 = 10;
 
+/// The merge's tables are `[idle, fixed, pending, keep]`; the first two hold non-show
+/// motion.
+const SLOT_TABLES: usize = 2;
+
 /// A pair under consideration: vacancy row, hidden column, the transit and where it
 /// arrives.
 struct Candidate {
@@ -833,13 +837,24 @@ fn merge_one(
     let dt = input.show.dt();
     let lim = &input.limits;
     let last = earliest.saturating_add(retime).min(slot.end_step());
+    // The transit against every table; from the rendezvous on the drone flies a show slot,
+    // which keeps apart from the other show trajectories by construction, so only the
+    // tables of non-show motion (`tables[..SLOT_TABLES]`: idle hidden drones and fixed
+    // transits) are asked there. The final check asks every table anyway.
+    let conflict = |traj: &Trajectory, r: u32| {
+        first_conflict(tables, me, traj, input.start, r.saturating_sub(1)).or_else(|| {
+            first_conflict(
+                &tables[..SLOT_TABLES.min(tables.len())],
+                me,
+                traj,
+                r,
+                window_end.max(r + 1),
+            )
+        })
+    };
     let try_transit = |r: u32, tr: Transit| -> Result<Option<(u32, Transit, Trajectory)>, RecoveryError> {
         let traj = assemble(me, &tr, input.start, r, slot, dt)?;
-        Ok(
-            first_conflict(tables, me, &traj, input.start, window_end.max(r + 1))
-                .is_none()
-                .then_some((r, tr, traj)),
-        )
+        Ok(conflict(&traj, r).is_none().then_some((r, tr, traj)))
     };
     // Detours: through a point beside, above or below the straight line's midpoint.
     let offsets = [
@@ -857,7 +872,7 @@ fn merge_one(
     for r in earliest..=last {
         if let Some(tr) = leg.direct(r, dt, lim, input.grid) {
             let traj = assemble(me, &tr, input.start, r, slot, dt)?;
-            match first_conflict(tables, me, &traj, input.start, window_end.max(r + 1)) {
+            match conflict(&traj, r) {
                 None => return Ok(Some((r, tr, traj))),
                 Some((step, other)) => {
                     tracing::trace!(drone = %me, r, step, other = %other, "transit conflict")
@@ -916,7 +931,7 @@ fn choose_idles(
         )
         .chain(input.vacancies.iter().zip(slots).map(|(id, t)| (*id, *t)));
     let index = sweep::SweepIndex::new(input.grid, &input.body, shows, start, end);
-    let mut chosen: Vec<(DroneId, Trajectory)> = Vec::new();
+    let mut others = sweep::SweepIndex::new(input.grid, &input.body, std::iter::empty(), start, end);
     let dt = input.show.dt();
     let (lo, hi) = (input.grid.stage().min(), input.grid.stage().max());
     let margin = input.body.radius + 0.5;
@@ -936,13 +951,6 @@ fn choose_idles(
         let mut first_hit = None;
         let mut pick = None;
         for option in options {
-            let others = sweep::SweepIndex::new(
-                input.grid,
-                &input.body,
-                chosen.iter().map(|(id, t)| (*id, t)),
-                start,
-                end,
-            );
             // A conflict of a pair already in conflict at the start step, while the two
             // separate, is inherited (see `RecoveryPlan::inherited`).
             let mut from = start;
@@ -991,7 +999,7 @@ fn choose_idles(
                 }
             }
         }
-        chosen.push((h.id, idles[c].clone()));
+        others.push(h.id, std::borrow::Cow::Owned(idles[c].clone()));
     }
     Ok((idles, unresolved))
 }

@@ -14,6 +14,7 @@ use showguard_shared::Trajectory;
 use showguard_shared::footprint::{Body, capsule_cells};
 use showguard_shared::grid::{CellKey, Grid};
 use showguard_shared::show::DroneId;
+use std::borrow::Cow;
 
 /// Steps per chunk.
 const CHUNK: u32 = 32;
@@ -45,7 +46,7 @@ impl Aabb {
 pub struct SweepIndex<'a> {
     from: u32,
     to: u32,
-    items: Vec<(DroneId, &'a Trajectory, Vec<Option<Aabb>>)>,
+    items: Vec<(DroneId, Cow<'a, Trajectory>, Vec<Option<Aabb>>)>,
     grid: Grid,
     body: Body,
 }
@@ -60,27 +61,40 @@ impl<'a> SweepIndex<'a> {
         from: u32,
         to: u32,
     ) -> Self {
-        let n_chunks = ((to.saturating_sub(from)) / CHUNK + 1) as usize;
-        let items = items
-            .into_iter()
-            .map(|(id, t)| {
-                let boxes = (0..n_chunks)
-                    .map(|c| {
-                        let a = from + c as u32 * CHUNK;
-                        let b = (a + CHUNK).min(to.saturating_add(1));
-                        Aabb::of((a..=b).filter_map(|s| t.at(s)))
-                    })
-                    .collect();
-                (id, t, boxes)
-            })
-            .collect();
-        Self {
+        let mut index = Self {
             from,
             to,
-            items,
+            items: Vec::new(),
             grid: *grid,
             body: *body,
+        };
+        for (id, t) in items {
+            index.push(id, Cow::Borrowed(t));
         }
+        index
+    }
+
+    /// Adds one trajectory (borrowed or owned).
+    pub fn push(&mut self, id: DroneId, t: Cow<'a, Trajectory>) {
+        let (from, to) = (self.from, self.to);
+        let n_chunks = ((to.saturating_sub(from)) / CHUNK + 1) as usize;
+        let pts = t.points();
+        let boxes = (0..n_chunks)
+            .map(|c| {
+                let a = from + c as u32 * CHUNK;
+                let b = (a + CHUNK).min(to.saturating_add(1));
+                // The samples a..=b the trajectory has, straight from its slice.
+                let lo = a.max(t.start_step());
+                let hi = b.min(t.end_step());
+                if lo > hi {
+                    return None;
+                }
+                let i = (lo - t.start_step()) as usize;
+                let j = (hi - t.start_step()) as usize;
+                Aabb::of(pts[i..=j].iter().copied())
+            })
+            .collect();
+        self.items.push((id, t, boxes));
     }
 
     /// The first step and drone (other than `me`) whose swept body shares a cell with

@@ -232,9 +232,14 @@ impl Leg<'_> {
 
     /// The earliest step in `start + 1 ..= last` at which a direct transit reaches the
     /// slot, with the straight-line distance to the rendezvous point.
+    ///
+    /// Steps are tried [`SCAN_STRIDE`] at a time, then the steps just before the first
+    /// feasible one: feasibility grows with the time available except where the slot
+    /// turns sharply, so a window shorter than the stride can be missed (the step found
+    /// is always feasible).
     pub fn earliest(&self, last: u32, dt: f64, lim: &MotionLimits, grid: &Grid) -> Option<(u32, f64)> {
         let last = last.min(self.slot.end_step());
-        ((self.start + 1)..=last).find_map(|s| {
+        let feasible = |s: u32| -> Option<f64> {
             let t = f64::from(s - self.start) * dt;
             let (q, u) = self.target(s, dt);
             if !Hermite::may_fit(&self.p, &self.v, &q, &u, t, lim) {
@@ -247,10 +252,27 @@ impl Leg<'_> {
                 u,
                 t,
             };
-            h.within(lim, grid).then(|| (s, (q - self.p).norm()))
-        })
+            h.within(lim, grid).then(|| (q - self.p).norm())
+        };
+        let mut s = self.start + 1;
+        while s <= last {
+            if let Some(d) = feasible(s) {
+                let back = s.saturating_sub(SCAN_STRIDE - 1).max(self.start + 1);
+                return (back..s)
+                    .find_map(|e| feasible(e).map(|d| (e, d)))
+                    .or(Some((s, d)));
+            }
+            if s == last {
+                break;
+            }
+            s = (s + SCAN_STRIDE).min(last);
+        }
+        None
     }
 }
+
+/// Steps between the rendezvous candidates [`Leg::earliest`] tries first.
+pub const SCAN_STRIDE: u32 = 4;
 
 /// The hidden drone's plan: the transit sampled at every step from `start` up to the step
 /// before `rendezvous`, then exactly the slot's samples from `rendezvous` to its end.
