@@ -710,7 +710,7 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
     );
     // Final check; an assignment still in conflict (with a drone that fell back to idle)
     // is dropped and its drone goes idle, until none is left in conflict.
-    let keep = keep_table.map(|(end, k)| (end, k));
+    let keep = keep_table;
     let mut collision = verify(input, &idles, &accepted, keep.as_ref());
     while let Err((conflict, culprit)) = &collision {
         let Some(i) = culprit.and_then(|d| accepted.iter().position(|a| input.hidden[a.col].id == d)) else {
@@ -722,7 +722,7 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
         collision = verify(input, &idles, &accepted, keep.as_ref());
     }
     let taken: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
-    let inherited = collision.as_ref().map(Vec::clone).unwrap_or_default();
+    let inherited = collision.clone().unwrap_or_default();
     if !inherited.is_empty() {
         tracing::warn!(
             n = inherited.len(),

@@ -67,6 +67,7 @@ pub fn params_of(cfg: &Config) -> RecoveryParams {
 /// Builds the input of a recovery planned at `start` for an incident that ended at
 /// `t_end`: `fallen` from the plan header, the fleet's statuses, the drones parked and
 /// those that took over slots before.
+#[allow(clippy::too_many_arguments)]
 fn input_of<'a>(
     show: &'a Show,
     grid: &'a Grid,

@@ -72,7 +72,7 @@ impl Hermite {
     /// Whether the piece keeps within `lim` (speed at the interior samples, acceleration
     /// everywhere) and inside the grid.
     pub fn within(&self, lim: &MotionLimits, grid: &Grid) -> bool {
-        if !(self.t > 0.0) || self.max_accel() > ACCEL_MARGIN * lim.max_accel {
+        if self.t.is_nan() || self.t <= 0.0 || self.max_accel() > ACCEL_MARGIN * lim.max_accel {
             return false;
         }
         let (vxy, vz) = (SPEED_MARGIN * lim.max_speed_xy, SPEED_MARGIN * lim.max_speed_z);
