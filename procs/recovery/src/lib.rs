@@ -879,6 +879,11 @@ fn merge_one(
                 }
             }
         }
+        // Detours at the earliest rendezvous, half-way through the re-timing budget and at
+        // its end only (each is ten candidates).
+        if r != earliest && r != last && r != earliest + (last - earliest) / 2 {
+            continue;
+        }
         let (q, _) = leg.target(r, dt);
         let mid = leg.p + (q - leg.p) * 0.5;
         for off in &offsets {
