@@ -60,6 +60,9 @@ pub enum RecoveryError {
     /// A vacancy names a drone the show does not have.
     #[error("vacancy {0} is not a drone of the show")]
     UnknownSlot(DroneId),
+    /// A slot appears twice among the vacancies.
+    #[error("vacancy {0} is listed twice")]
+    DuplicateSlot(DroneId),
     /// A drone appears twice among the hidden drones.
     #[error("hidden drone {0} is listed twice")]
     DuplicateHidden(DroneId),
@@ -388,6 +391,26 @@ impl RecoveryPlan {
         );
         f.plans.extend(input.keep_flying.iter().cloned());
         f
+    }
+
+    /// The picture at `step` as planned: every visible slot of `show` that is shown then,
+    /// with the position of the drone showing it (its own drone on the show trajectory, or
+    /// the assigned hidden drone once lit); vacancies not (yet) filled are absent. For
+    /// plots of the formation before the incident, at `t_end` and after recovery.
+    pub fn picture_at(&self, show: &Show, vacancies: &[DroneId], step: u32) -> Vec<(DroneId, Point3<f64>)> {
+        show.drones()
+            .iter()
+            .filter(|d| !d.hidden)
+            .filter_map(|d| {
+                if !vacancies.contains(&d.id) {
+                    return Some((d.id, d.trajectory.at_clamped(step)));
+                }
+                self.assignments
+                    .iter()
+                    .find(|a| a.slot == d.id && step >= a.lit_from_step)
+                    .map(|a| (d.id, a.trajectory.at_clamped(step)))
+            })
+            .collect()
     }
 
     /// Whether the plan is collision-free and fills every vacancy.
@@ -766,6 +789,10 @@ fn check_input(input: &RecoveryInput<'_>) -> Result<(), RecoveryError> {
             start: input.start,
             t_end: input.t_end,
         });
+    }
+    let mut slots = HashSet::new();
+    if let Some(d) = input.vacancies.iter().find(|d| !slots.insert(**d)) {
+        return Err(RecoveryError::DuplicateSlot(*d));
     }
     let mut seen = HashSet::new();
     for h in &input.hidden {
@@ -1193,5 +1220,103 @@ fn finish(
         inherited: Vec::new(),
         collision,
         metrics,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use showguard_shared::grid::GridSpec;
+    use showguard_shared::showgen::{GenerateParams, generate};
+
+    #[test]
+    fn spares_fill_the_vacancies_join_their_slots_and_light_up() {
+        let show = generate(&GenerateParams {
+            drones: 60,
+            spares: Some(6),
+            seed: 2,
+            ..GenerateParams::default()
+        })
+        .unwrap();
+        let grid = Grid::new(*show.stage(), GridSpec::default()).unwrap();
+        let t_end = (show.n_steps() / 2) as u32;
+        let fallen = [DroneId(3), DroneId(10)];
+        let input = RecoveryInput::from_incident(
+            &show,
+            &grid,
+            Body::default(),
+            MotionLimits::default(),
+            t_end,
+            t_end,
+            &fallen,
+            &[],
+        )
+        .unwrap();
+        assert_eq!(input.vacancies, fallen);
+        let plan = plan_recovery(&input, &RecoveryParams::default()).unwrap();
+        assert!(plan.complete(), "{:?} {:?}", plan.unfilled, plan.collision);
+        for a in &plan.assignments {
+            assert!(show.drone(a.hidden).unwrap().hidden);
+            let slot = &show.drone(a.slot).unwrap().trajectory;
+            assert_eq!(lit_from(&a.trajectory, slot, 1e-9), Some(a.lit_from_step));
+        }
+        // The picture: two holes at t_end, none once everyone is lit.
+        let lit = plan.assignments.iter().map(|a| a.lit_from_step).max().unwrap();
+        assert_eq!(plan.picture_at(&show, &input.vacancies, t_end).len(), 58);
+        assert_eq!(plan.picture_at(&show, &input.vacancies, lit).len(), 60);
+        let off = plan_recovery(
+            &input,
+            &RecoveryParams {
+                assigner: Assigner::Off,
+                ..RecoveryParams::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(off.unfilled, fallen);
+        assert_eq!(off.picture_at(&show, &input.vacancies, lit).len(), 58);
+    }
+
+    #[test]
+    fn bad_inputs_are_errors() {
+        let show = generate(&GenerateParams {
+            drones: 20,
+            seed: 1,
+            ..GenerateParams::default()
+        })
+        .unwrap();
+        let grid = Grid::new(*show.stage(), GridSpec::default()).unwrap();
+        let mut input = RecoveryInput::from_incident(
+            &show,
+            &grid,
+            Body::default(),
+            MotionLimits::default(),
+            100,
+            100,
+            &[DroneId(0)],
+            &[],
+        )
+        .unwrap();
+        input.start = 99;
+        assert!(matches!(
+            plan_recovery(&input, &RecoveryParams::default()),
+            Err(RecoveryError::StartBeforeEnd { .. })
+        ));
+        input.start = 100;
+        input.vacancies.push(DroneId(999));
+        assert_eq!(
+            plan_recovery(&input, &RecoveryParams::default()),
+            Err(RecoveryError::UnknownSlot(DroneId(999)))
+        );
+        input.vacancies.pop();
+        input.vacancies.push(DroneId(0));
+        assert_eq!(
+            plan_recovery(&input, &RecoveryParams::default()),
+            Err(RecoveryError::DuplicateSlot(DroneId(0)))
+        );
+        input.vacancies.pop();
+        input.hidden.clear();
+        let plan = plan_recovery(&input, &RecoveryParams::default()).unwrap();
+        assert_eq!(plan.unfilled, vec![DroneId(0)]);
+        assert_eq!(plan.metrics.fill_rate, 0.0);
     }
 }
