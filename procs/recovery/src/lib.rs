@@ -478,6 +478,31 @@ fn reserve(table: &mut Reservations, owner: DroneId, traj: &Trajectory, from: u3
     }
 }
 
+/// [`first_conflict`] without the inherited ones (see [`RecoveryPlan::inherited`]): a
+/// conflict at `start`, and the same pair's during the next [`INHERITED_STEPS`].
+fn first_new_conflict(
+    tables: &[&Reservations],
+    me: DroneId,
+    traj: &Trajectory,
+    (from, to): (u32, u32),
+    start: u32,
+) -> Option<(u32, DroneId)> {
+    let mut from = from;
+    let mut at_start: Vec<DroneId> = Vec::new();
+    loop {
+        match first_conflict(tables, me, traj, from, to) {
+            Some((step, other)) if step == start => {
+                at_start.push(other);
+                from = step + 1;
+            }
+            Some((step, other)) if step <= start + INHERITED_STEPS && at_start.contains(&other) => {
+                from = step + 1;
+            }
+            found => return found,
+        }
+    }
+}
+
 /// The first conflict of `traj` over `from..=to` in any of `tables`.
 fn first_conflict(
     tables: &[&Reservations],
@@ -868,14 +893,15 @@ fn merge_one(
     // which keeps apart from the other show trajectories by construction, so only the
     // tables of non-show motion (`tables[..SLOT_TABLES]`: idle hidden drones and fixed
     // transits) are asked there. The final check asks every table anyway.
+    let start = input.start;
     let conflict = |traj: &Trajectory, r: u32| {
-        first_conflict(tables, me, traj, input.start, r.saturating_sub(1)).or_else(|| {
-            first_conflict(
+        first_new_conflict(tables, me, traj, (start, r.saturating_sub(1)), start).or_else(|| {
+            first_new_conflict(
                 &tables[..SLOT_TABLES.min(tables.len())],
                 me,
                 traj,
-                r,
-                window_end.max(r + 1),
+                (r, window_end.max(r + 1)),
+                start,
             )
         })
     };
@@ -1111,7 +1137,7 @@ fn verify(
         let mut at_start: Vec<DroneId> = Vec::new();
         loop {
             match first_conflict(&[keep, &rest], me, traj, from, window_end) {
-                Some((step, other)) if step == start && !is_assigned(other) => {
+                Some((step, other)) if step == start => {
                     inherited.push(collision(me, other, traj, step));
                     at_start.push(other);
                     from = step + 1;
