@@ -1063,9 +1063,10 @@ fn choose_idles(
 }
 
 /// Checks the recovery formation over the transit window: every assigned plan and every
-/// idle hidden drone against everything else (before the window every plan is checked
-/// long-range by [`choose_idles`]; after it every assigned drone flies a show slot, and
-/// show slots keep apart by construction). Returns the conflict and the assigned drone in
+/// idle hidden drone against everything else (the idle parked drones' plans are checked
+/// long-range by [`choose_idles`]; after its rendezvous an assigned drone flies a show
+/// slot, and show trajectories keep apart by construction: a validated show keeps its
+/// drones further apart than two bodies can share a cell). Returns the conflict and the assigned drone in
 /// it, if one is.
 fn verify(
     input: &RecoveryInput<'_>,
@@ -1132,11 +1133,21 @@ fn verify(
     // Conflicts at the start step between drones whose every plan is there then are
     // inherited; the check goes on from the next step.
     let mut inherited = Vec::new();
-    let mut check = |me: DroneId, traj: &Trajectory| -> Option<(u32, DroneId)> {
+    // From `show_from` on a trajectory is a show trajectory (a slot, or an idle spare's
+    // own): it keeps apart from the other show trajectories of `keep` by construction, so
+    // only `rest` (recovery and idle motion) is asked there.
+    let mut check = |me: DroneId, traj: &Trajectory, show_from: u32| -> Option<(u32, DroneId)> {
         let mut from = start;
         let mut at_start: Vec<DroneId> = Vec::new();
         loop {
-            match first_conflict(&[keep, &rest], me, traj, from, window_end) {
+            let before_show = if from < show_from {
+                first_conflict(&[keep, &rest], me, traj, from, show_from - 1)
+            } else {
+                None
+            };
+            let found =
+                before_show.or_else(|| first_conflict(&[&rest], me, traj, from.max(show_from), window_end));
+            match found {
                 Some((step, other)) if step == start => {
                     inherited.push(collision(me, other, traj, step));
                     at_start.push(other);
@@ -1151,7 +1162,7 @@ fn verify(
     };
     for a in accepted {
         let me = input.hidden[a.col].id;
-        if let Some((step, other)) = check(me, &a.trajectory) {
+        if let Some((step, other)) = check(me, &a.trajectory, a.rendezvous) {
             return Err((collision(me, other, &a.trajectory, step), Some(me)));
         }
     }
@@ -1159,7 +1170,9 @@ fn verify(
         if assigned.contains(&c) {
             continue;
         }
-        if let Some((step, other)) = check(h.id, &idles[c]) {
+        let flies_show = h.own_slot.is_none() && idles[c] == h.idle;
+        let show_from = if flies_show { start } else { window_end + 1 };
+        if let Some((step, other)) = check(h.id, &idles[c], show_from) {
             return Err((
                 collision(h.id, other, &idles[c], step),
                 is_assigned(other).then_some(other),
