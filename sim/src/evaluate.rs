@@ -523,6 +523,15 @@ pub fn evaluate<W: Write>(
                             <= 1.5
                 })
                 .count();
+            for (slot, d, at) in &rec.assignments {
+                let i = d.0 as usize;
+                let off = (fleet.states()[i].p
+                    - show.drones()[slot.0 as usize].trajectory.at_clamped(end_step))
+                .norm();
+                if off > 1.5 || !matches!(fleet.status()[i], Status::Active) {
+                    tracing::debug!(strategy = strategy.name(), slot = slot.0, drone = d.0, rendezvous = at, end_step, off_m = off, status = ?fleet.status()[i], "slot not refilled");
+                }
+            }
             let t_end = recover_at.unwrap_or(end_step);
             out.recovery_s = rec
                 .assignments

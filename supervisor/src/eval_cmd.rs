@@ -66,6 +66,10 @@ pub enum EvalCmd {
         /// A show file (.skyc or ShowGuard TOML/JSON) instead of the built-in show.
         #[arg(long)]
         show: Option<PathBuf>,
+        /// Recovery after t_end: `bottleneck`, `greedy` (nearest spare) or `off` (the show
+        /// goes on with holes); default: `recovery.assigner` of the config.
+        #[arg(long)]
+        recovery: Option<String>,
         /// Comma-separated strategies (default: all seven).
         #[arg(long, value_delimiter = ',')]
         strategies: Option<Vec<String>>,
@@ -105,11 +109,18 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
             layouts,
             show,
             strategies,
+            recovery,
             out,
             format,
         } => {
             use showguard_supervisor::eval_strategies::{self as es, Layouts};
             let mut c = cfg.clone();
+            if let Some(r) = recovery {
+                if showguard_recovery::Assigner::from_name(&r).is_none() {
+                    anyhow::bail!("--recovery {r:?}: expected bottleneck, greedy or off");
+                }
+                c.recovery.assigner = r;
+            }
             c.pipeline.drones = drones;
             if show.is_some() {
                 c.pipeline.show = show;

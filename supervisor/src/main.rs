@@ -183,6 +183,22 @@ enum BenchCmd {
         #[arg(long, value_enum, default_value_t)]
         format: Format,
     },
+    /// Recovery: bottleneck assignment + collision-free merge against greedy-nearest,
+    /// 50 vacancies × 150 hidden drones on a 500-drone show (JSON: `{"recovery": [{"seed",
+    /// "method", "vacancies", "hidden", "p50_ms", "p99_ms", "cpu_p50_ms", "filled",
+    /// "bottleneck_s", "max_transit_s", "total_travel_m", "collision_free",
+    /// "ratio_vs_greedy", …}]}`).
+    Recovery {
+        /// Incident seeds (one show and incident each).
+        #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+        seeds: Vec<u64>,
+        /// Plans per method and seed.
+        #[arg(long, default_value_t = 20)]
+        repeats: usize,
+        /// Output format.
+        #[arg(long, value_enum, default_value_t)]
+        format: Format,
+    },
     /// Fusion + planning in process: the RRT-DAG against the straight-line baseline on the
     /// same simulated incidents (JSON: `{"planner": [{"planner", "drones", "incidents",
     /// "mean_movers", "p50_ms", "p99_ms", "plan_p50_ms", "valid_rate",
@@ -554,6 +570,53 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             let report = bench::run_planner(drones, incidents, fallen, &bar)?;
             bar.finish_and_clear();
             emit(format, &report, &report.table())?;
+        }
+        Command::Bench(BenchCmd::Recovery {
+            seeds,
+            repeats,
+            format,
+        }) => {
+            let bar = indicatif::ProgressBar::new(seeds.len() as u64);
+            let mut rows = Vec::new();
+            for seed in seeds {
+                let params = showguard_recovery::bench::BenchParams {
+                    seed,
+                    repeats: repeats.max(1),
+                    ..showguard_recovery::bench::BenchParams::default()
+                };
+                let report = showguard_recovery::bench::bench(&params)?;
+                for r in report.rows {
+                    rows.push((seed, r));
+                }
+                bar.inc(1);
+            }
+            bar.finish_and_clear();
+            let mut table = String::from(
+                "seed  method       vacancies  hidden  p50 ms  p99 ms  cpu p50 ms  filled  full recovery s  max transit s  travel m  collision-free  × p50 vs greedy\n",
+            );
+            let mut json = Vec::new();
+            for (seed, r) in &rows {
+                table.push_str(&format!(
+                    "{:<5} {:<12} {:>9} {:>7} {:>7.1} {:>7.1} {:>11.1} {:>7} {:>16.1} {:>14.1} {:>9.0} {:>15} {:>16}\n",
+                    seed,
+                    r.method,
+                    r.vacancies,
+                    r.hidden,
+                    r.p50_ms,
+                    r.p99_ms,
+                    r.cpu_p50_ms,
+                    r.filled,
+                    r.bottleneck_s,
+                    r.max_transit_s,
+                    r.total_travel_m,
+                    r.collision_free,
+                    r.ratio_vs_greedy.map_or_else(|| "—".into(), |x| format!("{x:.2}"))
+                ));
+                let mut v = serde_json::to_value(r)?;
+                v["seed"] = serde_json::json!(seed);
+                json.push(v);
+            }
+            emit(format, &serde_json::json!({ "recovery": json }), &table)?;
         }
         Command::BenchEcho {
             transport,

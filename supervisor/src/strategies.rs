@@ -99,6 +99,8 @@ pub struct StrategyParams {
     pub straight: StraightLine,
     /// The drone body.
     pub body: Body,
+    /// Recovery after `t_end` (`[recovery]`).
+    pub recovery: showguard_recovery::RecoveryParams,
 }
 
 impl StrategyParams {
@@ -128,6 +130,7 @@ impl StrategyParams {
                 ..StraightLine::default()
             },
             body: cfg.drone,
+            recovery: showguard_recovery::stage::params_of(cfg),
         }
     }
 }
@@ -509,28 +512,44 @@ impl Strategy for PipelineStrategy {
 
     fn recover(&mut self, incident: &Incident<'_>) -> Result<Option<Recovery>, StrategyError> {
         let show = incident.show;
-        let t_end = incident.step;
+        let now = incident.step;
         let Some(frame) = incident.telemetry.back() else {
             return Ok(None);
         };
         let active = |d: DroneId| incident.detected.binary_search(&d).is_err() && !frame.failed[d.0 as usize];
-        // Parked drones: every drone sent away that is still flying (all dark now).
-        let parked: Vec<DroneId> = self.commanded.keys().copied().filter(|d| active(*d)).collect();
-        let vacancies = showguard_recovery::vacancies(show, incident.detected, &parked);
-        let hidden: Vec<(DroneId, Point3<f64>)> = show
-            .drones()
+        // Parked drones: every drone sent away that is still flying (all dark now), where
+        // its plan holds it (the reference, not the noisy telemetry: transits start there).
+        let parked: Vec<(DroneId, Point3<f64>)> = self
+            .commanded
             .iter()
-            .filter(|d| (d.hidden && active(d.id)) || parked.contains(&d.id))
-            .map(|d| (d.id, frame.poses[d.id.0 as usize].p))
+            .filter(|(d, _)| active(**d))
+            .map(|(d, t)| (*d, t.at_clamped(now)))
             .collect();
-        let plan =
-            showguard_recovery::nearest_hidden(show, t_end, &vacancies, &hidden, &self.params.rrt.limits)?;
-        for a in &plan.assignments {
-            self.commanded.insert(a.hidden, a.trajectory.clone());
+        let input = showguard_recovery::RecoveryInput::from_incident(
+            show,
+            incident.grid,
+            self.params.body,
+            self.params.rrt.limits,
+            now,
+            now,
+            incident.detected,
+            &parked,
+        )?;
+        let plan = showguard_recovery::plan_recovery(&input, &self.params.recovery)?;
+        if let Err(c) = &plan.collision {
+            tracing::warn!(
+                strategy = self.name,
+                step = now,
+                "recovery: not collision-free: {c}"
+            );
+        }
+        let formation = plan.formation();
+        for p in &formation.plans {
+            self.commanded.insert(p.drone, p.trajectory.clone());
         }
         Ok(Some(Recovery {
-            plan: plan.formation(),
-            vacancies,
+            plan: formation,
+            vacancies: input.vacancies.clone(),
             assignments: plan
                 .assignments
                 .iter()
