@@ -319,6 +319,10 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
             "conflicts",
             "plan_ms_p50",
             "plan_ms_p99",
+            "vacancies_refilled_rate",
+            "recovery_collision_free_rate",
+            "recovery_s_p50",
+            "recovery_s_max",
         ] {
             assert!(r.get(key).is_some(), "missing key {key} in {r}");
         }
@@ -354,4 +358,38 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
         assert_eq!(a["secondary_hits"], b["secondary_hits"], "{}", a["strategy"]);
         assert_eq!(a["cascades"], b["cascades"], "{}", a["strategy"]);
     }
+}
+
+#[test]
+fn bench_recovery_compares_the_bottleneck_assigner_with_greedy() {
+    let o = showguard(&[
+        "bench",
+        "recovery",
+        "--seeds",
+        "1",
+        "--repeats",
+        "2",
+        "--format",
+        "json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    let rows = v["recovery"].as_array().expect("recovery rows");
+    let row = |m: &str| {
+        rows.iter()
+            .find(|r| r["method"] == m)
+            .unwrap_or_else(|| panic!("no {m} row: {v}"))
+    };
+    for m in ["bottleneck", "greedy"] {
+        let r = row(m);
+        assert_eq!(r["vacancies"], 50);
+        assert_eq!(r["hidden"], 150);
+        assert_eq!(r["collision_free"], true);
+        assert!(r["p50_ms"].as_f64().unwrap() > 0.0);
+    }
+    assert!(
+        row("bottleneck")["bottleneck_s"].as_f64().unwrap()
+            <= row("greedy")["bottleneck_s"].as_f64().unwrap() + 1e-9,
+        "the bottleneck assignment is never slower to recover than greedy: {v}"
+    );
 }
