@@ -109,39 +109,156 @@ fn axis_range(grid: &Grid, ax: usize, lo: f64, hi: f64) -> Option<(u32, u32)> {
     Some((a.max(0.0) as u32, (b as u32).min(n - 1)))
 }
 
-/// Appends to `out` the keys of the cells within `radius` of the segment from `a` to `b`
-/// (a sphere when `a == b`). Cells outside the grid are skipped. Keys are in grid order
-/// (increasing), so each call's output is sorted.
-pub fn capsule_cells(grid: &Grid, a: &Point3<f64>, b: &Point3<f64>, radius: f64, out: &mut Vec<CellKey>) {
-    let d = b - a;
-    let r2 = radius * radius;
+/// The in-grid cell index ranges (inclusive, per axis) of the box around the capsule of
+/// `radius` about the segment `a → b`: every cell [`capsule_cells_ijk`] reports lies in
+/// it. `None` when the box misses the grid.
+pub fn capsule_range(grid: &Grid, a: &Point3<f64>, b: &Point3<f64>, radius: f64) -> Option<[(u32, u32); 3]> {
     let mut range = [(0u32, 0u32); 3];
     for (ax, r) in range.iter_mut().enumerate() {
         let lo = a[ax].min(b[ax]) - radius;
         let hi = a[ax].max(b[ax]) + radius;
-        match axis_range(grid, ax, lo, hi) {
-            Some(x) => *r = x,
-            None => return,
-        }
+        *r = axis_range(grid, ax, lo, hi)?;
     }
+    Some(range)
+}
+
+/// Squared distance from `p` to the segment `a + t·d, t ∈ [0, 1]`.
+fn dist2_point_segment(p: &Point3<f64>, a: &Point3<f64>, d: &Vector3<f64>, dd: f64) -> f64 {
+    let ap = p - a;
+    let t = if dd > 0.0 {
+        (ap.dot(d) / dd).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (ap - d * t).norm_squared()
+}
+
+/// Whether the cell with min corner `lo` and edge `e` is within `sqrt(r2)` of the segment
+/// `a + t·d`: by the centre's distance when it decides, else exactly.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn covers(
+    a: &Point3<f64>,
+    d: &Vector3<f64>,
+    dd: f64,
+    sphere: bool,
+    lo: &Point3<f64>,
+    e: f64,
+    r2: f64,
+    inner2: f64,
+    outer2: f64,
+    half: &Vector3<f64>,
+) -> bool {
+    let c = lo + half;
+    let dc2 = dist2_point_segment(&c, a, d, dd);
+    if dc2 <= inner2 {
+        true
+    } else if dc2 > outer2 {
+        false
+    } else {
+        let hi = lo + Vector3::repeat(e);
+        let d2 = if sphere {
+            dist2_point_box(a, lo, &hi)
+        } else {
+            dist2_segment_box(a, d, lo, &hi)
+        };
+        d2 <= r2
+    }
+}
+
+/// Whether the in-grid cell `(i, j, k)` is among the cells [`capsule_cells_ijk`] reports
+/// for the segment `a → b` and `radius` (the same test, for one cell).
+pub fn capsule_covers(
+    grid: &Grid,
+    a: &Point3<f64>,
+    b: &Point3<f64>,
+    radius: f64,
+    i: u32,
+    j: u32,
+    k: u32,
+) -> bool {
+    let Some(r) = capsule_range(grid, a, b, radius) else {
+        return false;
+    };
+    if !(r[0].0..=r[0].1).contains(&i) || !(r[1].0..=r[1].1).contains(&j) || !(r[2].0..=r[2].1).contains(&k) {
+        return false;
+    }
+    let d = b - a;
+    let dd = d.norm_squared();
+    let e = grid.spec().cell;
+    let origin = grid.stage().min();
+    let r2 = radius * radius;
+    let outer = radius + 0.5 * 3f64.sqrt() * e + 1e-9;
+    let lo = Point3::new(
+        origin.x + f64::from(i) * e,
+        origin.y + f64::from(j) * e,
+        origin.z + f64::from(k) * e,
+    );
+    covers(
+        a,
+        &d,
+        dd,
+        dd == 0.0,
+        &lo,
+        e,
+        r2,
+        r2,
+        outer * outer,
+        &Vector3::repeat(0.5 * e),
+    )
+}
+
+/// Calls `f(i, j, k)` for every in-grid cell within `radius` of the segment from `a` to
+/// `b` (a sphere when `a == b`), in grid key order (k, then j, then i).
+///
+/// Most cells are decided by the distance of their centre to the segment: a centre within
+/// `radius` means the box is (the box holds its centre, and its nearest point is at least
+/// half an edge closer), a centre beyond `radius` plus half the cell diagonal means it is
+/// not; only the cells in between get the exact segment-to-box distance. The result is the
+/// same as testing every cell exactly.
+pub fn capsule_cells_ijk(
+    grid: &Grid,
+    a: &Point3<f64>,
+    b: &Point3<f64>,
+    radius: f64,
+    mut f: impl FnMut(u32, u32, u32),
+) {
+    let d = b - a;
+    let r2 = radius * radius;
+    let Some(range) = capsule_range(grid, a, b, radius) else {
+        return;
+    };
     let sphere = d.norm_squared() == 0.0;
+    let dd = d.norm_squared();
+    let e = grid.spec().cell;
+    let origin = grid.stage().min();
+    let half = Vector3::repeat(0.5 * e);
+    // Centre-distance bounds (squared): surely in, surely out (with a margin for rounding).
+    let inner2 = r2;
+    let outer = radius + 0.5 * 3f64.sqrt() * e + 1e-9;
+    let outer2 = outer * outer;
     for k in range[2].0..=range[2].1 {
+        let z = origin.z + f64::from(k) * e;
         for j in range[1].0..=range[1].1 {
+            let y = origin.y + f64::from(j) * e;
             for i in range[0].0..=range[0].1 {
-                let c = crate::grid::Cell { i, j, k };
-                let (lo, hi) = grid.cell_box(c);
-                let d2 = if sphere {
-                    dist2_point_box(a, &lo, &hi)
-                } else {
-                    dist2_segment_box(a, &d, &lo, &hi)
-                };
-                if d2 <= r2 {
-                    let [nx, ny, _] = grid.dims();
-                    out.push(CellKey(i + nx * (j + ny * k)));
+                let lo = Point3::new(origin.x + f64::from(i) * e, y, z);
+                if covers(a, &d, dd, sphere, &lo, e, r2, inner2, outer2, &half) {
+                    f(i, j, k);
                 }
             }
         }
     }
+}
+
+/// Appends to `out` the keys of the cells within `radius` of the segment from `a` to `b`
+/// (a sphere when `a == b`). Cells outside the grid are skipped. Keys are in grid order
+/// (increasing), so each call's output is sorted.
+pub fn capsule_cells(grid: &Grid, a: &Point3<f64>, b: &Point3<f64>, radius: f64, out: &mut Vec<CellKey>) {
+    let [nx, ny, _] = grid.dims();
+    capsule_cells_ijk(grid, a, b, radius, |i, j, k| {
+        out.push(CellKey(i + nx * (j + ny * k)))
+    });
 }
 
 /// Appends the cells of a sphere of `radius` around `center` (see [`capsule_cells`]).
@@ -298,6 +415,55 @@ mod tests {
                 sampled - exact < 1e-3,
                 "exact {exact} too far below sampled {sampled}"
             );
+        }
+    }
+
+    /// The exact test of every cell of the capsule's box, as the reference.
+    fn capsule_cells_exhaustive(grid: &Grid, a: &Point3<f64>, b: &Point3<f64>, radius: f64) -> Vec<CellKey> {
+        let d = b - a;
+        let mut range = [(0u32, 0u32); 3];
+        for (ax, r) in range.iter_mut().enumerate() {
+            let lo = a[ax].min(b[ax]) - radius;
+            let hi = a[ax].max(b[ax]) + radius;
+            match axis_range(grid, ax, lo, hi) {
+                Some(x) => *r = x,
+                None => return Vec::new(),
+            }
+        }
+        let mut out = Vec::new();
+        for k in range[2].0..=range[2].1 {
+            for j in range[1].0..=range[1].1 {
+                for i in range[0].0..=range[0].1 {
+                    let c = crate::grid::Cell { i, j, k };
+                    let (lo, hi) = grid.cell_box(c);
+                    let d2 = if d.norm_squared() == 0.0 {
+                        dist2_point_box(a, &lo, &hi)
+                    } else {
+                        dist2_segment_box(a, &d, &lo, &hi)
+                    };
+                    if d2 <= radius * radius {
+                        out.push(grid.cell_key(c).unwrap());
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    proptest::proptest! {
+        /// The centre-distance shortcut decides every cell as the exact test does.
+        #[test]
+        fn capsule_cells_match_the_exhaustive_test(
+            ax in -19.0f64..19.0, ay in -19.0f64..19.0, az in 0.0f64..39.0,
+            dx in -3.0f64..3.0, dy in -3.0f64..3.0, dz in -3.0f64..3.0,
+            r in 0.05f64..1.5, still in proptest::bool::ANY,
+        ) {
+            let g = grid();
+            let a = Point3::new(ax, ay, az);
+            let b = if still { a } else { a + Vector3::new(dx, dy, dz) };
+            let mut fast = Vec::new();
+            capsule_cells(&g, &a, &b, r, &mut fast);
+            proptest::prop_assert_eq!(fast, capsule_cells_exhaustive(&g, &a, &b, r));
         }
     }
 

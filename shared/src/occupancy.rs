@@ -13,7 +13,7 @@
 
 use crate::grid::{CellKey, Grid, TileKey};
 use serde::{Deserialize, Serialize};
-use std::collections::{BTreeSet, HashMap};
+use std::collections::HashMap;
 
 /// A probability outside `[0, 1]` (or NaN).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -27,10 +27,25 @@ pub struct BadProbability {
 
 /// Sparse map tile → probability of occupancy; absent tiles have probability 0.
 ///
-/// Invariant: stored probabilities lie in `(0, 1]`.
+/// Stored as a vector sorted by tile key (by step, then cell): built in one pass by fusion,
+/// compact, and read by binary search. [`Occupancy::set`] in increasing key order appends;
+/// out of order it inserts (linear in the size).
+///
+/// Invariant: keys strictly increasing, stored probabilities in `(0, 1]`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Occupancy {
-    pr: HashMap<TileKey, f64>,
+    pr: Vec<(TileKey, f64)>,
+}
+
+/// Entries given to [`Occupancy::from_sorted`] that break its invariant.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum OccupancyError {
+    /// A probability outside `(0, 1]`.
+    #[error(transparent)]
+    Probability(#[from] BadProbability),
+    /// Keys not strictly increasing.
+    #[error("occupancy tiles are not strictly increasing at tile {0:?}")]
+    Unsorted(TileKey),
 }
 
 impl Occupancy {
@@ -39,15 +54,38 @@ impl Occupancy {
         Self::default()
     }
 
+    /// An occupancy from entries sorted by strictly increasing key, each in `(0, 1]`
+    /// (checked, in one pass).
+    pub fn from_sorted(pr: Vec<(TileKey, f64)>) -> Result<Self, OccupancyError> {
+        for (i, &(t, p)) in pr.iter().enumerate() {
+            if !(p > 0.0 && p <= 1.0) {
+                return Err(BadProbability { tile: t, value: p }.into());
+            }
+            if i > 0 && pr[i - 1].0 >= t {
+                return Err(OccupancyError::Unsorted(t));
+            }
+        }
+        Ok(Self { pr })
+    }
+
     /// Sets the probability of a tile; 0 removes it.
     pub fn set(&mut self, tile: TileKey, p: f64) -> Result<(), BadProbability> {
         if !(0.0..=1.0).contains(&p) {
             return Err(BadProbability { tile, value: p });
         }
-        if p == 0.0 {
-            self.pr.remove(&tile);
-        } else {
-            self.pr.insert(tile, p);
+        if self.pr.last().is_none_or(|&(t, _)| t < tile) {
+            if p > 0.0 {
+                self.pr.push((tile, p));
+            }
+            return Ok(());
+        }
+        match self.pr.binary_search_by_key(&tile, |&(t, _)| t) {
+            Ok(i) if p == 0.0 => {
+                self.pr.remove(i);
+            }
+            Ok(i) => self.pr[i].1 = p,
+            Err(_) if p == 0.0 => {}
+            Err(i) => self.pr.insert(i, (tile, p)),
         }
         Ok(())
     }
@@ -55,21 +93,29 @@ impl Occupancy {
     /// Occupancy from hit counts: `Pr(tile) = count / n` (the C/N estimator over `n`
     /// rollouts). Counts above `n` are an error.
     pub fn from_counts(counts: &HashMap<TileKey, u32>, n: u32) -> Result<Self, BadProbability> {
-        let mut occ = Self::new();
+        let mut pr = Vec::with_capacity(counts.len());
         for (&tile, &c) in counts {
             let p = if n == 0 {
                 f64::NAN
             } else {
                 f64::from(c) / f64::from(n)
             };
-            occ.set(tile, p)?;
+            if !(0.0..=1.0).contains(&p) {
+                return Err(BadProbability { tile, value: p });
+            }
+            if p > 0.0 {
+                pr.push((tile, p));
+            }
         }
-        Ok(occ)
+        pr.sort_unstable_by_key(|&(t, _)| t);
+        Ok(Self { pr })
     }
 
     /// Probability that `tile` is occupied.
     pub fn get(&self, tile: TileKey) -> f64 {
-        self.pr.get(&tile).copied().unwrap_or(0.0)
+        self.pr
+            .binary_search_by_key(&tile, |&(t, _)| t)
+            .map_or(0.0, |i| self.pr[i].1)
     }
 
     /// Number of tiles with a positive probability.
@@ -82,21 +128,37 @@ impl Occupancy {
         self.pr.is_empty()
     }
 
-    /// The tiles with a positive probability, in no particular order.
-    pub fn iter(&self) -> impl Iterator<Item = (TileKey, f64)> + '_ {
-        self.pr.iter().map(|(&t, &p)| (t, p))
+    /// The tiles with a positive probability, in key order (by step, then cell).
+    pub fn iter(&self) -> impl ExactSizeIterator<Item = (TileKey, f64)> + '_ {
+        self.pr.iter().copied()
+    }
+
+    /// The entries, sorted by key.
+    pub fn as_slice(&self) -> &[(TileKey, f64)] {
+        &self.pr
     }
 
     /// Combines independent occupancies: `Pr = 1 − Π (1 − Pr_v)`, accumulated in log space.
     pub fn combine<'a>(parts: impl IntoIterator<Item = &'a Occupancy>) -> Occupancy {
-        // Per tile: Σ ln(1 − Pr_v); −∞ once some Pr_v = 1.
-        let mut log_safe: HashMap<TileKey, f64> = HashMap::new();
-        for part in parts {
-            for (&t, &p) in &part.pr {
-                *log_safe.entry(t).or_insert(0.0) += (-p).ln_1p();
+        // Per tile: Σ ln(1 − Pr_v); −∞ once some Pr_v = 1. Sorted runs merged pairwise.
+        let mut runs: Vec<Vec<(TileKey, f64)>> = parts
+            .into_iter()
+            .map(|o| o.pr.iter().map(|&(t, p)| (t, (-p).ln_1p())).collect())
+            .collect();
+        while runs.len() > 1 {
+            let mut next = Vec::with_capacity(runs.len().div_ceil(2));
+            let mut it = runs.into_iter();
+            while let Some(a) = it.next() {
+                match it.next() {
+                    Some(b) => next.push(merge_log_safe(&a, &b)),
+                    None => next.push(a),
+                }
             }
+            runs = next;
         }
-        let pr = log_safe
+        let pr = runs
+            .pop()
+            .unwrap_or_default()
             .into_iter()
             .map(|(t, ls)| (t, -ls.exp_m1()))
             .filter(|&(_, p)| p > 0.0)
@@ -117,25 +179,84 @@ impl Occupancy {
 
     /// The zone of tiles whose probability exceeds `threshold`.
     pub fn zone_above(&self, threshold: f64) -> Zone {
-        Zone::from_iter(self.iter().filter(|&(_, p)| p > threshold).map(|(t, _)| t))
+        Zone {
+            tiles: self
+                .pr
+                .iter()
+                .filter(|&&(_, p)| p > threshold)
+                .map(|&(t, _)| t)
+                .collect(),
+        }
     }
 
     /// The last step with a positive probability, if any.
     pub fn last_step(&self, grid: &Grid) -> Option<u32> {
-        self.pr.keys().map(|&t| grid.split_tile_key(t).1).max()
+        self.pr.last().map(|&(t, _)| grid.split_tile_key(t).1)
+    }
+}
+
+/// Merges two key-sorted runs of `(tile, ln(1 − Pr))`, adding the logs of common tiles.
+fn merge_log_safe(a: &[(TileKey, f64)], b: &[(TileKey, f64)]) -> Vec<(TileKey, f64)> {
+    let mut out = Vec::with_capacity(a.len() + b.len());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        match a[i].0.cmp(&b[j].0) {
+            std::cmp::Ordering::Less => {
+                out.push(a[i]);
+                i += 1;
+            }
+            std::cmp::Ordering::Greater => {
+                out.push(b[j]);
+                j += 1;
+            }
+            std::cmp::Ordering::Equal => {
+                out.push((a[i].0, a[i].1 + b[j].1));
+                i += 1;
+                j += 1;
+            }
+        }
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+    out
+}
+
+/// Sorts and deduplicates, skipping the sort when already strictly increasing.
+fn sorted_set<T: Ord + Copy>(mut v: Vec<T>) -> Vec<T> {
+    if !v.windows(2).all(|w| w[0] < w[1]) {
+        v.sort_unstable();
+        v.dedup();
+    }
+    v
+}
+
+/// Inserts into a sorted set (appends when larger than every element); true if new.
+fn sorted_insert<T: Ord + Copy>(v: &mut Vec<T>, x: T) -> bool {
+    if v.last().is_none_or(|&l| l < x) {
+        v.push(x);
+        return true;
+    }
+    match v.binary_search(&x) {
+        Ok(_) => false,
+        Err(i) => {
+            v.insert(i, x);
+            true
+        }
     }
 }
 
 /// A set of tiles: a region of space-time (fall zone, hit zone, safe zone).
+///
+/// Stored as a sorted vector (binary search; appends in key order are O(1)).
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Zone {
-    tiles: BTreeSet<TileKey>,
+    tiles: Vec<TileKey>,
 }
 
 impl FromIterator<TileKey> for Zone {
     fn from_iter<I: IntoIterator<Item = TileKey>>(iter: I) -> Self {
         Self {
-            tiles: iter.into_iter().collect(),
+            tiles: sorted_set(iter.into_iter().collect()),
         }
     }
 }
@@ -148,12 +269,12 @@ impl Zone {
 
     /// Adds a tile; true if it was new.
     pub fn insert(&mut self, tile: TileKey) -> bool {
-        self.tiles.insert(tile)
+        sorted_insert(&mut self.tiles, tile)
     }
 
     /// Whether the zone holds `tile`.
     pub fn contains(&self, tile: TileKey) -> bool {
-        self.tiles.contains(&tile)
+        self.tiles.binary_search(&tile).is_ok()
     }
 
     /// Number of tiles.
@@ -167,13 +288,20 @@ impl Zone {
     }
 
     /// The tiles in key order (by step, then cell).
-    pub fn iter(&self) -> impl Iterator<Item = TileKey> + '_ {
+    pub fn iter(&self) -> impl ExactSizeIterator<Item = TileKey> + '_ {
         self.tiles.iter().copied()
+    }
+
+    /// The tiles, sorted.
+    pub fn as_slice(&self) -> &[TileKey] {
+        &self.tiles
     }
 
     /// Adds every tile of `other`.
     pub fn union_with(&mut self, other: &Zone) {
-        self.tiles.extend(other.tiles.iter().copied());
+        let mut all = std::mem::take(&mut self.tiles);
+        all.extend_from_slice(&other.tiles);
+        self.tiles = sorted_set(all);
     }
 
     /// The cells the zone touches at any step (its projection onto space).
@@ -184,26 +312,35 @@ impl Zone {
     /// The cells of the zone at one step.
     pub fn cells_at(&self, grid: &Grid, step: u32) -> Space {
         let lo = grid.tile_key_of(CellKey(0), step);
-        let hi = grid.tile_key_of(CellKey(0), step.saturating_add(1));
-        let range = if step == u32::MAX {
-            self.tiles.range(lo..)
+        let a = self.tiles.partition_point(|&t| t < lo);
+        let b = if step == u32::MAX {
+            self.tiles.len()
         } else {
-            self.tiles.range(lo..hi)
+            let hi = grid.tile_key_of(CellKey(0), step + 1);
+            self.tiles.partition_point(|&t| t < hi)
         };
-        Space::from_iter(range.map(|&t| grid.split_tile_key(t).0))
+        // Keys of one step are sorted by cell.
+        Space {
+            cells: self.tiles[a..b]
+                .iter()
+                .map(|&t| grid.split_tile_key(t).0)
+                .collect(),
+        }
     }
 }
 
 /// A set of cells: a region of space, valid at all times it is used for (parking space).
+///
+/// Stored as a sorted vector (binary search; appends in key order are O(1)).
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Space {
-    cells: BTreeSet<CellKey>,
+    cells: Vec<CellKey>,
 }
 
 impl FromIterator<CellKey> for Space {
     fn from_iter<I: IntoIterator<Item = CellKey>>(iter: I) -> Self {
         Self {
-            cells: iter.into_iter().collect(),
+            cells: sorted_set(iter.into_iter().collect()),
         }
     }
 }
@@ -216,17 +353,23 @@ impl Space {
 
     /// Adds a cell; true if it was new.
     pub fn insert(&mut self, cell: CellKey) -> bool {
-        self.cells.insert(cell)
+        sorted_insert(&mut self.cells, cell)
     }
 
     /// Removes a cell; true if it was there.
     pub fn remove(&mut self, cell: CellKey) -> bool {
-        self.cells.remove(&cell)
+        match self.cells.binary_search(&cell) {
+            Ok(i) => {
+                self.cells.remove(i);
+                true
+            }
+            Err(_) => false,
+        }
     }
 
     /// Whether the space holds `cell`.
     pub fn contains(&self, cell: CellKey) -> bool {
-        self.cells.contains(&cell)
+        self.cells.binary_search(&cell).is_ok()
     }
 
     /// Number of cells.
@@ -240,15 +383,23 @@ impl Space {
     }
 
     /// The cells in key order.
-    pub fn iter(&self) -> impl Iterator<Item = CellKey> + '_ {
+    pub fn iter(&self) -> impl ExactSizeIterator<Item = CellKey> + '_ {
         self.cells.iter().copied()
+    }
+
+    /// The cells, sorted.
+    pub fn as_slice(&self) -> &[CellKey] {
+        &self.cells
     }
 
     /// The zone made of these cells at every step in `steps`.
     pub fn over_steps(&self, grid: &Grid, steps: std::ops::RangeInclusive<u32>) -> Zone {
-        steps
-            .flat_map(|s| self.cells.iter().map(move |&c| grid.tile_key_of(c, s)))
-            .collect()
+        // Step-major, and each step's cells in key order: already sorted.
+        Zone {
+            tiles: steps
+                .flat_map(|s| self.cells.iter().map(move |&c| grid.tile_key_of(c, s)))
+                .collect(),
+        }
     }
 }
 
@@ -274,6 +425,26 @@ mod tests {
         assert_eq!(o.psafe([TileKey(7), TileKey(8)]), 0.0);
         let c = Occupancy::combine([&o, &Occupancy::new()]);
         assert_eq!(c.get(TileKey(7)), 1.0);
+    }
+
+    #[test]
+    fn set_out_of_order_keeps_the_set_sorted() {
+        let mut o = Occupancy::new();
+        for (t, p) in [(5, 0.5), (2, 0.25), (9, 1.0), (2, 0.0), (7, 0.125)] {
+            o.set(TileKey(t), p).unwrap();
+        }
+        let keys: Vec<u64> = o.iter().map(|(t, _)| t.0).collect();
+        assert_eq!(keys, [5, 7, 9]);
+        assert_eq!(o.get(TileKey(7)), 0.125);
+        assert_eq!(o.get(TileKey(2)), 0.0);
+        assert!(Occupancy::from_sorted(vec![(TileKey(3), 0.5), (TileKey(3), 0.5)]).is_err());
+        assert!(Occupancy::from_sorted(vec![(TileKey(3), 0.0)]).is_err());
+        let mut z: Zone = [TileKey(4), TileKey(1), TileKey(4)].into_iter().collect();
+        assert_eq!(z.len(), 2);
+        assert!(z.insert(TileKey(2)) && !z.insert(TileKey(2)));
+        assert_eq!(z.iter().map(|t| t.0).collect::<Vec<_>>(), [1, 2, 4]);
+        let mut s: Space = [CellKey(8), CellKey(3)].into_iter().collect();
+        assert!(s.remove(CellKey(8)) && !s.contains(CellKey(8)) && s.contains(CellKey(3)));
     }
 
     #[test]
