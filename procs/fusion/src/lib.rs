@@ -17,10 +17,9 @@
 
 use nalgebra::Point3;
 use showguard_shared::Trajectory;
-use showguard_shared::footprint::{Body, Footprint};
+use showguard_shared::footprint::{Body, capsule_cells};
 use showguard_shared::grid::{CellKey, Grid, TileKey};
 use showguard_shared::occupancy::{Occupancy, Space, Zone};
-use std::collections::HashMap;
 
 pub mod stage;
 
@@ -63,6 +62,14 @@ pub enum FusionError {
     /// A worker thread panicked.
     #[error("a fusion worker thread failed")]
     Worker,
+    /// More rollouts than the counts can hold.
+    #[error("fallen drone {drone}: {rollouts} rollouts, at most 65535 are supported")]
+    TooManyRollouts {
+        /// The drone.
+        drone: u32,
+        /// Rollouts given.
+        rollouts: usize,
+    },
     /// A rollout that starts outside the stage.
     #[error("fallen drone {drone}: rollout {rollout} starts outside the stage")]
     StartsOutside {
@@ -75,24 +82,57 @@ pub enum FusionError {
 
 /// The parking space: cells of the altitude band no hit-zone tile touches between `t0`
 /// and `t_end`. Stored as the band plus the blocked cells, since the free cells are most of
-/// the stage.
+/// the stage; a bitset over the blocked cells' key range answers [`ParkingSpace::contains`]
+/// in constant time.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ParkingSpace {
     k_lo: u32,
     k_hi: u32,
     blocked: Space,
+    /// First key of the bitset.
+    bits_lo: u32,
+    /// One bit per key from `bits_lo`: blocked.
+    bits: Vec<u64>,
 }
 
 impl ParkingSpace {
     /// The parking space of cell layers `k_lo..=k_hi` minus the `blocked` cells.
     pub fn new(k_lo: u32, k_hi: u32, blocked: Space) -> Self {
-        Self { k_lo, k_hi, blocked }
+        let cells = blocked.as_slice();
+        let (bits_lo, bits) = match (cells.first(), cells.last()) {
+            (Some(lo), Some(hi)) => {
+                let mut bits = vec![0u64; ((hi.0 - lo.0) as usize + 1).div_ceil(64)];
+                for c in cells {
+                    let x = (c.0 - lo.0) as usize;
+                    bits[x / 64] |= 1 << (x % 64);
+                }
+                (lo.0, bits)
+            }
+            _ => (0, Vec::new()),
+        };
+        Self {
+            k_lo,
+            k_hi,
+            blocked,
+            bits_lo,
+            bits,
+        }
     }
 
     /// Whether `cell` is a parking cell.
     pub fn contains(&self, grid: &Grid, cell: CellKey) -> bool {
-        let k = grid.cell(cell).k;
-        k >= self.k_lo && k <= self.k_hi && !self.blocked.contains(cell)
+        let [nx, ny, _] = grid.dims();
+        let k = cell.0 / (nx * ny);
+        k >= self.k_lo && k <= self.k_hi && !self.is_blocked(cell)
+    }
+
+    /// Whether `cell` is one of the blocked cells.
+    pub fn is_blocked(&self, cell: CellKey) -> bool {
+        let Some(x) = cell.0.checked_sub(self.bits_lo) else {
+            return false;
+        };
+        let x = x as usize;
+        self.bits.get(x / 64).is_some_and(|w| w & (1 << (x % 64)) != 0)
     }
 
     /// The cells of the band that are not parking cells.
@@ -123,44 +163,342 @@ pub struct Fusion {
     pub parking: ParkingSpace,
 }
 
-/// A rollout as a trajectory, cut where it leaves the stage.
-fn rollout_trajectory(grid: &Grid, start: u32, path: &[Point3<f64>]) -> Option<Trajectory> {
-    let inside = path.iter().take_while(|p| grid.stage().contains(p)).count();
-    if inside == 0 {
-        return None;
+/// A fallen drone's assigned (show) trajectory, whose footprint from `from_step` up to
+/// `t0` counts at `Pr_v = 1` in its occupancy: the drone was there (or about to be) when it
+/// failed (issue item 1, "the tiles of its assigned trajectory up to t0 at Pr = 1").
+/// `from_step` is the first step of the drone's incident window.
+#[derive(Debug, Clone, Copy)]
+pub struct AssignedPath<'a> {
+    /// The fallen drone (as in [`DroneRollouts::drone`]).
+    pub drone: u32,
+    /// Its show trajectory.
+    pub trajectory: &'a Trajectory,
+    /// First step of its incident window.
+    pub from_step: u32,
+}
+
+/// One fallen drone's counts: per step from `first_step` on, a run of `(cell, count)`
+/// sorted by cell in `cells`. A step whose rollouts all sweep what they swept the step
+/// before (at rest on the ground, typically most of the horizon) shares that step's run.
+#[derive(Debug, Clone)]
+struct DroneCounts {
+    drone: u32,
+    n: u32,
+    first_step: u32,
+    /// Per step: the range of `cells`.
+    ranges: Vec<(u32, u32)>,
+    cells: Vec<(u32, u16)>,
+}
+
+impl DroneCounts {
+    /// The run of `step` (empty outside the drone's steps).
+    fn at(&self, step: u32) -> (u32, u32) {
+        step.checked_sub(self.first_step)
+            .and_then(|i| self.ranges.get(i as usize).copied())
+            .unwrap_or((0, 0))
     }
-    Trajectory::new(start, path[..inside].to_vec()).ok()
+
+    fn run(&self, range: (u32, u32)) -> &[(u32, u16)] {
+        &self.cells[range.0 as usize..range.1 as usize]
+    }
+
+    /// `Pr_v = C/N` of count `c`.
+    fn table(&self) -> Vec<f64> {
+        (0..=self.n).map(|c| f64::from(c) / f64::from(self.n)).collect()
+    }
+
+    /// `Pr_v = C/N` as an occupancy, in key order.
+    fn occupancy(&self, grid: &Grid) -> Occupancy {
+        let n_cells = grid.n_cells();
+        let p = self.table();
+        let total: usize = self.ranges.iter().map(|r| (r.1 - r.0) as usize).sum();
+        let mut pr = Vec::with_capacity(total);
+        for (s, &range) in self.ranges.iter().enumerate() {
+            let base = n_cells * u64::from(self.first_step + s as u32);
+            pr.extend(
+                self.run(range)
+                    .iter()
+                    .map(|&(c, k)| (TileKey(base + u64::from(c)), p[k as usize])),
+            );
+        }
+        Occupancy::from_sorted(pr).unwrap_or_default()
+    }
+}
+
+/// The steps a rollout covers inside the stage (cut where it leaves), or `None` when it
+/// starts outside.
+fn inside_len(grid: &Grid, start: u32, path: &[Point3<f64>]) -> Option<usize> {
+    let inside = path.iter().take_while(|p| grid.stage().contains(p)).count();
+    let fits = u32::try_from(inside)
+        .ok()
+        .and_then(|n| start.checked_add(n))
+        .is_some();
+    (inside > 0 && fits).then_some(inside)
+}
+
+/// The footprint segment of step `k` of a path of `len` points: to the next point, or the
+/// last point's sphere.
+fn segment(path: &[Point3<f64>], len: usize, k: usize) -> (Point3<f64>, Point3<f64>) {
+    let a = path[k];
+    (a, if k + 1 < len { path[k + 1] } else { a })
+}
+
+/// The hit counts of one fallen drone: per step, every active rollout's swept cells (a
+/// rollout sweeps one segment per step, so a tile counts once per rollout) sorted and
+/// counted; the assigned path's cells up to `t0` count `N`.
+fn drone_counts(
+    grid: &Grid,
+    body: &Body,
+    r: &DroneRollouts<'_>,
+    assigned: Option<&AssignedPath<'_>>,
+    t0: u32,
+) -> Result<DroneCounts, FusionError> {
+    if r.paths.is_empty() {
+        return Err(FusionError::NoRollouts(r.drone));
+    }
+    let n = u32::try_from(r.paths.len())
+        .ok()
+        .filter(|&n| n <= u32::from(u16::MAX))
+        .ok_or(FusionError::TooManyRollouts {
+            drone: r.drone,
+            rollouts: r.paths.len(),
+        })?;
+    let lens = r
+        .paths
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            inside_len(grid, r.start_step, p).ok_or(FusionError::StartsOutside {
+                drone: r.drone,
+                rollout: i,
+            })
+        })
+        .collect::<Result<Vec<usize>, _>>()?;
+    // The assigned path's steps, from its window's first step to t0, inside the stage.
+    let certain: Vec<(u32, Point3<f64>, Point3<f64>)> = assigned
+        .map(|a| {
+            let from = a.from_step.max(a.trajectory.start_step());
+            let to = t0.min(a.trajectory.end_step());
+            (from..=to)
+                .filter_map(|s| {
+                    let p = a.trajectory.at(s)?;
+                    let q = a.trajectory.at(s.saturating_add(1)).unwrap_or(p);
+                    (grid.stage().contains(&p) && grid.stage().contains(&q)).then_some((s, p, q))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let max_len = lens.iter().copied().max().unwrap_or(0) as u32;
+    let first_step = certain.first().map_or(r.start_step, |c| c.0.min(r.start_step));
+    let last_step = (r.start_step + max_len - 1).max(certain.last().map_or(0, |c| c.0));
+    let rad = body.radius;
+    let mut out = DroneCounts {
+        drone: r.drone,
+        n,
+        first_step,
+        ranges: Vec::with_capacity((last_step - first_step + 1) as usize),
+        cells: Vec::new(),
+    };
+    // Each rollout's last segment and its cells: a rollout at rest sweeps the same cells
+    // step after step. The counts of a step are those of the step before, minus the old
+    // cells of the rollouts that moved, plus their new cells (a sorted delta merged in).
+    let mut last: Vec<Option<(Point3<f64>, Point3<f64>)>> = vec![None; r.paths.len()];
+    let mut cached: Vec<Vec<CellKey>> = vec![Vec::new(); r.paths.len()];
+    let mut fresh: Vec<CellKey> = Vec::new();
+    // (cell, ±1) of the rollouts that changed.
+    let mut delta: Vec<(u32, i32)> = Vec::new();
+    let mut current: Vec<(u32, u32)> = Vec::new();
+    let mut next: Vec<(u32, u32)> = Vec::new();
+    let mut certain_at = certain.iter().peekable();
+    let mut tmp = Vec::new();
+    for s in first_step..=last_step {
+        delta.clear();
+        let k_now = s.checked_sub(r.start_step).map(|k| k as usize);
+        for (ri, (path, &len)) in r.paths.iter().zip(&lens).enumerate() {
+            let seg = k_now.filter(|&k| k < len).map(|k| segment(path, len, k));
+            if seg != last[ri] {
+                last[ri] = seg;
+                fresh.clear();
+                if let Some((a, b)) = seg {
+                    capsule_cells(grid, &a, &b, rad, &mut fresh);
+                }
+                delta.extend(cached[ri].iter().map(|c| (c.0, -1)));
+                delta.extend(fresh.iter().map(|c| (c.0, 1)));
+                std::mem::swap(&mut cached[ri], &mut fresh);
+            }
+        }
+        let mut certain_cells: Vec<u32> = Vec::new();
+        while let Some(&(_, a, b)) = certain_at.next_if(|c| c.0 == s) {
+            tmp.clear();
+            capsule_cells(grid, &a, &b, rad, &mut tmp);
+            certain_cells.extend(tmp.iter().map(|c| c.0));
+        }
+        let had_certain = certain.iter().any(|c| c.0 + 1 == s);
+        if delta.is_empty()
+            && certain_cells.is_empty()
+            && !had_certain
+            && let Some(&prev) = out.ranges.last()
+        {
+            out.ranges.push(prev);
+            continue;
+        }
+        if !delta.is_empty() {
+            delta.sort_unstable();
+            next.clear();
+            let mut i = 0;
+            for run in delta.chunk_by(|a, b| a.0 == b.0) {
+                let cell = run[0].0;
+                let d: i32 = run.iter().map(|x| x.1).sum();
+                while i < current.len() && current[i].0 < cell {
+                    next.push(current[i]);
+                    i += 1;
+                }
+                let old = if i < current.len() && current[i].0 == cell {
+                    i += 1;
+                    current[i - 1].1 as i32
+                } else {
+                    0
+                };
+                let c = old + d;
+                if c > 0 {
+                    next.push((cell, c as u32));
+                }
+            }
+            next.extend_from_slice(&current[i..]);
+            std::mem::swap(&mut current, &mut next);
+        }
+        let start = out.cells.len() as u32;
+        if certain_cells.is_empty() {
+            // At most one per rollout, so at most n.
+            out.cells.extend(current.iter().map(|&(c, k)| (c, k as u16)));
+        } else {
+            certain_cells.sort_unstable();
+            certain_cells.dedup();
+            let full = n as u16;
+            let (mut i, mut j) = (0, 0);
+            while i < current.len() || j < certain_cells.len() {
+                let ci = current.get(i).map_or(u32::MAX, |x| x.0);
+                let cj = certain_cells.get(j).copied().unwrap_or(u32::MAX);
+                if ci < cj {
+                    out.cells.push((ci, current[i].1 as u16));
+                    i += 1;
+                } else {
+                    out.cells.push((cj, full));
+                    j += 1;
+                    if ci == cj {
+                        i += 1;
+                    }
+                }
+            }
+        }
+        out.ranges.push((start, out.cells.len() as u32));
+    }
+    Ok(out)
 }
 
 /// `Pr_v = C/N` of one fallen drone.
 ///
-/// Each rollout's footprint is a sorted set of tile keys (a tile counts once per rollout);
-/// the counts come from sorting the concatenation and measuring runs, which is several
-/// times faster than a hash map for the hundreds of thousands of tiles of an incident.
+/// Per step, the cells every rollout sweeps (a tile counts once per rollout: a rollout
+/// sweeps one segment per step) are sorted and counted; rollouts at rest are swept once.
 pub fn fall_occupancy(grid: &Grid, body: &Body, r: &DroneRollouts<'_>) -> Result<Occupancy, FusionError> {
-    if r.paths.is_empty() {
-        return Err(FusionError::NoRollouts(r.drone));
+    Ok(drone_counts(grid, body, r, None, r.start_step)?.occupancy(grid))
+}
+
+/// Merges two cell-sorted runs of `(cell, Pr)`: `1 − (1 − a)(1 − b)` on common cells.
+fn merge_pr(a: &[(u32, f64)], b: &[(u32, f64)], out: &mut Vec<(u32, f64)>) {
+    out.clear();
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        match a[i].0.cmp(&b[j].0) {
+            std::cmp::Ordering::Less => {
+                out.push(a[i]);
+                i += 1;
+            }
+            std::cmp::Ordering::Greater => {
+                out.push(b[j]);
+                j += 1;
+            }
+            std::cmp::Ordering::Equal => {
+                out.push((a[i].0, 1.0 - (1.0 - a[i].1) * (1.0 - b[j].1)));
+                i += 1;
+                j += 1;
+            }
+        }
     }
-    let mut all: Vec<TileKey> = Vec::new();
-    for (i, path) in r.paths.iter().enumerate() {
-        let traj = rollout_trajectory(grid, r.start_step, path).ok_or(FusionError::StartsOutside {
-            drone: r.drone,
-            rollout: i,
-        })?;
-        // Inside the stage by construction, so the footprint cannot fail.
-        let fp = Footprint::of_trajectory(grid, body, &traj).map_err(|_| FusionError::StartsOutside {
-            drone: r.drone,
-            rollout: i,
-        })?;
-        all.extend_from_slice(fp.tiles());
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+}
+
+/// The combined occupancy of steps `steps`, in key order, and the cells of its tiles above
+/// `threshold` from `t0` on. A step at which every drone's run is the one of the step
+/// before repeats that step.
+fn combine_steps(
+    grid: &Grid,
+    drones: &[DroneCounts],
+    steps: std::ops::Range<u32>,
+    threshold: f64,
+    t0: u32,
+) -> (Vec<(TileKey, f64)>, Vec<u32>) {
+    let n_cells = grid.n_cells();
+    let tables: Vec<Vec<f64>> = drones.iter().map(DroneCounts::table).collect();
+    let mut out: Vec<(TileKey, f64)> = Vec::new();
+    let mut hit_cells: Vec<u32> = Vec::new();
+    let mut acc: Vec<(u32, f64)> = Vec::new();
+    let mut part: Vec<(u32, f64)> = Vec::new();
+    let mut merged: Vec<(u32, f64)> = Vec::new();
+    // The step before: its number, every drone's run, its range of `out`.
+    type Prev = (u32, Vec<(u32, u32)>, usize, usize);
+    let mut prev: Option<Prev> = None;
+    for step in steps {
+        let base = n_cells * u64::from(step);
+        let ranges: Vec<(u32, u32)> = drones.iter().map(|d| d.at(step)).collect();
+        if let Some((ps, pr, a, b)) = &prev
+            && *ps + 1 == step
+            && *pr == ranges
+        {
+            let (a, b) = (*a, *b);
+            let start = out.len();
+            out.extend_from_within(a..b);
+            for t in &mut out[start..] {
+                t.0 = TileKey(t.0.0 + n_cells);
+            }
+            if step == t0 {
+                hit_cells.extend(
+                    out[start..]
+                        .iter()
+                        .filter(|t| t.1 > threshold)
+                        .map(|t| (t.0.0 - base) as u32),
+                );
+            }
+            prev = Some((step, ranges, start, out.len()));
+            continue;
+        }
+        acc.clear();
+        for ((d, &range), table) in drones.iter().zip(&ranges).zip(&tables) {
+            if range.0 == range.1 {
+                continue;
+            }
+            part.clear();
+            part.extend(d.run(range).iter().map(|&(c, k)| (c, table[k as usize])));
+            if acc.is_empty() {
+                std::mem::swap(&mut acc, &mut part);
+            } else {
+                merge_pr(&acc, &part, &mut merged);
+                std::mem::swap(&mut acc, &mut merged);
+            }
+        }
+        let start = out.len();
+        out.extend(
+            acc.iter()
+                .filter(|&&(_, p)| p > 0.0)
+                .map(|&(c, p)| (TileKey(base + u64::from(c)), p)),
+        );
+        if step >= t0 {
+            hit_cells.extend(acc.iter().filter(|&&(_, p)| p > threshold).map(|&(c, _)| c));
+        }
+        prev = Some((step, ranges, start, out.len()));
     }
-    all.sort_unstable();
-    let mut counts: HashMap<TileKey, u32> = HashMap::with_capacity(all.len() / 4);
-    for run in all.chunk_by(|a, b| a == b) {
-        counts.insert(run[0], run.len() as u32);
-    }
-    // Counts never exceed the number of rollouts: each rollout adds a tile once.
-    Occupancy::from_counts(&counts, r.paths.len() as u32).map_err(|_| FusionError::NoRollouts(r.drone))
+    (out, hit_cells)
 }
 
 /// Fuses the rollouts of every fallen drone of an incident at step `t0`.
@@ -171,24 +509,76 @@ pub fn fuse(
     rollouts: &[DroneRollouts<'_>],
     params: &FusionParams,
 ) -> Result<Fusion, FusionError> {
+    fuse_with(grid, body, t0, rollouts, &[], params)
+}
+
+/// [`fuse`], with the fallen drones' assigned paths: each drone's show trajectory from its
+/// incident window's first step up to `t0` counts at `Pr_v = 1` ([`AssignedPath`]). An
+/// assigned path of a drone without rollouts is ignored (with a warning).
+pub fn fuse_with(
+    grid: &Grid,
+    body: &Body,
+    t0: u32,
+    rollouts: &[DroneRollouts<'_>],
+    assigned: &[AssignedPath<'_>],
+    params: &FusionParams,
+) -> Result<Fusion, FusionError> {
+    for a in assigned {
+        if !rollouts.iter().any(|r| r.drone == a.drone) {
+            tracing::warn!(
+                drone = a.drone,
+                "assigned path of a drone without rollouts ignored"
+            );
+        }
+    }
     // The drones are independent: split them over two threads (the base station's cores).
     let half = rollouts.len().div_ceil(2);
-    let occ = |part: &[DroneRollouts<'_>]| -> Result<Vec<(u32, Occupancy)>, FusionError> {
+    let counts = |part: &[DroneRollouts<'_>]| -> Result<Vec<DroneCounts>, FusionError> {
         part.iter()
-            .map(|r| Ok((r.drone, fall_occupancy(grid, body, r)?)))
+            .map(|r| {
+                let a = assigned.iter().find(|a| a.drone == r.drone);
+                drone_counts(grid, body, r, a, t0)
+            })
             .collect()
     };
     let (a, b) = rollouts.split_at(half.min(rollouts.len()));
     let (ra, rb) = crossbeam::thread::scope(|s| {
-        let hb = s.spawn(|_| occ(b));
-        let ra = occ(a);
+        let hb = s.spawn(|_| counts(b));
+        let ra = counts(a);
         (ra, hb.join())
     })
     .map_err(|_| FusionError::Worker)?;
-    let mut per_drone = ra?;
-    per_drone.extend(rb.map_err(|_| FusionError::Worker)??);
-    let combined = Occupancy::combine(per_drone.iter().map(|(_, o)| o));
-    let hit_zone = combined.zone_above(params.hit_threshold);
+    let mut drones = ra?;
+    drones.extend(rb.map_err(|_| FusionError::Worker)??);
+    let first = drones.iter().map(|d| d.first_step).min().unwrap_or(t0);
+    let end = drones
+        .iter()
+        .map(|d| d.first_step + d.ranges.len() as u32)
+        .max()
+        .unwrap_or(t0);
+    let mid = first + (end - first) / 2;
+    let th = params.hit_threshold;
+    // Per-drone occupancies and the combined one, in two halves side by side.
+    type Half = (Vec<(u32, Occupancy)>, (Vec<(TileKey, f64)>, Vec<u32>));
+    let (ha, hb): (Half, Half) = crossbeam::thread::scope(|s| {
+        let (da, db) = drones.split_at(drones.len().div_ceil(2));
+        let hb = s.spawn(|_| {
+            let per: Vec<(u32, Occupancy)> = db.iter().map(|d| (d.drone, d.occupancy(grid))).collect();
+            (per, combine_steps(grid, &drones, mid..end, th, t0.max(mid)))
+        });
+        let per: Vec<(u32, Occupancy)> = da.iter().map(|d| (d.drone, d.occupancy(grid))).collect();
+        let comb = combine_steps(grid, &drones, first..mid, th, t0);
+        ((per, comb), hb.join())
+    })
+    .map_err(|_| FusionError::Worker)
+    .and_then(|(a, b)| Ok((a, b.map_err(|_| FusionError::Worker)?)))?;
+    let (mut per_drone, (mut combined, mut hit_cells)) = ha;
+    let (per_b, (comb_b, hit_b)) = hb;
+    per_drone.extend(per_b);
+    combined.extend(comb_b);
+    hit_cells.extend(hit_b);
+    let combined = Occupancy::from_sorted(combined).map_err(|_| FusionError::Worker)?;
+    let hit_zone = combined.zone_above(th);
     let t_end = combined.last_step(grid).unwrap_or(t0).max(t0);
     let z0 = grid.stage().min().z;
     let e = grid.spec().cell;
@@ -197,15 +587,43 @@ pub fn fuse(
     // A cell is in the band when it lies entirely within it.
     let k_lo = (((params.parking_band[0] - z0) / e).ceil().max(0.0) as u32).min(nz - 1);
     let k_hi = layer(params.parking_band[1] - e);
-    let blocked = hit_zone.cells(grid);
+    let blocked = cell_set(hit_cells);
     Ok(Fusion {
         t0,
         t_end,
         per_drone,
         combined,
         hit_zone,
-        parking: ParkingSpace { k_lo, k_hi, blocked },
+        parking: ParkingSpace::new(k_lo, k_hi, blocked),
     })
+}
+
+/// The set of `cells` (with repeats, in any order).
+fn cell_set(cells: Vec<u32>) -> Space {
+    let (Some(&lo), Some(&hi)) = (cells.iter().min(), cells.iter().max()) else {
+        return Space::new();
+    };
+    // A bitset over the key range when it is small enough, else a sort.
+    let span = (hi - lo) as usize + 1;
+    if span <= 1 << 28 {
+        let mut bits = vec![0u64; span.div_ceil(64)];
+        for &c in &cells {
+            let x = (c - lo) as usize;
+            bits[x / 64] |= 1 << (x % 64);
+        }
+        let mut out = Vec::new();
+        for (w, &word) in bits.iter().enumerate() {
+            let mut m = word;
+            while m != 0 {
+                let b = m.trailing_zeros() as usize;
+                out.push(CellKey(lo + (w * 64 + b) as u32));
+                m &= m - 1;
+            }
+        }
+        Space::from_iter(out)
+    } else {
+        Space::from_iter(cells.into_iter().map(CellKey))
+    }
 }
 
 #[cfg(test)]
@@ -298,6 +716,79 @@ mod tests {
         assert!(f.parking.contains(&g, aside));
         assert!(!f.parking.contains(&g, low), "below the altitude band");
         assert!(f.hit_zone.iter().all(|t| f.combined.get(t) > 0.0));
+    }
+
+    /// The reference: every rollout's footprint as a tile set, counted in a hash map.
+    fn reference_occupancy(g: &Grid, body: &Body, r: &DroneRollouts<'_>) -> Occupancy {
+        let mut counts = std::collections::HashMap::new();
+        for path in r.paths {
+            let n = path.iter().take_while(|p| g.stage().contains(p)).count();
+            let traj = Trajectory::new(r.start_step, path[..n].to_vec()).unwrap();
+            let fp = showguard_shared::footprint::Footprint::of_trajectory(g, body, &traj).unwrap();
+            for &t in fp.tiles() {
+                *counts.entry(t).or_insert(0u32) += 1;
+            }
+        }
+        Occupancy::from_counts(&counts, r.paths.len() as u32).unwrap()
+    }
+
+    /// Rollouts that fall from around `(x, y, z)` with random drift, some leaving the stage.
+    fn random_rollouts(seed: u64, x: f64, y: f64, z: f64, n: usize) -> Vec<Vec<Point3<f64>>> {
+        let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        (0..n)
+            .map(|_| {
+                let (vx, vy) = (next() * 30.0, next() * 30.0);
+                (0..60)
+                    .map(|k| {
+                        let t = f64::from(k) * 0.1;
+                        let fall = (z - 4.9 * t * t).max(0.0);
+                        Point3::new(x + vx * t, y + vy * t, fall)
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 12, ..Default::default() })]
+
+        /// The dense per-step counts give exactly the tile sets' C/N, and the combined
+        /// occupancy is `1 − Π (1 − Pr_v)` of them.
+        #[test]
+        fn dense_fusion_matches_the_tile_set_reference(
+            seed in 0u64..1_000, x in -15.0f64..8.0, y in -15.0f64..15.0, gap in 0.0f64..10.0,
+        ) {
+            let g = grid();
+            let body = Body::default();
+            let a = random_rollouts(seed, x, y, 30.0, 9);
+            let b = random_rollouts(seed + 1, x + gap, y, 20.0, 5);
+            let rs = [
+                DroneRollouts { drone: 1, start_step: 40, paths: &a },
+                DroneRollouts { drone: 2, start_step: 42, paths: &b },
+            ];
+            let refs: Vec<Occupancy> = rs.iter().map(|r| reference_occupancy(&g, &body, r)).collect();
+            for (r, reference) in rs.iter().zip(&refs) {
+                let dense = fall_occupancy(&g, &body, r).unwrap();
+                let first_diff = dense.iter().zip(reference.iter()).position(|(a, b)| a != b);
+                proptest::prop_assert_eq!(first_diff, None);
+                proptest::prop_assert_eq!(dense.len(), reference.len());
+            }
+            let f = fuse(&g, &body, 40, &rs, &FusionParams::default()).unwrap();
+            let expected = Occupancy::combine(&refs);
+            proptest::prop_assert_eq!(f.combined.len(), expected.len());
+            for ((t, p), (u, q)) in f.combined.iter().zip(expected.iter()) {
+                proptest::prop_assert_eq!(t, u);
+                proptest::prop_assert!((p - q).abs() < 1e-12, "{:?}: {} vs {}", t, p, q);
+            }
+            proptest::prop_assert!(f.hit_zone == expected.zone_above(0.0));
+            proptest::prop_assert!(f.parking.blocked() == &expected.zone_above(0.0).cells(&g));
+        }
     }
 
     #[test]
