@@ -23,7 +23,7 @@ pub mod straight_line;
 use nalgebra::Point3;
 use showguard_fusion::{Fusion, ParkingSpace};
 use showguard_shared::Trajectory;
-use showguard_shared::footprint::{Body, Footprint, sphere_cells};
+use showguard_shared::footprint::{Body, capsule_cells_ijk, sphere_cells};
 use showguard_shared::grid::{Cell, Grid};
 use showguard_shared::plan::{DronePlan, FormationPlan};
 use showguard_shared::show::{DroneId, Show};
@@ -39,6 +39,10 @@ pub enum MoveReason {
 }
 
 /// The drones that must leave their show trajectory, with the reason.
+///
+/// Each drone's footprint from `t0` to `t_end` (its show window, swept segments, the last
+/// sample's sphere) is tested against the hit zone step by step; a step whose swept box
+/// misses the hit zone's box of that step costs no cell test.
 pub fn who_moves(
     show: &Show,
     grid: &Grid,
@@ -46,34 +50,39 @@ pub fn who_moves(
     fusion: &Fusion,
     failed: &[DroneId],
 ) -> Vec<(DroneId, MoveReason)> {
+    let hit = risk::TileBlocks::of_zone(grid, &fusion.hit_zone);
     let mut out = Vec::new();
+    let stage = grid.stage();
     for d in show.drones() {
         if failed.contains(&d.id) {
             continue;
         }
-        let Some(traj) = d
-            .trajectory
-            .window(fusion.t0, fusion.t_end.min(d.trajectory.end_step()))
-        else {
+        let traj = &d.trajectory;
+        let end = fusion.t_end.min(traj.end_step());
+        let from = fusion.t0;
+        if from < traj.start_step() || from > end {
             continue;
-        };
-        let Ok(fp) = Footprint::of_trajectory(grid, body, &traj) else {
-            continue;
-        };
-        let mut at_t0 = false;
-        let mut later = false;
-        for &t in fp.tiles() {
-            if fusion.hit_zone.contains(t) {
-                if grid.split_tile_key(t).1 == fusion.t0 {
-                    at_t0 = true;
-                    break;
-                }
-                later = true;
-            }
         }
-        if at_t0 {
+        // As the footprint of the window: no footprint when a sample leaves the stage.
+        if (from..=end).any(|s| traj.at(s).is_none_or(|p| !stage.contains(&p))) {
+            continue;
+        }
+        let touches = |s: u32| -> bool {
+            let Some(a) = traj.at(s) else { return false };
+            let b = if s < end { traj.at(s + 1).unwrap_or(a) } else { a };
+            if !hit.may_touch(s, &a, &b, body.radius) {
+                return false;
+            }
+            let mut cache = risk::BlockCache::default();
+            let mut any = false;
+            capsule_cells_ijk(grid, &a, &b, body.radius, |i, j, k| {
+                any = any || hit.get(s, i, j, k, &mut cache) > 0.0;
+            });
+            any
+        };
+        if touches(from) {
             out.push((d.id, MoveReason::Evacuate));
-        } else if later {
+        } else if (from + 1..=end).any(touches) {
             out.push((d.id, MoveReason::Detour));
         }
     }

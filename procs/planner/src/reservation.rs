@@ -8,18 +8,19 @@
 //! last sample.
 //!
 //! A table of every tile would cost millions of hash inserts per incident at 1,000 drones;
-//! instead each step keeps its segments sorted by a coarse bucket of their start point, a
-//! query looks at the neighbouring buckets only, and pairs closer than the distance at
-//! which cells could be shared are decided exactly on their cells.
+//! instead each step keeps its segments in coarse buckets of their midpoint (a hash map
+//! from bucket to a sorted run), a query looks at the neighbouring buckets only, and only
+//! pairs at a distance between `2r` (surely sharing a cell) and `2r` + a cell diagonal
+//! (surely not) are decided on their cells.
 //!
 //! [`FormationPlan::check_collision_free`]: showguard_shared::plan::FormationPlan::check_collision_free
 
+use crate::risk::KeyMap;
 use nalgebra::{Point3, Vector3};
 use showguard_shared::Trajectory;
-use showguard_shared::footprint::{Body, capsule_cells};
-use showguard_shared::grid::{CellKey, Grid};
+use showguard_shared::footprint::{Body, capsule_cells_ijk, capsule_covers};
+use showguard_shared::grid::Grid;
 use showguard_shared::show::DroneId;
-use std::collections::HashMap;
 
 /// One reserved swept body: the segment a drone covers during a step.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -29,12 +30,18 @@ struct Segment {
     owner: DroneId,
 }
 
-/// The segments of one step, sorted by bucket.
+/// Steps with at most this many segments are scanned without a bucket index.
+const LINEAR: usize = 24;
+
+/// The segments of one step and, once sealed, their bucket index.
 #[derive(Debug, Clone, Default)]
 struct StepIndex {
-    /// `(bucket, segment)`, sorted by bucket once [`Reservations::seal`] ran.
-    items: Vec<(u64, Segment)>,
-    sorted: bool,
+    segs: Vec<Segment>,
+    /// Segment indices sorted by the bucket of their midpoint (steps above [`LINEAR`]).
+    order: Vec<u32>,
+    /// Bucket → range of `order`.
+    buckets: KeyMap<u64, (u32, u32)>,
+    sealed: bool,
 }
 
 /// The reservation table.
@@ -43,51 +50,58 @@ pub struct Reservations {
     grid: Grid,
     radius: f64,
     bucket: f64,
-    steps: HashMap<u32, StepIndex>,
+    first_step: u32,
+    steps: Vec<StepIndex>,
+    /// Largest half-length of a reserved segment (widens a query's bucket range).
+    half_max: f64,
     /// Where each parked drone waits (for the parking spacing).
     parked: Vec<(DroneId, Point3<f64>)>,
-}
-
-/// Spacing of the points under which a segment is indexed, m: every point of a segment is
-/// within half of it from one of them.
-const INDEX_SPACING: f64 = 1.0;
-
-/// Points along `a → b` no further than [`INDEX_SPACING`] apart, `a` and `b` included.
-fn index_points(a: &Point3<f64>, b: &Point3<f64>) -> impl Iterator<Item = Point3<f64>> + use<> {
-    let (a, d) = (*a, b - a);
-    let n = (d.norm() / INDEX_SPACING).ceil().max(1.0) as u32;
-    (0..=n).map(move |i| a + d * (f64::from(i) / f64::from(n)))
 }
 
 impl Reservations {
     /// An empty table for bodies of `body.radius` on `grid`.
     pub fn new(grid: &Grid, body: &Body) -> Self {
-        // Two bodies can share a cell only when their segments come within 2r + a cell
-        // diagonal; segments are indexed under points INDEX_SPACING apart, so such a pair
-        // has index points within `near + INDEX_SPACING`, i.e. in adjacent buckets.
-        let reach = 2.0 * body.radius + 3f64.sqrt() * grid.spec().cell + INDEX_SPACING;
+        // Segments are indexed by their midpoint. Two bodies can share a cell only when
+        // their segments come within `near` = 2r + a cell diagonal, so their midpoints are
+        // within `near` plus both half-lengths: with buckets twice that wide (for segments
+        // up to a metre), a query looks at two buckets per axis.
+        let near = 2.0 * body.radius + 3f64.sqrt() * grid.spec().cell;
         Self {
             grid: *grid,
             radius: body.radius,
-            bucket: reach.max(1.0),
-            steps: HashMap::new(),
+            bucket: (2.0 * (near + 1.0)).max(1.0),
+            first_step: 0,
+            steps: Vec::new(),
+            half_max: 0.0,
             parked: Vec::new(),
         }
     }
 
-    fn bucket_of(&self, p: &Point3<f64>) -> (i64, i64, i64) {
+    fn bucket_of(&self, p: &Point3<f64>) -> [i64; 3] {
         let m = self.grid.stage().min();
-        (
-            ((p.x - m.x) / self.bucket).floor() as i64,
-            ((p.y - m.y) / self.bucket).floor() as i64,
-            ((p.z - m.z) / self.bucket).floor() as i64,
-        )
+        [0, 1, 2].map(|a| ((p[a] - m[a]) / self.bucket).floor() as i64)
     }
 
-    fn key((i, j, k): (i64, i64, i64)) -> u64 {
+    fn key([i, j, k]: [i64; 3]) -> u64 {
         // Buckets of a stage fit in 21 bits per axis (offset keeps them non-negative).
         let f = |x: i64| ((x + (1 << 20)) as u64) & ((1 << 21) - 1);
         f(i) | (f(j) << 21) | (f(k) << 42)
+    }
+
+    fn slot(&mut self, step: u32) -> &mut StepIndex {
+        if self.steps.is_empty() {
+            self.first_step = step;
+        } else if step < self.first_step {
+            let extra = (self.first_step - step) as usize;
+            self.steps
+                .splice(0..0, std::iter::repeat_with(StepIndex::default).take(extra));
+            self.first_step = step;
+        }
+        let i = (step - self.first_step) as usize;
+        if self.steps.len() <= i {
+            self.steps.resize_with(i + 1, StepIndex::default);
+        }
+        &mut self.steps[i]
     }
 
     /// Reserves `traj` for `owner` over its steps `from..=to` (clamped to the trajectory).
@@ -97,15 +111,10 @@ impl Reservations {
         for s in from..=to {
             let Some(a) = traj.at(s) else { continue };
             let b = traj.at(s + 1).unwrap_or(a);
-            let mut keys: Vec<u64> = index_points(&a, &b)
-                .map(|p| Self::key(self.bucket_of(&p)))
-                .collect();
-            keys.sort_unstable();
-            keys.dedup();
-            let idx = self.steps.entry(s).or_default();
-            idx.items
-                .extend(keys.into_iter().map(|key| (key, Segment { a, b, owner })));
-            idx.sorted = false;
+            self.half_max = self.half_max.max(0.5 * (b - a).norm());
+            let idx = self.slot(s);
+            idx.segs.push(Segment { a, b, owner });
+            idx.sealed = false;
         }
     }
 
@@ -119,13 +128,40 @@ impl Reservations {
         self.parked.iter().all(|(_, q)| (q - p).norm() >= spacing)
     }
 
-    /// Sorts the steps' buckets; call after reserving and before querying.
+    /// Indexes the steps reserved since the last call; call after reserving and before
+    /// querying.
     pub fn seal(&mut self) {
-        for idx in self.steps.values_mut() {
-            if !idx.sorted {
-                idx.items.sort_by_key(|(k, _)| *k);
-                idx.sorted = true;
+        let m = self.grid.stage().min();
+        let bucket = self.bucket;
+        let bucket_of = |p: &Point3<f64>| [0, 1, 2].map(|a| ((p[a] - m[a]) / bucket).floor() as i64);
+        for idx in &mut self.steps {
+            if idx.sealed {
+                continue;
             }
+            idx.sealed = true;
+            idx.order.clear();
+            idx.buckets.clear();
+            if idx.segs.len() <= LINEAR {
+                continue;
+            }
+            let mut keyed: Vec<(u64, u32)> = idx
+                .segs
+                .iter()
+                .enumerate()
+                .map(|(i, s)| (Self::key(bucket_of(&nalgebra::center(&s.a, &s.b))), i as u32))
+                .collect();
+            keyed.sort_unstable();
+            let mut start = 0usize;
+            while start < keyed.len() {
+                let key = keyed[start].0;
+                let mut end = start + 1;
+                while end < keyed.len() && keyed[end].0 == key {
+                    end += 1;
+                }
+                idx.buckets.insert(key, (start as u32, end as u32));
+                start = end;
+            }
+            idx.order = keyed.into_iter().map(|(_, i)| i).collect();
         }
     }
 
@@ -140,47 +176,75 @@ impl Reservations {
             grid: self.grid,
             radius: self.radius,
             bucket: self.bucket,
-            steps: HashMap::new(),
+            first_step: 0,
+            steps: Vec::new(),
+            half_max: 0.0,
             parked: Vec::new(),
         }
     }
 
     /// Whether a body sweeping `a → b` during `step` shares a tile with a reserved one (of
-    /// another owner than `me`): the first such owner. The table must be sealed.
+    /// another owner than `me`): the first such owner found. The table must be sealed.
+    ///
+    /// Pairs further apart than `2r` + a cell diagonal cannot share a cell; pairs closer
+    /// than `2r` share the cell of the midpoint of their closest points (when it is in the
+    /// grid); the pairs in between are decided on the cells of the query's capsule.
     pub fn conflicts(&self, me: DroneId, step: u32, a: &Point3<f64>, b: &Point3<f64>) -> Option<DroneId> {
-        let idx = self.steps.get(&step)?;
-        debug_assert!(idx.sorted, "query on an unsealed reservation table");
+        let idx = self.steps.get(step.checked_sub(self.first_step)? as usize)?;
+        if idx.segs.is_empty() {
+            return None;
+        }
+        debug_assert!(idx.sealed, "query on an unsealed reservation table");
         let near = 2.0 * self.radius + 3f64.sqrt() * self.grid.spec().cell;
-        let mut buckets: Vec<u64> = Vec::with_capacity(27);
-        for q in index_points(a, b) {
-            let (bi, bj, bk) = self.bucket_of(&q);
-            for di in -1..=1 {
-                for dj in -1..=1 {
-                    for dk in -1..=1 {
-                        buckets.push(Self::key((bi + di, bj + dj, bk + dk)));
-                    }
+        let lo = a.inf(b) - Vector3::repeat(near);
+        let hi = a.sup(b) + Vector3::repeat(near);
+        let mut mine: Option<Vec<[u32; 3]>> = None;
+        let mut check = |seg: &Segment| -> bool {
+            if seg.owner == me {
+                return false;
+            }
+            let (slo, shi) = (seg.a.inf(&seg.b), seg.a.sup(&seg.b));
+            if (0..3).any(|ax| slo[ax] > hi[ax] || shi[ax] < lo[ax]) {
+                return false;
+            }
+            let (d, p, q) = closest_points(a, b, &seg.a, &seg.b);
+            if d > near + 1e-9 {
+                return false;
+            }
+            if d <= 2.0 * self.radius - 1e-6 {
+                let x = nalgebra::center(&p, &q);
+                if self.grid.stage().contains(&x) {
+                    return true;
                 }
             }
+            let cells = mine.get_or_insert_with(|| {
+                let mut v = Vec::new();
+                capsule_cells_ijk(&self.grid, a, b, self.radius, |i, j, k| v.push([i, j, k]));
+                v
+            });
+            cells
+                .iter()
+                .any(|&[i, j, k]| capsule_covers(&self.grid, &seg.a, &seg.b, self.radius, i, j, k))
+        };
+        if idx.order.is_empty() {
+            return idx.segs.iter().find(|s| check(s)).map(|s| s.owner);
         }
-        buckets.sort_unstable();
-        buckets.dedup();
-        let mut mine: Option<Vec<CellKey>> = None;
-        let mut theirs = Vec::new();
-        for key in buckets {
-            let lo = idx.items.partition_point(|(k, _)| *k < key);
-            for (_, seg) in idx.items[lo..].iter().take_while(|(k, _)| *k == key) {
-                if seg.owner == me || segment_distance(a, b, &seg.a, &seg.b) > near {
-                    continue;
-                }
-                let cells = mine.get_or_insert_with(|| {
-                    let mut v = Vec::new();
-                    capsule_cells(&self.grid, a, b, self.radius, &mut v);
-                    v
-                });
-                theirs.clear();
-                capsule_cells(&self.grid, &seg.a, &seg.b, self.radius, &mut theirs);
-                if sorted_intersect(cells, &theirs) {
-                    return Some(seg.owner);
+        let mid = nalgebra::center(a, b);
+        let reach = near + self.half_max + 0.5 * (b - a).norm();
+        let b0 = self.bucket_of(&(mid - Vector3::repeat(reach)));
+        let b1 = self.bucket_of(&(mid + Vector3::repeat(reach)));
+        for bk in b0[2]..=b1[2] {
+            for bj in b0[1]..=b1[1] {
+                for bi in b0[0]..=b1[0] {
+                    let Some(&(s, e)) = idx.buckets.get(&Self::key([bi, bj, bk])) else {
+                        continue;
+                    };
+                    for &i in &idx.order[s as usize..e as usize] {
+                        let seg = &idx.segs[i as usize];
+                        if check(seg) {
+                            return Some(seg.owner);
+                        }
+                    }
                 }
             }
         }
@@ -198,21 +262,19 @@ impl Reservations {
     }
 }
 
-fn sorted_intersect(a: &[CellKey], b: &[CellKey]) -> bool {
-    let (mut i, mut j) = (0, 0);
-    while i < a.len() && j < b.len() {
-        match a[i].cmp(&b[j]) {
-            std::cmp::Ordering::Less => i += 1,
-            std::cmp::Ordering::Greater => j += 1,
-            std::cmp::Ordering::Equal => return true,
-        }
-    }
-    false
-}
-
 /// Distance between segments `p0 p1` and `q0 q1` (closest points, clamped; Ericson,
 /// *Real-Time Collision Detection*, 5.1.9).
 pub fn segment_distance(p0: &Point3<f64>, p1: &Point3<f64>, q0: &Point3<f64>, q1: &Point3<f64>) -> f64 {
+    closest_points(p0, p1, q0, q1).0
+}
+
+/// [`segment_distance`] with the closest points on either segment.
+fn closest_points(
+    p0: &Point3<f64>,
+    p1: &Point3<f64>,
+    q0: &Point3<f64>,
+    q1: &Point3<f64>,
+) -> (f64, Point3<f64>, Point3<f64>) {
     let d1: Vector3<f64> = p1 - p0;
     let d2: Vector3<f64> = q1 - q0;
     let r = p0 - q0;
@@ -247,7 +309,8 @@ pub fn segment_distance(p0: &Point3<f64>, p1: &Point3<f64>, q0: &Point3<f64>, q1
             (s, t)
         }
     };
-    ((p0 + d1 * s) - (q0 + d2 * t)).norm()
+    let (p, q) = (p0 + d1 * s, q0 + d2 * t);
+    ((p - q).norm(), p, q)
 }
 
 #[cfg(test)]
