@@ -39,7 +39,9 @@ fn dist2_point_box(p: &Point3<f64>, lo: &Point3<f64>, hi: &Point3<f64>) -> f64 {
         .sum()
 }
 
-/// Squared distance from the segment `a + t·d, t ∈ [0, 1]` to the box `[lo, hi]`, exact.
+/// Squared distance from the segment `a + t·d, t ∈ [0, 1]` to the box `[lo, hi]`, exact
+/// (the reference of [`dist2_segment_box_fast`]).
+#[cfg(test)]
 ///
 /// The squared distance is a convex piecewise quadratic in `t` whose pieces change where a
 /// coordinate crosses a face plane; each piece is minimised in closed form.
@@ -96,6 +98,50 @@ fn dist2_segment_box(a: &Point3<f64>, d: &Vector3<f64>, lo: &Point3<f64>, hi: &P
     best
 }
 
+/// [`dist2_segment_box`] by bracketing the root of the derivative: the squared distance is
+/// convex with a piecewise linear derivative, so the minimiser lies between the last
+/// breakpoint where the derivative is negative and the first where it is positive, and
+/// the derivative is linear in between.
+fn dist2_segment_box_fast(a: &Point3<f64>, d: &Vector3<f64>, lo: &Point3<f64>, hi: &Point3<f64>) -> f64 {
+    let excess = |t: f64| -> Vector3<f64> {
+        let x = a + d * t;
+        Vector3::new(
+            x.x - x.x.clamp(lo.x, hi.x),
+            x.y - x.y.clamp(lo.y, hi.y),
+            x.z - x.z.clamp(lo.z, hi.z),
+        )
+    };
+    let slope = |t: f64| excess(t).dot(d);
+    let (s0, s1) = (slope(0.0), slope(1.0));
+    if s0 >= 0.0 {
+        return excess(0.0).norm_squared();
+    }
+    if s1 <= 0.0 {
+        return excess(1.0).norm_squared();
+    }
+    let (mut tl, mut sl, mut tr, mut sr) = (0.0, s0, 1.0, s1);
+    for ax in 0..3 {
+        if d[ax] == 0.0 {
+            continue;
+        }
+        for plane in [lo[ax], hi[ax]] {
+            let t = (plane - a[ax]) / d[ax];
+            if t > tl && t < tr {
+                let st = slope(t);
+                if st < 0.0 {
+                    (tl, sl) = (t, st);
+                } else if st > 0.0 {
+                    (tr, sr) = (t, st);
+                } else {
+                    return excess(t).norm_squared();
+                }
+            }
+        }
+    }
+    let t = (tl + (tr - tl) * (-sl / (sr - sl))).clamp(tl, tr);
+    excess(t).norm_squared()
+}
+
 /// Index range of the cells along axis `ax` that overlap `[lo, hi]`, clipped to the grid.
 fn axis_range(grid: &Grid, ax: usize, lo: f64, hi: f64) -> Option<(u32, u32)> {
     let origin = grid.stage().min()[ax];
@@ -122,17 +168,6 @@ pub fn capsule_range(grid: &Grid, a: &Point3<f64>, b: &Point3<f64>, radius: f64)
     Some(range)
 }
 
-/// Squared distance from `p` to the segment `a + t·d, t ∈ [0, 1]`.
-fn dist2_point_segment(p: &Point3<f64>, a: &Point3<f64>, d: &Vector3<f64>, dd: f64) -> f64 {
-    let ap = p - a;
-    let t = if dd > 0.0 {
-        (ap.dot(d) / dd).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    (ap - d * t).norm_squared()
-}
-
 /// Whether the cell with min corner `lo` and edge `e` is within `sqrt(r2)` of the segment
 /// `a + t·d`: by the centre's distance when it decides, else exactly.
 #[allow(clippy::too_many_arguments)]
@@ -150,20 +185,28 @@ fn covers(
     half: &Vector3<f64>,
 ) -> bool {
     let c = lo + half;
-    let dc2 = dist2_point_segment(&c, a, d, dd);
-    if dc2 <= inner2 {
-        true
-    } else if dc2 > outer2 {
-        false
+    let ac = c - a;
+    let t = if dd > 0.0 {
+        (ac.dot(d) / dd).clamp(0.0, 1.0)
     } else {
-        let hi = lo + Vector3::repeat(e);
-        let d2 = if sphere {
-            dist2_point_box(a, lo, &hi)
-        } else {
-            dist2_segment_box(a, d, lo, &hi)
-        };
-        d2 <= r2
+        0.0
+    };
+    let dc2 = (ac - d * t).norm_squared();
+    if dc2 <= inner2 {
+        return true;
     }
+    if dc2 > outer2 {
+        return false;
+    }
+    let hi = lo + Vector3::repeat(e);
+    // The segment's point nearest the centre: within reach means the box is.
+    if dist2_point_box(&(a + d * t), lo, &hi) <= r2 {
+        return true;
+    }
+    if sphere {
+        return false;
+    }
+    dist2_segment_box_fast(a, d, lo, &hi) <= r2
 }
 
 /// Whether the in-grid cell `(i, j, k)` is among the cells [`capsule_cells_ijk`] reports
@@ -451,6 +494,19 @@ mod tests {
     }
 
     proptest::proptest! {
+        /// The bracketing distance equals the piecewise minimisation.
+        #[test]
+        fn fast_segment_box_distance_matches_the_reference(
+            ax in -2.0f64..2.0, ay in -2.0f64..2.0, az in -2.0f64..2.0,
+            dx in -3.0f64..3.0, dy in -3.0f64..3.0, dz in -3.0f64..3.0,
+        ) {
+            let lo = Point3::new(0.0, 0.0, 0.0);
+            let hi = Point3::new(0.5, 0.5, 0.5);
+            let (a, d) = (Point3::new(ax, ay, az), Vector3::new(dx, dy, dz));
+            let (f, r) = (dist2_segment_box_fast(&a, &d, &lo, &hi), dist2_segment_box(&a, &d, &lo, &hi));
+            proptest::prop_assert!((f - r).abs() < 1e-9, "{} vs {}", f, r);
+        }
+
         /// The centre-distance shortcut decides every cell as the exact test does.
         #[test]
         fn capsule_cells_match_the_exhaustive_test(
