@@ -305,8 +305,8 @@ fn drone_counts(
     let mut last: Vec<Option<(Point3<f64>, Point3<f64>)>> = vec![None; r.paths.len()];
     let mut cached: Vec<Vec<CellKey>> = vec![Vec::new(); r.paths.len()];
     let mut fresh: Vec<CellKey> = Vec::new();
-    // (cell, ±1) of the rollouts that changed.
-    let mut delta: Vec<(u32, i32)> = Vec::new();
+    // `cell << 1 | added` of the rollouts that changed (removed: 0, added: 1).
+    let mut delta: Vec<u64> = Vec::new();
     let mut current: Vec<(u32, u32)> = Vec::new();
     let mut next: Vec<(u32, u32)> = Vec::new();
     let mut certain_at = certain.iter().peekable();
@@ -322,8 +322,8 @@ fn drone_counts(
                 if let Some((a, b)) = seg {
                     capsule_cells(grid, &a, &b, rad, &mut fresh);
                 }
-                delta.extend(cached[ri].iter().map(|c| (c.0, -1)));
-                delta.extend(fresh.iter().map(|c| (c.0, 1)));
+                delta.extend(cached[ri].iter().map(|c| u64::from(c.0) << 1));
+                delta.extend(fresh.iter().map(|c| (u64::from(c.0) << 1) | 1));
                 std::mem::swap(&mut cached[ri], &mut fresh);
             }
         }
@@ -346,9 +346,10 @@ fn drone_counts(
             delta.sort_unstable();
             next.clear();
             let mut i = 0;
-            for run in delta.chunk_by(|a, b| a.0 == b.0) {
-                let cell = run[0].0;
-                let d: i32 = run.iter().map(|x| x.1).sum();
+            for run in delta.chunk_by(|a, b| a >> 1 == b >> 1) {
+                let cell = (run[0] >> 1) as u32;
+                let added = run.iter().filter(|&&x| x & 1 == 1).count() as i32;
+                let d = 2 * added - run.len() as i32;
                 while i < current.len() && current[i].0 < cell {
                     next.push(current[i]);
                     i += 1;
