@@ -39,6 +39,10 @@ struct StepIndex {
     segs: Vec<Segment>,
     /// Segment indices sorted by the bucket of their midpoint (steps above [`LINEAR`]).
     order: Vec<u32>,
+    /// Segments from this index on are not in the buckets (scanned one by one): a few
+    /// reserved after the last rebuild, so that fixing one plan after another does not
+    /// re-sort every step each time.
+    tail: usize,
     /// Bucket → range of `order`.
     buckets: KeyMap<u64, (u32, u32)>,
     sealed: bool,
@@ -139,11 +143,11 @@ impl Reservations {
                 continue;
             }
             idx.sealed = true;
-            idx.order.clear();
-            idx.buckets.clear();
-            if idx.segs.len() <= LINEAR {
+            let loose = idx.segs.len() - idx.tail;
+            if idx.segs.len() <= LINEAR || (!idx.order.is_empty() && loose <= LINEAR) {
                 continue;
             }
+            idx.buckets.clear();
             let mut keyed: Vec<(u64, u32)> = idx
                 .segs
                 .iter()
@@ -162,6 +166,7 @@ impl Reservations {
                 start = end;
             }
             idx.order = keyed.into_iter().map(|(_, i)| i).collect();
+            idx.tail = idx.segs.len();
         }
     }
 
@@ -226,8 +231,11 @@ impl Reservations {
                 .iter()
                 .any(|&[i, j, k]| capsule_covers(&self.grid, &seg.a, &seg.b, self.radius, i, j, k))
         };
+        if let Some(seg) = idx.segs[idx.tail.min(idx.segs.len())..].iter().find(|s| check(s)) {
+            return Some(seg.owner);
+        }
         if idx.order.is_empty() {
-            return idx.segs.iter().find(|s| check(s)).map(|s| s.owner);
+            return None;
         }
         let mid = nalgebra::center(a, b);
         let reach = near + self.half_max + 0.5 * (b - a).norm();

@@ -270,6 +270,9 @@ impl Scene<'_> {
 /// The DAG under construction.
 struct Dag {
     vs: Vec<Vertex>,
+    /// Positions and indices of the vertices that can still grow (not on the last layer),
+    /// flat for the nearest-vertex scan.
+    growable: Vec<([f64; 3], usize)>,
     by_layer: Vec<Vec<usize>>,
     edges: usize,
     buf: Vec<showguard_shared::grid::CellKey>,
@@ -329,6 +332,9 @@ impl Dag {
             }
         }
         self.by_layer[layer as usize].push(id);
+        if (layer as usize) + 1 < self.by_layer.len() {
+            self.growable.push(([q.x, q.y, q.z], id));
+        }
         Some(id)
     }
 }
@@ -417,6 +423,7 @@ pub fn plan_drone(
             layer: 0,
             preds: Vec::new(),
         }],
+        growable: vec![([p0.x, p0.y, p0.z], 0)],
         by_layer: vec![Vec::new(); layers as usize + 1],
         edges: 0,
         buf: Vec::new(),
@@ -468,14 +475,19 @@ pub fn plan_drone(
             )
         };
         // Nearest vertex that can still grow.
-        let vs = &dag.vs;
-        let Some(near) = (0..vs.len()).filter(|&i| vs[i].layer < layers).min_by(|&i, &j| {
-            (vs[i].p - x)
-                .norm_squared()
-                .total_cmp(&(vs[j].p - x).norm_squared())
-        }) else {
+        let mut near = usize::MAX;
+        let mut best = f64::INFINITY;
+        for &([px, py, pz], i) in &dag.growable {
+            let d2 = (px - x.x) * (px - x.x) + (py - x.y) * (py - x.y) + (pz - x.z) * (pz - x.z);
+            if d2 < best {
+                best = d2;
+                near = i;
+            }
+        }
+        if near == usize::MAX {
             break;
-        };
+        }
+        let vs = &dag.vs;
         let (p, v) = (vs[near].p, vs[near].v);
         // Extend with a bounded acceleration towards x, or come to rest.
         let stop = rng.random::<f64>() < params.stop_share && v.norm() <= 0.9 * lim.max_accel * t;
