@@ -14,6 +14,16 @@
 //!
 //! A rollout that leaves the stage is cut where it leaves: the stage box bounds the risk
 //! ShowGuard manages.
+//!
+//! Optional inputs and outputs (issue item 1): [`fuse_with`] takes each fallen drone's
+//! assigned show path ([`AssignedPath`]), whose tiles from its incident window's first step
+//! up to `t0` count at `Pr_v = 1`; [`Fusion::ensure_parking`] checks that the parking space
+//! holds the movers at the required spacing and, when it does not, admits the least-risk
+//! blocked cells and flags it ([`ParkingFallback`]).
+//!
+//! Cost: per drone and step the active rollouts' swept cells are counted from a sorted
+//! delta of the rollouts that moved (rollouts at rest, most of the horizon, cost nothing);
+//! the drones' runs are merged per step, and a step that repeats the one before is copied.
 
 use nalgebra::Point3;
 use showguard_shared::Trajectory;
@@ -93,6 +103,25 @@ pub struct ParkingSpace {
     bits_lo: u32,
     /// One bit per key from `bits_lo`: blocked.
     bits: Vec<u64>,
+    /// Set when the space was widened with least-risk cells ([`Fusion::ensure_parking`]).
+    fallback: Option<ParkingFallback>,
+}
+
+/// The parking space could not hold the movers at the required spacing, so the blocked
+/// cells of least risk were admitted as parking (issue item 1: "pick the least-risk cells
+/// and say so in the output").
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ParkingFallback {
+    /// Drones the parking space had to hold.
+    pub needed: usize,
+    /// Parking slots at the spacing before the fallback.
+    pub capacity_before: usize,
+    /// Parking slots at the spacing after it (counted up to `needed`).
+    pub capacity_after: usize,
+    /// Cells admitted.
+    pub admitted_cells: usize,
+    /// The largest `max Pr` (over `t0..=t_end`) of an admitted cell.
+    pub max_admitted_pr: f64,
 }
 
 impl ParkingSpace {
@@ -116,7 +145,48 @@ impl ParkingSpace {
             blocked,
             bits_lo,
             bits,
+            fallback: None,
         }
+    }
+
+    /// Whether the space was widened with least-risk cells, and by how much.
+    pub fn fallback(&self) -> Option<&ParkingFallback> {
+        self.fallback.as_ref()
+    }
+
+    /// Parking slots at `spacing`: points of a cubic lattice of that pitch (in whole cells,
+    /// at cell centres) where a body lies wholly in the space. A lower bound of how many
+    /// drones can park keeping the spacing.
+    pub fn capacity(&self, grid: &Grid, body: &Body, spacing: f64) -> usize {
+        self.capacity_up_to(grid, body, spacing, usize::MAX)
+    }
+
+    /// [`ParkingSpace::capacity`], counting no further than `cap`.
+    pub fn capacity_up_to(&self, grid: &Grid, body: &Body, spacing: f64, cap: usize) -> usize {
+        let e = grid.spec().cell;
+        let pitch = ((spacing / e).ceil() as u32).max(1);
+        let [nx, ny, nz] = grid.dims();
+        let mut cells = Vec::new();
+        let mut n = 0;
+        for k in (self.k_lo..=self.k_hi.min(nz.saturating_sub(1))).step_by(pitch as usize) {
+            for j in (0..ny).step_by(pitch as usize) {
+                for i in (0..nx).step_by(pitch as usize) {
+                    let c = grid.cell_center(showguard_shared::grid::Cell { i, j, k });
+                    if !grid.stage().contains(&c) {
+                        continue;
+                    }
+                    cells.clear();
+                    showguard_shared::footprint::sphere_cells(grid, &c, body.radius, &mut cells);
+                    if !cells.is_empty() && cells.iter().all(|&x| self.contains(grid, x)) {
+                        n += 1;
+                        if n >= cap {
+                            return n;
+                        }
+                    }
+                }
+            }
+        }
+        n
     }
 
     /// Whether `cell` is a parking cell.
@@ -161,6 +231,90 @@ pub struct Fusion {
     pub hit_zone: Zone,
     /// Where drones may park.
     pub parking: ParkingSpace,
+}
+
+impl Fusion {
+    /// The parking space, widened when it cannot hold `needed` drones at `spacing`
+    /// ([`ParkingSpace::capacity`]): the blocked cells of the band are admitted in order of
+    /// their largest `Pr` over `t0..=t_end` (least risk first), in growing batches, until
+    /// the capacity suffices or every blocked cell is admitted. `None` when the space
+    /// suffices as it is; the widened space carries its [`ParkingFallback`].
+    pub fn ensure_parking(
+        &self,
+        grid: &Grid,
+        body: &Body,
+        needed: usize,
+        spacing: f64,
+    ) -> Option<ParkingSpace> {
+        let before = self.parking.capacity_up_to(grid, body, spacing, needed);
+        if before >= needed {
+            return None;
+        }
+        let n_cells = grid.n_cells();
+        let [nx, ny, _] = grid.dims();
+        let (k_lo, k_hi) = self.parking.band();
+        let from = grid.tile_key_of(CellKey(0), self.t0);
+        let to = grid.tile_key_of(CellKey(0), self.t_end.saturating_add(1));
+        let mut max_pr: std::collections::HashMap<u32, f64> = std::collections::HashMap::new();
+        for (t, p) in self.combined.iter() {
+            if t < from || t >= to {
+                continue;
+            }
+            let c = (t.0 % n_cells) as u32;
+            let k = c / (nx * ny);
+            if k < k_lo || k > k_hi {
+                continue;
+            }
+            let m = max_pr.entry(c).or_insert(0.0);
+            *m = m.max(p);
+        }
+        let mut order: Vec<(f64, u32)> = self
+            .parking
+            .blocked()
+            .iter()
+            .filter(|c| {
+                let k = c.0 / (nx * ny);
+                k >= k_lo && k <= k_hi
+            })
+            .map(|c| (max_pr.get(&c.0).copied().unwrap_or(0.0), c.0))
+            .collect();
+        order.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let pitch = (spacing / grid.spec().cell).ceil().max(1.0) as usize;
+        let mut take = ((needed - before) * pitch * pitch * pitch)
+            .max(1)
+            .min(order.len());
+        loop {
+            let mut admitted: Vec<u32> = order[..take].iter().map(|x| x.1).collect();
+            admitted.sort_unstable();
+            let blocked: Space = self
+                .parking
+                .blocked()
+                .iter()
+                .filter(|c| admitted.binary_search(&c.0).is_err())
+                .collect();
+            let mut space = ParkingSpace::new(k_lo, k_hi, blocked);
+            let after = space.capacity_up_to(grid, body, spacing, needed);
+            if after >= needed || take == order.len() {
+                let max_admitted_pr = order[..take].iter().map(|x| x.0).fold(0.0, f64::max);
+                tracing::warn!(
+                    needed,
+                    capacity = before,
+                    admitted = take,
+                    max_admitted_pr,
+                    "parking space too small at the required spacing: least-risk cells admitted"
+                );
+                space.fallback = Some(ParkingFallback {
+                    needed,
+                    capacity_before: before,
+                    capacity_after: after,
+                    admitted_cells: take,
+                    max_admitted_pr,
+                });
+                return Some(space);
+            }
+            take = (take * 2).min(order.len());
+        }
+    }
 }
 
 /// A fallen drone's assigned (show) trajectory, whose footprint from `from_step` up to
@@ -790,6 +944,104 @@ mod tests {
             proptest::prop_assert!(f.hit_zone == expected.zone_above(0.0));
             proptest::prop_assert!(f.parking.blocked() == &expected.zone_above(0.0).cells(&g));
         }
+    }
+
+    #[test]
+    fn assigned_path_up_to_t0_is_certain() {
+        let g = grid();
+        let body = Body::default();
+        let paths = vec![column(-10.0, 40.0, 30), column(-10.5, 40.0, 30)];
+        let rs = [DroneRollouts {
+            drone: 3,
+            start_step: 50,
+            paths: &paths,
+        }];
+        // The show path: 1 m per step along x, at x = 3 at step 45 and x = 8 at t0 = 50.
+        let show = Trajectory::new(
+            0,
+            (0..100)
+                .map(|s| Point3::new((f64::from(s) - 42.0).clamp(-19.0, 19.0), 10.0, 40.0))
+                .collect(),
+        )
+        .unwrap();
+        let assigned = [AssignedPath {
+            drone: 3,
+            trajectory: &show,
+            from_step: 45,
+        }];
+        let params = FusionParams::default();
+        let with = fuse_with(&g, &body, 50, &rs, &assigned, &params).unwrap();
+        let without = fuse(&g, &body, 50, &rs, &params).unwrap();
+        let key = |x: f64| {
+            g.cell_key(g.cell_of(&Point3::new(x, 10.0, 40.0)).unwrap())
+                .unwrap()
+        };
+        let (early, at_t0) = (key(3.0), key(8.0));
+        // Every tile of the show path's footprint from step 45 to t0 has Pr_v = 1.
+        let fp =
+            showguard_shared::footprint::Footprint::of_trajectory(&g, &body, &show.window(45, 51).unwrap())
+                .unwrap();
+        for &t in fp.tiles().iter().filter(|&&t| g.split_tile_key(t).1 <= 50) {
+            assert_eq!(with.per_drone[0].1.get(t), 1.0, "{:?}", g.tile(t));
+            assert_eq!(with.combined.get(t), 1.0);
+        }
+        assert_eq!(with.combined.get(g.tile_key_of(early, 45)), 1.0);
+        assert_eq!(with.combined.get(g.tile_key_of(early, 46)), 0.0);
+        assert_eq!(without.combined.get(g.tile_key_of(early, 45)), 0.0);
+        // Only the steps from t0 on block parking.
+        assert!(with.parking.contains(&g, early));
+        assert!(!with.parking.contains(&g, at_t0));
+        assert!(without.parking.contains(&g, at_t0));
+        assert_eq!(with.t_end, without.t_end);
+    }
+
+    #[test]
+    fn short_parking_admits_the_least_risk_cells_and_says_so() {
+        let g = Grid::new(
+            Stage::new([0.0, 0.0, 0.0], [10.0, 10.0, 30.0]).unwrap(),
+            GridSpec::default(),
+        )
+        .unwrap();
+        let body = Body::default();
+        let [nx, ny, _] = g.dims();
+        let (k_lo, k_hi) = (40, 49);
+        // Every band cell is at risk at t0, the more the further east.
+        let mut pr = Vec::new();
+        let mut blocked = Space::new();
+        for k in k_lo..=k_hi {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let c = g.cell_key(showguard_shared::grid::Cell { i, j, k }).unwrap();
+                    pr.push((g.tile_key_of(c, 10), 0.01 + 0.9 * f64::from(i) / f64::from(nx)));
+                    blocked.insert(c);
+                }
+            }
+        }
+        pr.sort_by_key(|x| x.0);
+        let combined = Occupancy::from_sorted(pr).unwrap();
+        let fusion = Fusion {
+            t0: 10,
+            t_end: 10,
+            per_drone: Vec::new(),
+            hit_zone: combined.zone_above(0.0),
+            combined,
+            parking: ParkingSpace::new(k_lo, k_hi, blocked),
+        };
+        assert_eq!(fusion.parking.capacity(&g, &body, 2.0), 0);
+        assert!(fusion.ensure_parking(&g, &body, 0, 2.0).is_none());
+        let wide = fusion
+            .ensure_parking(&g, &body, 3, 2.0)
+            .expect("too small: widened");
+        let fb = wide.fallback().copied().expect("flagged");
+        assert_eq!((fb.needed, fb.capacity_before), (3, 0));
+        assert!(fb.capacity_after >= 3 && wide.capacity(&g, &body, 2.0) >= 3);
+        assert!(fb.admitted_cells > 0 && fb.admitted_cells < wide.blocked().len() + fb.admitted_cells);
+        // The admitted cells are the west ones (least risk); the east stays blocked.
+        let cell = |i, k| g.cell_key(showguard_shared::grid::Cell { i, j: 5, k }).unwrap();
+        assert!(wide.contains(&g, cell(1, 42)));
+        assert!(!wide.contains(&g, cell(nx - 1, 42)));
+        assert!(fb.max_admitted_pr < 0.01 + 0.9 * f64::from(nx - 1) / f64::from(nx));
+        assert!(fusion.parking.fallback().is_none());
     }
 
     #[test]

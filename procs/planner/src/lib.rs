@@ -166,6 +166,10 @@ pub struct PlanOutcome {
     pub psafe: Vec<(DroneId, f64)>,
     /// `Σ α Psafe` over the planned drones.
     pub score: f64,
+    /// Set when the parking space could not hold the movers at the parking spacing and
+    /// the least-risk blocked cells were admitted as parking
+    /// ([`showguard_fusion::Fusion::ensure_parking`]).
+    pub parking_fallback: Option<showguard_fusion::ParkingFallback>,
 }
 
 impl PlanOutcome {

@@ -84,6 +84,8 @@ impl RrtDagPlanner {
         seed: u64,
     ) -> Result<PlanOutcome, PlanError> {
         let movers = who_moves(show, grid, body, fusion, failed);
+        let widened = fusion.ensure_parking(grid, body, movers.len(), self.limits.parking_spacing);
+        let parking = widened.as_ref().unwrap_or(&fusion.parking);
         let risk = RiskField::new(grid, body, &fusion.combined);
         let m = self.dag.action_steps.max(1);
         let park_by = fusion.t_end.max(fusion.t0 + 2 * m);
@@ -122,7 +124,7 @@ impl RrtDagPlanner {
                 grid,
                 body,
                 risk: &risk,
-                parking: &fusion.parking,
+                parking,
                 limits: &self.limits,
                 reserved: &tables,
                 t0: fusion.t0,
@@ -203,6 +205,7 @@ impl RrtDagPlanner {
             collision,
             psafe,
             score,
+            parking_fallback: parking.fallback().copied(),
         })
     }
 

@@ -9,7 +9,7 @@ use crate::{
     who_moves,
 };
 use nalgebra::Point3;
-use showguard_fusion::Fusion;
+use showguard_fusion::{Fusion, ParkingSpace};
 use showguard_shared::footprint::Body;
 use showguard_shared::grid::Grid;
 use showguard_shared::plan::{DronePlan, FormationPlan};
@@ -40,7 +40,7 @@ impl StraightLine {
         &self,
         grid: &Grid,
         body: &Body,
-        fusion: &Fusion,
+        parking: &ParkingSpace,
         p: &Point3<f64>,
         taken: &[Point3<f64>],
     ) -> Option<Point3<f64>> {
@@ -55,7 +55,7 @@ impl StraightLine {
             }
             for cell in shell_cells(grid, c, r, 1) {
                 let Ok(key) = grid.cell_key(cell) else { continue };
-                if !fusion.parking.contains(grid, key) {
+                if !parking.contains(grid, key) {
                     continue;
                 }
                 let centre = grid.cell_center(cell);
@@ -69,7 +69,7 @@ impl StraightLine {
                 {
                     continue;
                 }
-                if parks_at(grid, body, &fusion.parking, &centre) {
+                if parks_at(grid, body, parking, &centre) {
                     best = Some((d, centre));
                 }
             }
@@ -87,6 +87,8 @@ impl StraightLine {
         failed: &[DroneId],
     ) -> Result<PlanOutcome, PlanError> {
         let movers = who_moves(show, grid, body, fusion, failed);
+        let widened = fusion.ensure_parking(grid, body, movers.len(), self.limits.parking_spacing);
+        let parking = widened.as_ref().unwrap_or(&fusion.parking);
         let mut taken: Vec<Point3<f64>> = Vec::new();
         let mut plans = Vec::new();
         let mut unplaced = Vec::new();
@@ -94,7 +96,7 @@ impl StraightLine {
         for &(id, _) in &movers {
             let Some(d) = show.drone(id) else { continue };
             let start = d.trajectory.at_clamped(fusion.t0);
-            match self.nearest_parking(grid, body, fusion, &start, &taken) {
+            match self.nearest_parking(grid, body, parking, &start, &taken) {
                 Some(goal) => {
                     taken.push(goal);
                     let trajectory =
@@ -131,6 +133,7 @@ impl StraightLine {
             collision,
             psafe,
             score,
+            parking_fallback: parking.fallback().copied(),
         })
     }
 }
