@@ -388,6 +388,50 @@ mod tests {
         }
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 32, ..Default::default() })]
+
+        /// With more segments per step than are scanned one by one (the bucket index, and
+        /// a tail reserved after it was built), the table still answers what the pairwise
+        /// collision check says.
+        #[test]
+        fn bucketed_conflicts_agree_with_the_collision_check(
+            ends in proptest::collection::vec((-8.0f64..8.0, -8.0f64..8.0, 6.0f64..14.0, -2.0f64..2.0, -2.0f64..2.0), 30..60),
+            late in 1usize..6,
+            q in (-8.0f64..8.0, -8.0f64..8.0, 6.0f64..14.0, -2.0f64..2.0, -2.0f64..2.0),
+        ) {
+            let g = grid();
+            let body = Body::default();
+            let traj = |&(ax, ay, az, dx, dy): &(f64, f64, f64, f64, f64)| {
+                line(Point3::new(ax, ay, az), Point3::new(ax + dx, ay + dy, az + 0.5), 10)
+            };
+            let trajs: Vec<Trajectory> = ends.iter().map(traj).collect();
+            let mut r = Reservations::new(&g, &body);
+            let split = trajs.len() - late.min(trajs.len());
+            for (i, t) in trajs[..split].iter().enumerate() {
+                r.reserve(DroneId(i as u32 + 10), t, 0, 10);
+            }
+            r.seal();
+            for (i, t) in trajs.iter().enumerate().skip(split) {
+                r.reserve(DroneId(i as u32 + 10), t, 0, 10);
+            }
+            r.seal();
+            let mine = traj(&q);
+            let table = r.trajectory_conflicts(DroneId(1), &mine, 0).is_some();
+            let check = trajs.iter().enumerate().any(|(i, t)| {
+                FormationPlan {
+                    plans: vec![
+                        DronePlan { drone: DroneId(i as u32 + 10), trajectory: t.clone() },
+                        DronePlan { drone: DroneId(1), trajectory: mine.clone() },
+                    ],
+                }
+                .check_collision_free(&g, &body)
+                .is_err()
+            });
+            proptest::prop_assert_eq!(table, check);
+        }
+    }
+
     #[test]
     fn own_reservations_and_spacing() {
         let g = grid();
