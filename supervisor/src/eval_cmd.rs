@@ -70,6 +70,9 @@ pub enum EvalCmd {
         /// goes on with holes); default: `recovery.assigner` of the config.
         #[arg(long)]
         recovery: Option<String>,
+        /// Minimum time between two calls of a strategy, s (detections wait meanwhile).
+        #[arg(long, default_value_t = 1.0)]
+        replan_interval: f64,
         /// Comma-separated strategies (default: all seven).
         #[arg(long, value_delimiter = ',')]
         strategies: Option<Vec<String>>,
@@ -110,9 +113,13 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
             show,
             strategies,
             recovery,
+            replan_interval,
             out,
             format,
         } => {
+            if !(replan_interval.is_finite() && replan_interval >= 0.0) {
+                anyhow::bail!("--replan-interval {replan_interval}: expected seconds ≥ 0");
+            }
             use showguard_supervisor::eval_strategies::{self as es, Layouts};
             let mut c = cfg.clone();
             if let Some(r) = recovery {
@@ -133,6 +140,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
                 fallen: parse_range(&fallen)?,
                 seed,
                 layouts: if cluster { Layouts::Clustered } else { layouts },
+                replan_interval,
                 strategies: strategies.unwrap_or_else(|| {
                     showguard_supervisor::strategies::NAMES
                         .iter()

@@ -69,6 +69,8 @@ pub struct RunParams {
     pub layouts: Layouts,
     /// Strategy names (see [`strategies::NAMES`]).
     pub strategies: Vec<String>,
+    /// Minimum time between two calls of a strategy, s.
+    pub replan_interval: f64,
 }
 
 /// Per strategy, summed over the scenarios. JSON keys (stable): `strategy`, `scenarios`,
@@ -232,6 +234,7 @@ pub fn run(
     let eval = EvalConfig {
         grid: cfg.grid,
         body: cfg.drone,
+        replan_interval: run.replan_interval,
         ..EvalConfig::default()
     };
     let mut rows = Vec::new();
