@@ -187,7 +187,7 @@ enum BenchCmd {
     /// 50 vacancies × 150 hidden drones on a 500-drone show (JSON: `{"recovery": [{"seed",
     /// "method", "vacancies", "hidden", "p50_ms", "p99_ms", "cpu_p50_ms", "filled",
     /// "bottleneck_s", "max_transit_s", "total_travel_m", "collision_free",
-    /// "ratio_vs_greedy", …}]}`).
+    /// "ratio_vs_greedy" (full-recovery time over greedy's), …}]}`).
     Recovery {
         /// Incident seeds (one show and incident each).
         #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
@@ -592,7 +592,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             }
             bar.finish_and_clear();
             let mut table = String::from(
-                "seed  method       vacancies  hidden  p50 ms  p99 ms  cpu p50 ms  filled  full recovery s  max transit s  travel m  collision-free  × p50 vs greedy\n",
+                "seed  method       vacancies  hidden  p50 ms  p99 ms  cpu p50 ms  filled  full recovery s  max transit s  travel m  collision-free  recovery s × greedy\n",
             );
             let mut json = Vec::new();
             for (seed, r) in &rows {
