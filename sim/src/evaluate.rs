@@ -62,6 +62,8 @@ pub struct Recovery {
     pub vacancies: Vec<DroneId>,
     /// `(slot, drone, rendezvous step)` of every filled slot.
     pub assignments: Vec<(DroneId, DroneId, u32)>,
+    /// Hidden drones that could have taken a slot (spares and parked drones).
+    pub hidden: usize,
 }
 
 /// Why a strategy could not answer (its own error, boxed: strategies live in other crates).
@@ -138,7 +140,7 @@ impl Default for EvalConfig {
 /// `secondary_hits`, `cascade_failures`, `active_conflicts`, `down`, `planned_drones`,
 /// `parked`, `plan_collision_free`, `plan_valid`, `compute_time_s`, `t_first_onset_s`,
 /// `t_last_down_s`, `t_end_s`, `responses`, `response_ms`, `expected_hits`, `path_m`,
-/// `vacancies`, `refilled`, `recovery_collision_free`, `recovery_s`, `hits`.
+/// `vacancies`, `refilled`, `hidden`, `recovery_collision_free`, `recovery_s`, `hits`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Outcome {
     /// Strategy name.
@@ -191,6 +193,8 @@ pub struct Outcome {
     /// Slots refilled: the assigned drone is active and on the slot's show position
     /// (within 1.5 m) at the end.
     pub refilled: usize,
+    /// Hidden drones available to the recovery (0 without recovery).
+    pub hidden: usize,
     /// Whether the recovery plan was collision-free with the whole formation (`None`
     /// without recovery).
     pub recovery_collision_free: Option<bool>,
@@ -293,6 +297,7 @@ pub fn evaluate<W: Write>(
         path_m: Vec::new(),
         vacancies: 0,
         refilled: 0,
+        hidden: 0,
         recovery_collision_free: None,
         recovery_s: None,
         hits: Vec::new(),
@@ -511,6 +516,7 @@ pub fn evaluate<W: Write>(
     match &recovery {
         Some(rec) => {
             out.vacancies = rec.vacancies.len();
+            out.hidden = rec.hidden;
             out.refilled = rec
                 .assignments
                 .iter()

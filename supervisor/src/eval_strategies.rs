@@ -76,8 +76,9 @@ pub struct RunParams {
 /// Per strategy, summed over the scenarios. JSON keys (stable): `strategy`, `scenarios`,
 /// `secondary_hits`, `cascades`, `hits_vs_do_nothing`, `expected_hits`, `valid_rate`,
 /// `collision_free_rate`, `conflicts`, `mean_path_m`, `plan_ms_p50`, `plan_ms_p99`,
-/// `responses`, `vacancies_refilled_rate`, `recovery_collision_free_rate`,
-/// `recovery_s_p50`, `recovery_s_max`.
+/// `responses`, `vacancies_refilled_rate`, `vacancies_refilled_rate_qualifying`,
+/// `qualifying_scenarios`, `recovery_collision_free_rate`, `recovery_s_p50`,
+/// `recovery_s_max`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct StrategySummary {
     /// Strategy name.
@@ -110,6 +111,11 @@ pub struct StrategySummary {
     pub responses: usize,
     /// Share of the vacant show slots refilled by recovery (0 without recovery).
     pub vacancies_refilled_rate: Option<f64>,
+    /// The same over the scenarios where the hidden drones (spares + parked) were at least
+    /// as many as the vacancies (the recovery acceptance's condition).
+    pub vacancies_refilled_rate_qualifying: Option<f64>,
+    /// Scenarios meeting that condition.
+    pub qualifying_scenarios: usize,
     /// Share of scenarios whose recovery plan was collision-free with the formation.
     pub recovery_collision_free_rate: Option<f64>,
     /// Time from `t_end` until the last slot is refilled, p50 over scenarios, s.
@@ -275,6 +281,11 @@ fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {
             let paths: Vec<f64> = mine.iter().flat_map(|o| o.path_m.iter().copied()).collect();
             let expected: Vec<f64> = mine.iter().filter_map(|o| o.expected_hits).collect();
             let vacancies: usize = mine.iter().map(|o| o.vacancies).sum();
+            let qualifying: Vec<&&Outcome> = mine
+                .iter()
+                .filter(|o| o.vacancies > 0 && o.hidden >= o.vacancies)
+                .collect();
+            let q_vac: usize = qualifying.iter().map(|o| o.vacancies).sum();
             let mut rec_s: Vec<f64> = mine.iter().filter_map(|o| o.recovery_s).collect();
             rec_s.sort_by(f64::total_cmp);
             StrategySummary {
@@ -293,6 +304,9 @@ fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {
                 responses: ms.len(),
                 vacancies_refilled_rate: (vacancies > 0)
                     .then(|| mine.iter().map(|o| o.refilled).sum::<usize>() as f64 / vacancies as f64),
+                vacancies_refilled_rate_qualifying: (q_vac > 0)
+                    .then(|| qualifying.iter().map(|o| o.refilled).sum::<usize>() as f64 / q_vac as f64),
+                qualifying_scenarios: qualifying.len(),
                 recovery_collision_free_rate: rate(&|o| o.recovery_collision_free),
                 recovery_s_p50: (!rec_s.is_empty()).then(|| percentile(&rec_s, 0.5)),
                 recovery_s_max: rec_s.last().copied(),
@@ -355,13 +369,13 @@ impl Report {
             self.scenarios, self.drones, self.fallen[0], self.fallen[1], self.layouts, self.seed
         );
         s.push_str(
-            "| strategy | secondary hits | vs do-nothing | cascades | expected hits | valid | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | recovery collision-free | recovery s p50 | recovery s max |\n\
-             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+            "| strategy | secondary hits | vs do-nothing | cascades | expected hits | valid | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for r in &self.strategies {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} |",
                 r.strategy,
                 r.secondary_hits,
                 r.hits_vs_do_nothing
@@ -376,6 +390,10 @@ impl Report {
                 r.plan_ms_p99,
                 r.vacancies_refilled_rate
                     .map_or_else(|| "—".into(), |x| format!("{:.1} %", 100.0 * x)),
+                r.vacancies_refilled_rate_qualifying.map_or_else(
+                    || "—".into(),
+                    |x| format!("{:.1} % ({} sc.)", 100.0 * x, r.qualifying_scenarios)
+                ),
                 opt(r.recovery_collision_free_rate, 3),
                 opt(r.recovery_s_p50, 1),
                 opt(r.recovery_s_max, 1)
@@ -400,7 +418,7 @@ impl Report {
     /// `results.csv`: one row per scenario and strategy.
     pub fn csv(&self) -> String {
         let mut s = String::from(
-            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m,vacancies,refilled,recovery_collision_free,recovery_s\n",
+            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m,vacancies,refilled,hidden,recovery_collision_free,recovery_s\n",
         );
         let b = |v: Option<bool>| v.map_or(String::new(), |x| x.to_string());
         for r in &self.rows {
@@ -409,7 +427,7 @@ impl Report {
             let path = (!o.path_m.is_empty()).then(|| o.path_m.iter().sum::<f64>() / o.path_m.len() as f64);
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
                 r.scenario,
                 r.seed,
                 match r.layout {
@@ -433,6 +451,7 @@ impl Report {
                 path.map_or(String::new(), |x| format!("{x:.2}")),
                 o.vacancies,
                 o.refilled,
+                o.hidden,
                 b(o.recovery_collision_free),
                 o.recovery_s.map_or(String::new(), |x| format!("{x:.2}"))
             );

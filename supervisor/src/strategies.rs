@@ -550,6 +550,7 @@ impl Strategy for PipelineStrategy {
         Ok(Some(Recovery {
             plan: formation,
             vacancies: input.vacancies.clone(),
+            hidden: input.hidden.len(),
             assignments: plan
                 .assignments
                 .iter()
