@@ -50,6 +50,8 @@ pub struct Response {
     /// The incident's end as the strategy sees it (its fusion's `t_end`): from this step
     /// on, when no detection is pending, the evaluation asks it to [`recover`](Strategy::recover).
     pub t_end: Option<u32>,
+    /// Drones that had to move but got no plan (they keep flying the show).
+    pub unplaced: usize,
 }
 
 /// A strategy's recovery: hidden drones (spares, parked drones) that take over vacant
@@ -167,7 +169,9 @@ pub struct Outcome {
     /// Whether every plan the strategy returned passed `check_collision_free` (`None`
     /// without plans).
     pub plan_collision_free: Option<bool>,
-    /// Collision-free and every planned drone parked.
+    /// Every plan valid when given: collision-free with the formation, every plan ending
+    /// at rest (parked) and no drone that had to move left without a plan. (Whether the
+    /// fleet then really parked them is `parked`.)
     pub plan_valid: Option<bool>,
     /// Time spent inside the strategy, s.
     pub compute_time_s: f64,
@@ -398,6 +402,12 @@ pub fn evaluate<W: Write>(
                     .map(|p| p.trajectory.end_step())
                     .fold(plans_until, u32::max);
                 out.plan_collision_free = Some(out.plan_collision_free.unwrap_or(true) && ok);
+                let at_rest = plan.plans.iter().all(|p| {
+                    let pts = p.trajectory.points();
+                    pts.len() < 2 || (pts[pts.len() - 1] - pts[pts.len() - 2]).norm() < 1e-6
+                });
+                let valid = ok && at_rest && response.unplaced == 0;
+                out.plan_valid = Some(out.plan_valid.unwrap_or(true) && valid);
                 for p in plan.plans {
                     let end = *p
                         .trajectory
@@ -571,9 +581,6 @@ pub fn evaluate<W: Write>(
         .iter()
         .filter(|(d, _)| parked_at.get(d).is_some_and(|(_, ok)| *ok))
         .count();
-    out.plan_valid = out
-        .plan_collision_free
-        .map(|ok| ok && out.parked == out.planned_drones);
     if recovered_at.is_none() {
         out.path_m = commanded
             .values()

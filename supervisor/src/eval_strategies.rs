@@ -75,7 +75,7 @@ pub struct RunParams {
 
 /// Per strategy, summed over the scenarios. JSON keys (stable): `strategy`, `scenarios`,
 /// `secondary_hits`, `cascades`, `hits_vs_do_nothing`, `expected_hits`, `valid_rate`,
-/// `collision_free_rate`, `conflicts`, `mean_path_m`, `plan_ms_p50`, `plan_ms_p99`,
+/// `collision_free_rate`, `parked_rate`, `conflicts`, `mean_path_m`, `plan_ms_p50`, `plan_ms_p99`,
 /// `responses`, `vacancies_refilled_rate`, `vacancies_refilled_rate_qualifying`,
 /// `qualifying_scenarios`, `recovery_collision_free_rate`, `recovery_s_p50`,
 /// `recovery_s_max`.
@@ -97,6 +97,9 @@ pub struct StrategySummary {
     /// Share of scenarios whose plans were valid (collision-free with the whole formation
     /// and every planned drone parked at its plan's end); `None` if it never planned.
     pub valid_rate: Option<f64>,
+    /// Planned drones the fleet really parked where their plan ended (a drone hit on the
+    /// way, or too far from its plan's end, is not).
+    pub parked_rate: Option<f64>,
     /// Share of scenarios whose plans were collision-free with the whole formation.
     pub collision_free_rate: Option<f64>,
     /// Realized contacts between two active drones.
@@ -297,6 +300,11 @@ fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {
                 expected_hits: (!expected.is_empty()).then(|| expected.iter().sum()),
                 valid_rate: rate(&|o| o.plan_valid),
                 collision_free_rate: rate(&|o| o.plan_collision_free),
+                parked_rate: {
+                    let planned: usize = mine.iter().map(|o| o.planned_drones).sum();
+                    (planned > 0)
+                        .then(|| mine.iter().map(|o| o.parked).sum::<usize>() as f64 / planned as f64)
+                },
                 conflicts: mine.iter().map(|o| o.active_conflicts).sum(),
                 mean_path_m: (!paths.is_empty()).then(|| paths.iter().sum::<f64>() / paths.len() as f64),
                 plan_ms_p50: percentile(&ms, 0.5),
@@ -369,13 +377,13 @@ impl Report {
             self.scenarios, self.drones, self.fallen[0], self.fallen[1], self.layouts, self.seed
         );
         s.push_str(
-            "| strategy | secondary hits | vs do-nothing | cascades | expected hits | valid | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max |\n\
-             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+            "| strategy | secondary hits | vs do-nothing | cascades | expected hits | valid | parked | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for r in &self.strategies {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} |",
                 r.strategy,
                 r.secondary_hits,
                 r.hits_vs_do_nothing
@@ -383,6 +391,7 @@ impl Report {
                 r.cascades,
                 opt(r.expected_hits, 1),
                 opt(r.valid_rate, 3),
+                opt(r.parked_rate, 3),
                 opt(r.collision_free_rate, 3),
                 r.conflicts,
                 opt(r.mean_path_m, 1),

@@ -435,7 +435,7 @@ impl Strategy for PipelineStrategy {
         let show = self.commanded_show(incident.show)?;
         let failed = incident.detected;
         let seed = mix(self.seed, t0);
-        let (plan, hit, movers) = match self.motion {
+        let (plan, hit, movers, unplaced) = match self.motion {
             Motion::RrtDag | Motion::StraightLine => {
                 let out = if self.motion == Motion::RrtDag {
                     self.params.rrt.plan(&show, grid, body, &fusion, failed, seed)?
@@ -459,7 +459,7 @@ impl Strategy for PipelineStrategy {
                     "planned"
                 );
                 let hit = out.psafe.iter().map(|&(d, p)| (d, 1.0 - p)).collect();
-                (out.plan, hit, out.movers.len())
+                (out.plan, hit, out.movers.len(), out.unplaced.len())
             }
             Motion::Hover | Motion::Land => {
                 let movers = who_moves(&show, grid, body, &fusion, failed);
@@ -481,7 +481,7 @@ impl Strategy for PipelineStrategy {
                         trajectory: traj,
                     });
                 }
-                (FormationPlan { plans }, hit, movers.len())
+                (FormationPlan { plans }, hit, movers.len(), 0)
             }
         };
         tracing::debug!(
@@ -507,6 +507,7 @@ impl Strategy for PipelineStrategy {
             plan: Some(plan),
             hit_probability: hit,
             t_end: Some(self.last.as_ref().map_or(t0, |d| d.fusion.t_end)),
+            unplaced,
         })
     }
 
