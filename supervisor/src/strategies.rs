@@ -263,6 +263,44 @@ impl PipelineStrategy {
         }
     }
 
+    /// Drones parked by an earlier call (their plan ended before `t0`, they hover) whose
+    /// hover meets a drone that keeps flying between `t0` and `t_end`: the planner must
+    /// move them too, since it only checks its movers against the rest.
+    fn held_in_the_way(
+        &self,
+        show: &Show,
+        grid: &showguard_shared::grid::Grid,
+        failed: &[DroneId],
+        t0: u32,
+        t_end: u32,
+    ) -> Vec<DroneId> {
+        let held: Vec<DroneId> = self
+            .commanded
+            .iter()
+            .filter(|(d, p)| p.end_step() < t0 && !failed.contains(d))
+            .map(|(d, _)| *d)
+            .collect();
+        if held.is_empty() {
+            return held;
+        }
+        let to = t_end.max(t0 + 1);
+        let mut table = showguard_planner::reservation::Reservations::new(grid, &self.params.body);
+        for d in show.drones() {
+            if failed.contains(&d.id) || held.contains(&d.id) {
+                continue;
+            }
+            table.reserve(d.id, &d.trajectory, t0, to);
+        }
+        table.seal();
+        held.into_iter()
+            .filter(|d| {
+                show.drone(*d)
+                    .and_then(|dr| dr.trajectory.window(t0, to.min(dr.trajectory.end_step())))
+                    .is_some_and(|w| table.trajectory_conflicts(*d, &w, t0).is_some())
+            })
+            .collect()
+    }
+
     /// The show as currently commanded: drones already sent away fly their plans (and
     /// hold the plan's last point afterwards).
     fn commanded_show(&self, show: &Show) -> Result<Show, StrategyError> {
@@ -438,7 +476,10 @@ impl Strategy for PipelineStrategy {
         let (plan, hit, movers, unplaced) = match self.motion {
             Motion::RrtDag | Motion::StraightLine => {
                 let out = if self.motion == Motion::RrtDag {
-                    self.params.rrt.plan(&show, grid, body, &fusion, failed, seed)?
+                    let held = self.held_in_the_way(&show, grid, failed, t0, fusion.t_end);
+                    self.params
+                        .rrt
+                        .plan_with(&show, grid, body, &fusion, failed, &held, seed)?
                 } else {
                     self.params.straight.plan(&show, grid, body, &fusion, failed)?
                 };

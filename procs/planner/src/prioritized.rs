@@ -83,7 +83,29 @@ impl RrtDagPlanner {
         failed: &[DroneId],
         seed: u64,
     ) -> Result<PlanOutcome, PlanError> {
-        let movers = who_moves(show, grid, body, fusion, failed);
+        self.plan_with(show, grid, body, fusion, failed, &[], seed)
+    }
+
+    /// [`plan`](Self::plan), with `also` moved as well (as detours) even if
+    /// [`who_moves`] would leave them: e.g. drones parked by an earlier incident whose
+    /// hover now meets a drone that keeps flying.
+    #[allow(clippy::too_many_arguments)]
+    pub fn plan_with(
+        &self,
+        show: &Show,
+        grid: &Grid,
+        body: &Body,
+        fusion: &Fusion,
+        failed: &[DroneId],
+        also: &[DroneId],
+        seed: u64,
+    ) -> Result<PlanOutcome, PlanError> {
+        let mut movers = who_moves(show, grid, body, fusion, failed);
+        for &d in also {
+            if !failed.contains(&d) && show.drone(d).is_some() && !movers.iter().any(|(m, _)| *m == d) {
+                movers.push((d, crate::MoveReason::Detour));
+            }
+        }
         let widened = fusion.ensure_parking(grid, body, movers.len(), self.limits.parking_spacing);
         let parking = widened.as_ref().unwrap_or(&fusion.parking);
         let risk = RiskField::new(grid, body, &fusion.combined);
