@@ -27,7 +27,6 @@ use nalgebra::{Point3, Vector3};
 use showguard_fusion::{DroneRollouts, Fusion, FusionParams, fall_occupancy, fuse_parts};
 use showguard_planner::prioritized::RrtDagPlanner;
 use showguard_planner::risk::RiskField;
-use showguard_planner::rrt_dag::RrtDagParams;
 use showguard_planner::straight_line::StraightLine;
 use showguard_planner::{MotionLimits, who_moves};
 use showguard_predictor::baseline::ConstantVelocity;
@@ -107,24 +106,12 @@ impl StrategyParams {
     /// The pipeline's settings (`[pipeline]`, `[planner]`, `[limits]`, `[drone]`).
     pub fn from_config(cfg: &Config) -> Self {
         let limits = MotionLimits::from(&cfg.limits);
-        let pc = &cfg.planner;
         Self {
             rollouts: cfg.pipeline.rollouts,
             horizon: (cfg.pipeline.horizon_s / cfg.grid.dt).ceil() as usize,
             neighbour_radius: cfg.pipeline.neighbour_radius,
             fusion: FusionParams::default(),
-            rrt: RrtDagPlanner {
-                limits,
-                dag: RrtDagParams {
-                    vertex_budget: pc.vertex_budget,
-                    action_steps: pc.action_steps,
-                    ..RrtDagParams::default()
-                },
-                max_attempts: pc.max_attempts,
-                threads: pc.threads,
-                alpha: pc.alpha,
-                ..RrtDagPlanner::default()
-            },
+            rrt: RrtDagPlanner::from_config(cfg),
             straight: StraightLine {
                 limits,
                 ..StraightLine::default()

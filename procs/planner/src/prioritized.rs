@@ -73,6 +73,24 @@ fn drone_seed(seed: u64, drone: DroneId, attempt: u32) -> u64 {
 }
 
 impl RrtDagPlanner {
+    /// The planner of the configuration: `[limits]` and `[planner]` (budget, action
+    /// steps, attempts, threads, α).
+    pub fn from_config(cfg: &showguard_shared::config::Config) -> Self {
+        let pc = &cfg.planner;
+        Self {
+            limits: MotionLimits::from(&cfg.limits),
+            dag: RrtDagParams {
+                vertex_budget: pc.vertex_budget,
+                action_steps: pc.action_steps,
+                ..RrtDagParams::default()
+            },
+            max_attempts: pc.max_attempts,
+            threads: pc.threads,
+            alpha: pc.alpha,
+            ..Self::default()
+        }
+    }
+
     /// Plans every mover of an incident; `seed` fixes the random DAGs.
     pub fn plan(
         &self,

@@ -3,7 +3,6 @@
 
 use crate::MotionLimits;
 use crate::prioritized::RrtDagPlanner;
-use crate::rrt_dag::RrtDagParams;
 use crate::straight_line::StraightLine;
 use showguard_fusion::{Fusion, ParkingSpace};
 use showguard_shared::config::Config;
@@ -57,18 +56,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
         limits,
         ..StraightLine::default()
     });
-    let rrt = RrtDagPlanner {
-        limits,
-        dag: RrtDagParams {
-            vertex_budget: pc.vertex_budget,
-            action_steps: pc.action_steps,
-            ..RrtDagParams::default()
-        },
-        max_attempts: pc.max_attempts,
-        threads: pc.threads,
-        alpha: pc.alpha,
-        ..RrtDagPlanner::default()
-    };
+    let rrt = RrtDagPlanner::from_config(cfg);
     tracing::info!(planner = %pc.planner, "planner ready");
     let input = rt
         .bus()
