@@ -103,6 +103,29 @@ fn bounds(p: &Panel) -> (f64, f64, f64, f64) {
     (x0, x1, y0, y1)
 }
 
+/// The error of drawing into `path`.
+fn draw_error(path: &Path) -> impl Fn(String) -> PlotError + '_ {
+    move |e| PlotError::Draw {
+        path: path.display().to_string(),
+        detail: e,
+    }
+}
+
+/// A white PNG canvas of `size` pixels at `path` under `title` (fonts registered).
+fn titled_canvas<'a>(
+    path: &'a Path,
+    title: &str,
+    title_px: u32,
+    size: (u32, u32),
+) -> Result<DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>, PlotError> {
+    init_fonts()?;
+    let err = draw_error(path);
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    root.titled(title, (FAMILY, title_px).into_font())
+        .map_err(|e| err(e.to_string()))
+}
+
 /// Draws `panels` in a grid of `cols` columns under `title` into a PNG of `size` pixels.
 pub fn panels_png(
     path: &Path,
@@ -111,16 +134,8 @@ pub fn panels_png(
     panels: &[Panel],
     size: (u32, u32),
 ) -> Result<(), PlotError> {
-    init_fonts()?;
-    let err = |e: String| PlotError::Draw {
-        path: path.display().to_string(),
-        detail: e,
-    };
-    let root = BitMapBackend::new(path, size).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let root = root
-        .titled(title, (FAMILY, 26).into_font())
-        .map_err(|e| err(e.to_string()))?;
+    let err = draw_error(path);
+    let root = titled_canvas(path, title, 26, size)?;
     let cols = cols.max(1);
     let rows = panels.len().div_ceil(cols).max(1);
     let areas = root.split_evenly((rows, cols));
@@ -198,16 +213,8 @@ pub fn bars_png(
     panels: &[BarPanel],
     size: (u32, u32),
 ) -> Result<(), PlotError> {
-    init_fonts()?;
-    let err = |e: String| PlotError::Draw {
-        path: path.display().to_string(),
-        detail: e,
-    };
-    let root = BitMapBackend::new(path, size).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let root = root
-        .titled(title, (FAMILY, 24).into_font())
-        .map_err(|e| err(e.to_string()))?;
+    let err = draw_error(path);
+    let root = titled_canvas(path, title, 24, size)?;
     let areas = root.split_evenly((panels.len().max(1), 1));
     let n = categories.len().max(1);
     for (panel, area) in panels.iter().zip(areas.iter()) {
