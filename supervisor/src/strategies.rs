@@ -271,7 +271,8 @@ impl PipelineStrategy {
             return held;
         }
         let to = t_end.max(t0 + 1);
-        let mut table = showguard_planner::reservation::Reservations::new(grid, &self.params.body);
+        let mut table =
+            showguard_planner::reservation::Reservations::with_wire_margin(grid, &self.params.body);
         for d in show.drones() {
             if failed.contains(&d.id) || held.contains(&d.id) {
                 continue;

@@ -190,11 +190,30 @@ fn incidents_flow_through_all_five_stages() {
                 });
             }
         }
-        assert_eq!(
-            FormationPlan { plans: all }.check_collision_free(&grid, &config.drone),
-            Ok(()),
-            "incident {id}: the formation plan collides"
-        );
+        let check = FormationPlan { plans: all }.check_collision_free(&grid, &config.drone);
+        if let Err(showguard_shared::plan::PlanConflict::Collision { a, b, tile }) = &check {
+            let role = |d: &DroneId| {
+                if moved.iter().any(|(m, _)| *m == d.0) {
+                    "moved"
+                } else {
+                    "show"
+                }
+            };
+            eprintln!(
+                "DIAG {id}: {a} {} / {b} {} at step {} (t0 {}, t_end {}, plan end {end})",
+                role(a),
+                role(b),
+                tile.step,
+                plan.t0_step,
+                plan.t_end_step
+            );
+            for (d, t) in &moved {
+                if *d == a.0 || *d == b.0 {
+                    eprintln!("DIAG moved {d}: steps {}..{}", t.start_step(), t.end_step());
+                }
+            }
+        }
+        assert_eq!(check, Ok(()), "incident {id}: the formation plan collides");
         eprintln!(
             "incident {id}: {} fallen, {} movers, collision-free {}, detect→plan {:.1} ms",
             inc.n_fallen,

@@ -130,7 +130,7 @@ impl RrtDagPlanner {
         let m = self.dag.action_steps.max(1);
         let park_by = fusion.t_end.max(fusion.t0 + 2 * m);
         // The drones that keep flying, over the whole planning window.
-        let mut base = Reservations::new(grid, body);
+        let mut base = Reservations::with_wire_margin(grid, body);
         for d in show.drones() {
             if failed.contains(&d.id) || movers.iter().any(|(id, _)| *id == d.id) {
                 continue;
@@ -153,7 +153,7 @@ impl RrtDagPlanner {
             .collect();
         order.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         let mut pending: Vec<(DroneId, u32)> = order.iter().map(|(id, _)| (*id, 0)).collect();
-        let mut fixed = Reservations::new(grid, body);
+        let mut fixed = Reservations::with_wire_margin(grid, body);
         fixed.seal();
         let mut accepted: Vec<DronePath> = Vec::new();
         let mut unplaced = Vec::new();

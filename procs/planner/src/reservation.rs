@@ -30,6 +30,10 @@ struct Segment {
     owner: DroneId,
 }
 
+/// How much larger than the body the bodies of [`Reservations::with_wire_margin`] are, m:
+/// `f32` rounding of a coordinate below 1 km moves it by less than 0.07 mm.
+pub const WIRE_MARGIN: f64 = 1e-3;
+
 /// Steps with at most this many segments are scanned without a bucket index.
 const LINEAR: usize = 24;
 
@@ -79,6 +83,23 @@ impl Reservations {
             half_max: 0.0,
             parked: Vec::new(),
         }
+    }
+
+    /// A table for plans that travel over IPC: bodies [`WIRE_MARGIN`] larger than
+    /// `body`. A [`PlanPoint`](showguard_shared::ipc::PlanPoint) carries `f32` positions,
+    /// and rounding moves a point by far less than the margin on any stage, so a plan
+    /// this table finds collision-free stays collision-free for
+    /// [`FormationPlan::check_collision_free`] after the trip (a capsule moved by `δ`
+    /// lies inside the one of radius `r + δ` around the original).
+    ///
+    /// [`FormationPlan::check_collision_free`]: showguard_shared::plan::FormationPlan::check_collision_free
+    pub fn with_wire_margin(grid: &Grid, body: &Body) -> Self {
+        Self::new(
+            grid,
+            &Body {
+                radius: body.radius + WIRE_MARGIN,
+            },
+        )
     }
 
     fn bucket_of(&self, p: &Point3<f64>) -> [i64; 3] {

@@ -12,6 +12,8 @@ use showguard_predictor::baseline::Ballistic;
 use showguard_predictor::{FallenInput, Predictor, RolloutSpec, WindowPose};
 use showguard_shared::footprint::{Body, Footprint};
 use showguard_shared::grid::{Grid, GridSpec};
+use showguard_shared::ipc::{plan_points, plans_of};
+use showguard_shared::plan::{DronePlan, FormationPlan};
 use showguard_shared::show::{DroneId, Show};
 use showguard_shared::showgen::{GenerateParams, generate};
 
@@ -115,6 +117,19 @@ fn full_check(inc: &Incident, out: &PlanOutcome) -> Result<(), showguard_shared:
         .max()
         .unwrap_or(inc.fusion.t_end);
     formation_with_show(&inc.show, &out.plan, inc.fusion.t0, end, &inc.failed)
+        .check_collision_free(&inc.grid, &inc.body)?;
+    // And as the recovery stage and the fleet receive it: positions rounded to `f32`.
+    let wire = FormationPlan {
+        plans: plans_of(&plan_points(&out.plan))
+            .into_iter()
+            .map(|(d, trajectory)| DronePlan {
+                drone: DroneId(d),
+                trajectory,
+            })
+            .collect(),
+    };
+    assert_eq!(wire.plans.len(), out.plan.plans.len());
+    formation_with_show(&inc.show, &wire, inc.fusion.t0, end, &inc.failed)
         .check_collision_free(&inc.grid, &inc.body)
 }
 
