@@ -141,8 +141,11 @@ pub struct IncidentHeader {
     pub fallen: [u32; MAX_FALLEN],
     /// Steps per window.
     pub window: u32,
-    /// Padding.
-    pub _pad: u32,
+    /// The run of the show the incident belongs to: the simulated episode's seed with
+    /// `pipeline.source = "sim"` (a new one each time the show starts again), 0 for a
+    /// real show. Stages that keep state across the incidents of a show reset it when this
+    /// changes.
+    pub episode: u32,
     /// Monotonic publication time, ns.
     pub stamp_ns: u64,
     /// Monotonic time of detection, ns (for end-to-end latency).
@@ -195,7 +198,7 @@ impl Default for IncidentHeader {
             n_fallen: 0,
             fallen: [0; MAX_FALLEN],
             window: 0,
-            _pad: 0,
+            episode: 0,
             stamp_ns: 0,
             detected_ns: 0,
             reasons: [reason::UNKNOWN; MAX_FALLEN],
@@ -244,6 +247,10 @@ pub struct RolloutHeader {
     pub n_rollouts: u32,
     /// Points per rollout.
     pub n_steps: u32,
+    /// The incident's [`IncidentHeader::episode`].
+    pub episode: u32,
+    /// Padding.
+    pub _pad: u32,
     /// The fallen drones, in item order.
     pub fallen: [u32; MAX_FALLEN],
     /// Monotonic publication time, ns.
@@ -267,6 +274,8 @@ impl Default for RolloutHeader {
             n_fallen: 0,
             n_rollouts: 0,
             n_steps: 0,
+            episode: 0,
+            _pad: 0,
             fallen: [0; MAX_FALLEN],
             stamp_ns: 0,
             detected_ns: 0,
@@ -313,8 +322,8 @@ pub struct OccupancyHeader {
     pub band_k_hi: u32,
     /// Number of fallen drones.
     pub n_fallen: u32,
-    /// Padding.
-    pub _pad: u32,
+    /// The incident's [`IncidentHeader::episode`].
+    pub episode: u32,
     /// The fallen drones.
     pub fallen: [u32; MAX_FALLEN],
     /// Monotonic publication time, ns.
@@ -342,7 +351,7 @@ impl Default for OccupancyHeader {
             band_k_lo: 0,
             band_k_hi: 0,
             n_fallen: 0,
-            _pad: 0,
+            episode: 0,
             fallen: [0; MAX_FALLEN],
             stamp_ns: 0,
             detected_ns: 0,
@@ -573,6 +582,9 @@ pub struct Bus {
 /// processes use these same values).
 const HISTORY: usize = 1;
 const BUFFER: usize = 16;
+/// Samples a subscriber may hold at once (a stage holds its newest input while it
+/// receives the next).
+const MAX_BORROWED: usize = 4;
 const MAX_PUBLISHERS: usize = 2;
 const MAX_SUBSCRIBERS: usize = 8;
 const MAX_NODES: usize = 16;
@@ -632,6 +644,7 @@ impl Bus {
             .user_header::<H>()
             .history_size(HISTORY)
             .subscriber_max_buffer_size(BUFFER)
+            .subscriber_max_borrowed_samples(MAX_BORROWED)
             .max_publishers(MAX_PUBLISHERS)
             .max_subscribers(MAX_SUBSCRIBERS)
             .max_nodes(MAX_NODES)
@@ -799,16 +812,19 @@ where
         Ok(woken)
     }
 
-    /// Consumes pending wake-ups, then every pending sample, oldest first, left in place in
-    /// shared memory (zero-copy): each [`Received`] holds its slot until it is dropped, so
-    /// callers keep only the samples they use.
-    pub fn take_all_in_place(&self) -> Result<Vec<Received<H, T>>, IpcError> {
+    /// Consumes pending wake-ups, then every pending sample: the headers of all of them,
+    /// oldest first, and the newest left in place in shared memory (zero-copy; it holds its
+    /// slot until it is dropped). Each older sample is released as soon as the next one
+    /// is received, so a burst of any length borrows at most two slots at a time.
+    pub fn take_newest_in_place(&self) -> Result<Newest<H, T>, IpcError> {
         self.listener.try_wait(|_| {}).map_err(iox("wait", &self.topic))?;
-        let mut out = Vec::new();
+        let mut headers = Vec::new();
+        let mut newest = None;
         while let Some(sample) = self.subscriber.receive().map_err(iox("receive", &self.topic))? {
-            out.push(Received { sample });
+            headers.push(*sample.user_header());
+            newest = Some(Received { sample });
         }
-        Ok(out)
+        Ok((headers, newest))
     }
 
     /// Consumes pending wake-ups, then every pending sample; returns copies of them, oldest
@@ -822,6 +838,10 @@ where
         Ok(out)
     }
 }
+
+/// What [`Sub::take_newest_in_place`] returns: the headers of every pending sample, oldest
+/// first, and the newest sample in place.
+pub type Newest<H, T> = (Vec<H>, Option<Received<H, T>>);
 
 /// A received sample read in place in shared memory: derefs to its items; the slot is
 /// released when it is dropped.

@@ -136,18 +136,21 @@ impl Runtime {
         H: std::fmt::Debug + Default + Copy + ZeroCopySend + 'static,
         T: std::fmt::Debug + Copy + ZeroCopySend + 'static,
     {
-        let pending = input.take_all_in_place()?;
-        self.count_in(pending.len());
-        // Older samples are released at once; only the newest stays borrowed.
-        let fresh: Vec<_> = pending
-            .into_iter()
-            .filter(|r| !self.answered(ids(&r.header()).0))
-            .collect();
-        let Some(first) = fresh.iter().map(|r| ids(&r.header()).1).min() else {
+        // Older samples are released as they are read; only the newest stays borrowed.
+        let (headers, newest) = input.take_newest_in_place()?;
+        self.count_in(headers.len());
+        let Some(first) = headers
+            .iter()
+            .filter(|h| !self.answered(ids(h).0))
+            .map(|h| ids(h).1)
+            .min()
+        else {
             return Ok(None);
         };
         let first = self.next_unanswered().map_or(first, |n| n.min(first));
-        Ok(fresh.into_iter().last().map(|r| (first, r.header(), r)))
+        Ok(newest
+            .filter(|r| !self.answered(ids(&r.header()).0))
+            .map(|r| (first, r.header(), r)))
     }
 
     /// Records that `incident` is answered; persisted so a restart does not answer it again.

@@ -265,17 +265,8 @@ pub fn evaluate<W: Write>(
     }
     let grid = Grid::new(*show.stage(), cfg.grid).map_err(|e| crate::SimError::Scenario(e.to_string()))?;
     strategy.reset(scenario.seed);
-    let mut params = cfg.params;
-    params.wind = scenario.wind;
-    let t0 = (scenario.first_onset() - cfg.lead_in).max(0.0);
-    let mut fleet = Fleet::new(
-        show.clone(),
-        params,
-        cfg.body.radius,
-        scenario.failures.clone(),
-        t0,
-        scenario.seed,
-    );
+    let params = cfg.params;
+    let mut fleet = scenario.fleet(params, cfg.body.radius, cfg.lead_in);
     let mut telemetry = Telemetry::new(params.telemetry, show.drones().len(), show.dt(), scenario.seed);
     let mut frames: VecDeque<TelemetryFrame> = VecDeque::new();
     let mut out = Outcome {

@@ -216,11 +216,24 @@ impl Fleet {
     }
 
     /// Gives a drone a plan to fly instead of its show trajectory while the plan covers
-    /// the time; after its end the drone holds the plan's last point.
+    /// the time; after its end the drone holds the plan's last point. A plan that starts
+    /// later than the drone's current plan replaces it from its first step only: until
+    /// then the drone keeps flying (or holding) what it was told before, as a real drone
+    /// keeps its current command until the next one takes over.
     pub fn set_plan(&mut self, drone: DroneId, plan: Trajectory) {
-        if let Some(slot) = self.plans.get_mut(drone.0 as usize) {
-            *slot = Some(plan);
-        }
+        let Some(slot) = self.plans.get_mut(drone.0 as usize) else {
+            return;
+        };
+        let from = plan.start_step();
+        let merged = match slot.take() {
+            Some(old) if old.start_step() < from => {
+                let mut pts: Vec<Point3<f64>> = (old.start_step()..from).map(|s| old.at_clamped(s)).collect();
+                pts.extend_from_slice(plan.points());
+                Trajectory::new(old.start_step(), pts).unwrap_or(plan)
+            }
+            _ => plan,
+        };
+        *slot = Some(merged);
     }
 
     /// Whether some failed drone is still in the air or a failure is still to come.

@@ -137,6 +137,29 @@ pub fn performance_window(show: &Show, min_alt: f64) -> Option<(u32, u32)> {
 }
 
 impl Scenario {
+    /// The fleet about to fly this scenario: `lead_in_s` before its first onset (not
+    /// before the show starts), with the scenario's wind and seed and `params` otherwise.
+    pub fn fleet(
+        &self,
+        params: crate::params::SimParams,
+        body_radius: f64,
+        lead_in_s: f64,
+    ) -> crate::fleet::Fleet {
+        let params = crate::params::SimParams {
+            wind: self.wind,
+            ..params
+        };
+        let t0 = (self.first_onset() - lead_in_s).max(0.0);
+        crate::fleet::Fleet::new(
+            self.show.clone(),
+            params,
+            body_radius,
+            self.failures.clone(),
+            t0,
+            self.seed,
+        )
+    }
+
     /// A random scenario on `show`.
     pub fn random(show: Arc<Show>, params: &ScenarioParams, seed: u64) -> Result<Self, SimError> {
         let n = show.drones().len();

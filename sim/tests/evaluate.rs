@@ -165,3 +165,43 @@ fn trace_has_a_row_per_drone_and_step() {
     );
     assert!(text.starts_with("step,t,drone,x,y,z,status"));
 }
+
+/// A plan that starts later than the drone's current plan takes over only from its first
+/// step: in between the drone holds what it was told before, not its show position.
+#[test]
+fn a_later_plan_takes_over_from_its_first_step() {
+    let stage = Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 100.0]).unwrap();
+    let show = Arc::new(Show::new("one", 0.1, stage, vec![hover("A", Point3::new(0.0, 0.0, 50.0))]).unwrap());
+    let still = SimParams {
+        wind: WindParams {
+            mean: [0.0, 0.0],
+            gust_sigma: 0.0,
+            gust_tau: 5.0,
+        },
+        ..SimParams::default()
+    };
+    let mut fleet = showguard_sim::fleet::Fleet::new(show, still, 0.3, vec![], 0.0, 1);
+    // Sent 3 m sideways from step 1 (slowly), then at step 60 a plan from step 100 on.
+    let away: Vec<Point3<f64>> = (0..=30)
+        .map(|k| Point3::new(0.1 * f64::from(k), 0.0, 50.0))
+        .collect();
+    fleet.set_plan(DroneId(0), Trajectory::new(1, away).unwrap());
+    for _ in 0..60 {
+        fleet.advance();
+    }
+    let later = Trajectory::hover(100, Point3::new(3.0, 2.0, 50.0), 50).unwrap();
+    fleet.set_plan(DroneId(0), later);
+    for _ in 60..95 {
+        fleet.advance();
+        let p = fleet.states()[0].p;
+        assert!(
+            (p - Point3::new(3.0, 0.0, 50.0)).norm() < 0.3,
+            "drifted to {p} at step {}",
+            fleet.step_index()
+        );
+    }
+    for _ in 95..140 {
+        fleet.advance();
+    }
+    assert!((fleet.states()[0].p - Point3::new(3.0, 2.0, 50.0)).norm() < 0.3);
+}

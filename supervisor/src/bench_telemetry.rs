@@ -110,9 +110,16 @@ pub fn sim_fleet(cfg: &Config, p: &FleetParams, drones: Option<usize>) -> Result
         p.targets = cfg.telemetry.listen_addrs().map_err(anyhow::Error::msg)?;
     }
     let stop = AtomicBool::new(false);
-    Ok(emulator::run(&cfg, show, origin, &p, &stop, |o| {
-        tracing::info!(drone = o.drone, mode = o.mode, t = o.t_show, "failure onset");
-    })?)
+    Ok(emulator::run(
+        &cfg,
+        show,
+        origin,
+        &p,
+        &stop,
+        |o: &emulator::Onset| {
+            tracing::info!(drone = o.drone, mode = o.mode, t = o.t_show, "failure onset");
+        },
+    )?)
 }
 
 /// The readable summary of an emulator run.
@@ -429,7 +436,8 @@ fn latency_run(exe: &Path, cfg: &Config, a: &TelemetryArgs, detector: &str) -> R
     };
     let stop = Arc::new(AtomicBool::new(false));
     let (ecfg2, show2, stop2) = (ecfg.clone(), show.clone(), stop.clone());
-    let em = std::thread::spawn(move || emulator::run(&ecfg2, show2, origin, &params, &stop2, |_| {}));
+    let em =
+        std::thread::spawn(move || emulator::run(&ecfg2, show2, origin, &params, &stop2, |_: &Onset| {}));
     let mut first: HashMap<u32, (u64, u8)> = HashMap::new();
     let collect = |first: &mut HashMap<u32, (u64, u8)>| -> Result<()> {
         for (h, _) in incidents.take_all()? {
@@ -517,7 +525,7 @@ fn load_run(exe: &Path, cfg: &Config, a: &TelemetryArgs) -> Result<LoadRow> {
     let me0 = cpu_ticks(std::process::id()).unwrap_or(0);
     let t0 = Instant::now();
     let stop = AtomicBool::new(false);
-    let report = emulator::run(&ecfg, show, origin, &params, &stop, |_| {})?;
+    let report = emulator::run(&ecfg, show, origin, &params, &stop, |_: &Onset| {})?;
     let wall = t0.elapsed().as_secs_f64();
     let cpu1 = cpu_ticks(pid).unwrap_or(0);
     let me1 = cpu_ticks(std::process::id()).unwrap_or(0);

@@ -8,12 +8,15 @@
 //! * [`daemon`]: the supervisor daemon (config section, runtime directory, spawning,
 //!   restart semantics, status) and the CLI verbs that drive it.
 //! * [`control`]: the supervisor's control socket (JSON lines) and its client.
+//! * [`demo`]: `showguard demo`, the whole supervised pipeline on one incident with its
+//!   report (HTML, PNGs, summary.json).
 //! * [`plot`]: PNG charts with the embedded font and palette (`eval predictor`).
 //! * [`strategies`]: the evacuation strategies (pipeline in process) of the closed-loop
 //!   evaluation; [`eval_strategies`]: `showguard eval strategies` over many scenarios.
 
 pub mod control;
 pub mod daemon;
+pub mod demo;
 pub mod eval_strategies;
 pub mod output;
 pub mod plot;

@@ -126,6 +126,16 @@ enum Command {
     },
     /// Stop every stage (in reverse order), then the supervisor.
     Down,
+    /// The whole system on one command: the supervised pipeline on the default show and
+    /// incident, fed by the MAVLink fleet emulator, with its report (report.html, PNGs,
+    /// summary.json) in --out.
+    Demo {
+        #[command(flatten)]
+        args: showguard_supervisor::demo::DemoArgs,
+        /// Output: `table` (the headline figures) or `json` (summary.json).
+        #[arg(long, value_enum, default_value_t = Format::Table)]
+        format: Format,
+    },
     /// Train the learned predictor on a simulator dataset.
     Train(train_cmd::TrainArgs),
     /// Offline evaluations on datasets.
@@ -534,6 +544,12 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             emit(format, &report, &report.table())?;
         }
         Command::Eval { what } => eval_cmd::run(what, &cfg)?,
+        Command::Demo { args, format } => {
+            let exe = std::env::current_exe().context("locating the showguard executable")?;
+            let summary = showguard_supervisor::demo::run(&exe, &cfg, &args)?;
+            let table = showguard_supervisor::demo::report::table(&summary, &args.out);
+            emit(format, &summary, &table)?;
+        }
         Command::Bench(BenchCmd::Ipc { format }) => {
             let exe = std::env::current_exe().context("locating the showguard executable")?;
             let dir = tempfile_dir()?;

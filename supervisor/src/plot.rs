@@ -282,6 +282,263 @@ pub fn bars_png(
     Ok(())
 }
 
+/// What a [`Layer`] draws at its points.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Mark {
+    /// Filled dots of this radius, pixels.
+    Dot(u32),
+    /// Crosses of this half-size, pixels.
+    Cross(u32),
+    /// Each point list is a polyline of this width, pixels.
+    Line(u32),
+}
+
+/// One layer of a [`MapPanel`]: marks in one colour with one legend entry.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Layer {
+    /// Legend label (empty = none).
+    pub label: String,
+    /// Colour.
+    pub color: RGBColor,
+    /// Opacity, 0–1.
+    pub alpha: f64,
+    /// The mark.
+    pub mark: Mark,
+    /// Point lists (one polyline each for [`Mark::Line`]; otherwise all points are marks).
+    pub points: Vec<Vec<(f64, f64)>>,
+}
+
+/// A shaded rectangle of a [`MapPanel`] (e.g. a grid cell), with a value in 0–1 that picks
+/// its colour on the panel's heat scale.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HeatCell {
+    /// Lower corner.
+    pub lo: (f64, f64),
+    /// Upper corner.
+    pub hi: (f64, f64),
+    /// Value, 0–1.
+    pub value: f64,
+}
+
+/// One map of [`maps_png`]: shaded cells under marker layers, in fixed axis ranges.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapPanel {
+    /// Caption.
+    pub title: String,
+    /// X axis label (with unit).
+    pub x_label: String,
+    /// Y axis label (with unit).
+    pub y_label: String,
+    /// X range.
+    pub x_range: (f64, f64),
+    /// Y range.
+    pub y_range: (f64, f64),
+    /// Shaded cells, drawn first.
+    pub cells: Vec<HeatCell>,
+    /// Legend name of the heat scale (e.g. "Pr(hit)"); empty = no scale in the legend.
+    pub heat_label: String,
+    /// Layers, drawn in order over the cells.
+    pub layers: Vec<Layer>,
+}
+
+/// The heat scale: 0 = pale yellow, 1 = dark red.
+pub fn heat_color(v: f64) -> RGBColor {
+    let v = v.clamp(0.0, 1.0);
+    let stops = [
+        (255.0, 247.0, 188.0),
+        (254.0, 153.0, 41.0),
+        (204.0, 36.0, 29.0),
+        (103.0, 0.0, 13.0),
+    ];
+    let x = v * (stops.len() - 1) as f64;
+    let i = (x.floor() as usize).min(stops.len() - 2);
+    let f = x - i as f64;
+    let (a, b) = (stops[i], stops[i + 1]);
+    let mix = |p: f64, q: f64| (p + (q - p) * f).round() as u8;
+    RGBColor(mix(a.0, b.0), mix(a.1, b.1), mix(a.2, b.2))
+}
+
+/// Draws `panels` in a grid of `cols` columns under `title`: cells on the heat scale (its
+/// legend shows 0.1, 0.5 and 1.0) and marker layers with a legend.
+pub fn maps_png(
+    path: &Path,
+    title: &str,
+    cols: usize,
+    panels: &[MapPanel],
+    size: (u32, u32),
+) -> Result<(), PlotError> {
+    let err = draw_error(path);
+    let root = titled_canvas(path, title, 24, size)?;
+    let cols = cols.max(1);
+    let rows = panels.len().div_ceil(cols).max(1);
+    let areas = root.split_evenly((rows, cols));
+    for (panel, area) in panels.iter().zip(areas.iter()) {
+        let mut chart = ChartBuilder::on(area)
+            .caption(&panel.title, (FAMILY, 17).into_font())
+            .margin(8)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(panel.x_range.0..panel.x_range.1, panel.y_range.0..panel.y_range.1)
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc(&panel.x_label)
+            .y_desc(&panel.y_label)
+            .label_style((FAMILY, 12).into_font())
+            .axis_desc_style((FAMILY, 13).into_font())
+            .light_line_style(RGBColor(238, 238, 238))
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .draw_series(
+                panel
+                    .cells
+                    .iter()
+                    .map(|c| Rectangle::new([c.lo, c.hi], heat_color(c.value).filled())),
+            )
+            .map_err(|e| err(e.to_string()))?;
+        if !panel.heat_label.is_empty() {
+            for v in [0.1, 0.5, 1.0] {
+                let color = heat_color(v);
+                chart
+                    .draw_series(std::iter::empty::<Rectangle<(f64, f64)>>())
+                    .map_err(|e| err(e.to_string()))?
+                    .label(format!("{} {v:.1}", panel.heat_label))
+                    .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], color.filled()));
+            }
+        }
+        for layer in &panel.layers {
+            let color = layer.color.mix(layer.alpha);
+            let drawn =
+                match layer.mark {
+                    Mark::Dot(r) => chart
+                        .draw_series(
+                            layer
+                                .points
+                                .iter()
+                                .flatten()
+                                .map(|&p| Circle::new(p, r, color.filled())),
+                        )
+                        .map_err(|e| err(e.to_string()))?,
+                    Mark::Cross(r) => chart
+                        .draw_series(
+                            layer
+                                .points
+                                .iter()
+                                .flatten()
+                                .map(|&p| Cross::new(p, r, ShapeStyle::from(&color).stroke_width(2))),
+                        )
+                        .map_err(|e| err(e.to_string()))?,
+                    Mark::Line(w) => chart
+                        .draw_series(layer.points.iter().map(|line| {
+                            PathElement::new(line.clone(), ShapeStyle::from(&color).stroke_width(w))
+                        }))
+                        .map_err(|e| err(e.to_string()))?,
+                };
+            if !layer.label.is_empty() {
+                let c = layer.color.to_rgba();
+                let mark = layer.mark;
+                drawn.label(layer.label.clone()).legend(
+                    move |(x, y)| -> DynElement<'static, BitMapBackend, (i32, i32)> {
+                        match mark {
+                            Mark::Line(_) => {
+                                PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(3)).into_dyn()
+                            }
+                            _ => Circle::new((x + 7, y), 4, c.filled()).into_dyn(),
+                        }
+                    },
+                );
+            }
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(180, 180, 180))
+            .label_font((FAMILY, 12).into_font())
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
+/// One row of [`timeline_png`]: a phase from `start` to `end` (s), labelled.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Span {
+    /// Row name.
+    pub name: String,
+    /// Start, s.
+    pub start: f64,
+    /// End, s (= start for an instant).
+    pub end: f64,
+    /// Text next to the bar (e.g. the measured latency).
+    pub note: String,
+}
+
+/// A Gantt-style timeline: one row per span, top to bottom, on a time axis labelled
+/// `x_label`.
+pub fn timeline_png(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    spans: &[Span],
+    size: (u32, u32),
+) -> Result<(), PlotError> {
+    let err = draw_error(path);
+    let root = titled_canvas(path, title, 22, size)?;
+    let t1 = spans.iter().map(|s| s.end.max(s.start)).fold(1.0f64, f64::max) * 1.25;
+    let t0 = spans.iter().map(|s| s.start).fold(0.0f64, f64::min);
+    let n = spans.len().max(1) as f64;
+    let names: Vec<String> = spans.iter().map(|s| s.name.clone()).collect();
+    let mut chart = ChartBuilder::on(&root)
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(150)
+        .build_cartesian_2d(t0..t1, -0.5f64..(n - 0.5))
+        .map_err(|e| err(e.to_string()))?;
+    let rows = names.len();
+    chart
+        .configure_mesh()
+        .disable_y_mesh()
+        .y_labels(rows.max(1))
+        .y_label_formatter(&|y| {
+            let i = y.round();
+            if (y - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < rows {
+                names[rows - 1 - i as usize].clone()
+            } else {
+                String::new()
+            }
+        })
+        .x_desc(x_label)
+        .label_style((FAMILY, 13).into_font())
+        .axis_desc_style((FAMILY, 14).into_font())
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(|e| err(e.to_string()))?;
+    let min_w = (t1 - t0) * 0.004;
+    for (k, s) in spans.iter().enumerate() {
+        let y = (rows - 1 - k) as f64;
+        let color = PALETTE[k % PALETTE.len()];
+        let end = s.end.max(s.start + min_w);
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(s.start, y - 0.3), (end, y + 0.3)],
+                color.filled(),
+            )))
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                s.note.clone(),
+                (end + (t1 - t0) * 0.01, y + 0.15),
+                (FAMILY, 13).into_font(),
+            )))
+            .map_err(|e| err(e.to_string()))?;
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

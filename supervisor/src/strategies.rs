@@ -25,6 +25,7 @@
 
 use nalgebra::{Point3, Vector3};
 use showguard_fusion::{DroneRollouts, Fusion, FusionParams, fall_occupancy, fuse_parts};
+use showguard_planner::commanded::{By, Commanded};
 use showguard_planner::prioritized::RrtDagPlanner;
 use showguard_planner::risk::RiskField;
 use showguard_planner::straight_line::StraightLine;
@@ -38,7 +39,7 @@ use showguard_shared::footprint::Body;
 use showguard_shared::ipc::{IncidentHeader, MAX_FALLEN};
 use showguard_shared::occupancy::Occupancy;
 use showguard_shared::plan::{DronePlan, FormationPlan};
-use showguard_shared::show::{DroneId, Show};
+use showguard_shared::show::DroneId;
 use showguard_sim::evaluate::{DoNothing, Incident, Recovery, Response, Strategy, StrategyError};
 use std::collections::BTreeMap;
 
@@ -147,7 +148,7 @@ pub fn build(name: &str, params: &StrategyParams) -> Result<Box<dyn Strategy>, S
         params: params.clone(),
         seed: 0,
         occupancy: BTreeMap::new(),
-        commanded: BTreeMap::new(),
+        commanded: Commanded::new(),
         last: None,
     }))
 }
@@ -174,7 +175,7 @@ pub struct PipelineStrategy {
     /// drone; a drone that has left the stage has an empty one.
     occupancy: BTreeMap<u32, Occupancy>,
     /// Plans already given, by drone.
-    commanded: BTreeMap<DroneId, Trajectory>,
+    commanded: Commanded,
     last: Option<Decision>,
 }
 
@@ -248,77 +249,6 @@ impl PipelineStrategy {
                     .collect())
             }
         }
-    }
-
-    /// Drones parked by an earlier call (their plan ended before `t0`, they hover) whose
-    /// hover meets a drone that keeps flying between `t0` and `t_end`: the planner must
-    /// move them too, since it only checks its movers against the rest.
-    fn held_in_the_way(
-        &self,
-        show: &Show,
-        grid: &showguard_shared::grid::Grid,
-        failed: &[DroneId],
-        t0: u32,
-        t_end: u32,
-    ) -> Vec<DroneId> {
-        let held: Vec<DroneId> = self
-            .commanded
-            .iter()
-            .filter(|(d, p)| p.end_step() < t0 && !failed.contains(d))
-            .map(|(d, _)| *d)
-            .collect();
-        if held.is_empty() {
-            return held;
-        }
-        let to = t_end.max(t0 + 1);
-        let mut table =
-            showguard_planner::reservation::Reservations::with_wire_margin(grid, &self.params.body);
-        for d in show.drones() {
-            if failed.contains(&d.id) || held.contains(&d.id) {
-                continue;
-            }
-            table.reserve(d.id, &d.trajectory, t0, to);
-        }
-        table.seal();
-        held.into_iter()
-            .filter(|d| {
-                show.drone(*d)
-                    .and_then(|dr| dr.trajectory.window(t0, to.min(dr.trajectory.end_step())))
-                    .is_some_and(|w| table.trajectory_conflicts(*d, &w, t0).is_some())
-            })
-            .collect()
-    }
-
-    /// The show as currently commanded: drones already sent away fly their plans (and
-    /// hold the plan's last point afterwards).
-    fn commanded_show(&self, show: &Show) -> Result<Show, StrategyError> {
-        if self.commanded.is_empty() {
-            return Ok(show.clone());
-        }
-        let end = show.n_steps().saturating_sub(1) as u32;
-        let drones = show
-            .drones()
-            .iter()
-            .map(|d| {
-                let Some(plan) = self.commanded.get(&d.id) else {
-                    return Ok(d.clone());
-                };
-                let from = plan.start_step();
-                let pts = (0..=end)
-                    .map(|s| {
-                        if s < from {
-                            d.trajectory.at_clamped(s)
-                        } else {
-                            plan.at_clamped(s)
-                        }
-                    })
-                    .collect();
-                let mut d = d.clone();
-                d.trajectory = Trajectory::new(0, pts)?;
-                Ok(d)
-            })
-            .collect::<Result<Vec<_>, StrategyError>>()?;
-        Ok(Show::new(show.name(), show.dt(), *show.stage(), drones)?)
     }
 }
 
@@ -458,13 +388,15 @@ impl Strategy for PipelineStrategy {
         let fused = started.elapsed();
         // A drone already commanded away is no longer flying its show: plan around the
         // formation as commanded.
-        let show = self.commanded_show(incident.show)?;
+        let show = self.commanded.show(incident.show)?;
         let failed = incident.detected;
         let seed = mix(self.seed, t0);
         let (plan, hit, movers, unplaced) = match self.motion {
             Motion::RrtDag | Motion::StraightLine => {
                 let out = if self.motion == Motion::RrtDag {
-                    let held = self.held_in_the_way(&show, grid, failed, t0, fusion.t_end);
+                    let held = self
+                        .commanded
+                        .held_in_the_way(&show, grid, body, failed, t0, fusion.t_end);
                     self.params
                         .rrt
                         .plan_with(&show, grid, body, &fusion, failed, &held, seed)?
@@ -524,9 +456,7 @@ impl Strategy for PipelineStrategy {
             plan_ms = (started.elapsed() - fused).as_secs_f64() * 1e3,
             "strategy answered"
         );
-        for p in &plan.plans {
-            self.commanded.insert(p.drone, p.trajectory.clone());
-        }
+        self.commanded.record(By::Planner, &plan);
         self.last = Some(Decision {
             fusion,
             movers,
@@ -552,8 +482,8 @@ impl Strategy for PipelineStrategy {
         let parked: Vec<(DroneId, Point3<f64>)> = self
             .commanded
             .iter()
-            .filter(|(d, _)| active(**d))
-            .map(|(d, t)| (*d, t.at_clamped(now)))
+            .filter(|&(d, by, _)| by == By::Planner && active(d))
+            .map(|(d, _, t)| (d, t.at_clamped(now)))
             .collect();
         let input = showguard_recovery::RecoveryInput::from_incident(
             show,
@@ -574,9 +504,7 @@ impl Strategy for PipelineStrategy {
             );
         }
         let formation = plan.formation();
-        for p in &formation.plans {
-            self.commanded.insert(p.drone, p.trajectory.clone());
-        }
+        self.commanded.record(By::Recovery, &formation);
         Ok(Some(Recovery {
             plan: formation,
             vacancies: input.vacancies.clone(),

@@ -159,7 +159,12 @@ fn incidents_flow_through_all_five_stages() {
         // plans and every other drone still flying its show, from t0 to the plan's end.
         let moved = plans_of(&plan_items[id]);
         assert_eq!(moved.len(), plan.n_drones as usize);
-        let fallen = &plan.fallen[..plan.n_fallen as usize];
+        // Every drone that failed so far (an incident lists those still in the air; the
+        // planner treats the ones down since as gone too).
+        let fallen: Vec<u32> = seen
+            .range(..=*id)
+            .flat_map(|(_, (h, _, _))| h.fallen[..h.n_fallen as usize].to_vec())
+            .collect();
         let end = moved
             .iter()
             .map(|(_, t)| t.end_step())

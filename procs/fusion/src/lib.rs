@@ -80,9 +80,9 @@ pub enum FusionError {
         /// Rollouts given.
         rollouts: usize,
     },
-    /// A rollout that starts outside the stage.
-    #[error("fallen drone {drone}: rollout {rollout} starts outside the stage")]
-    StartsOutside {
+    /// A rollout whose steps run past the largest step number.
+    #[error("fallen drone {drone}: rollout {rollout} runs past the last representable step")]
+    StepOverflow {
         /// The drone.
         drone: u32,
         /// The rollout index.
@@ -379,15 +379,16 @@ impl DroneCounts {
     }
 }
 
-/// The steps a rollout covers inside the stage (cut where it leaves), or `None` when it
-/// starts outside.
+/// The steps a rollout covers inside the stage (cut where it leaves; 0 when it starts
+/// outside, e.g. a drone flying home beyond the stage box: it cannot hit anyone inside,
+/// and it still counts in `N`), or `None` when the steps overflow.
 fn inside_len(grid: &Grid, start: u32, path: &[Point3<f64>]) -> Option<usize> {
     let inside = path.iter().take_while(|p| grid.stage().contains(p)).count();
     let fits = u32::try_from(inside)
         .ok()
         .and_then(|n| start.checked_add(n))
         .is_some();
-    (inside > 0 && fits).then_some(inside)
+    fits.then_some(inside)
 }
 
 /// The footprint segment of step `k` of a path of `len` points: to the next point, or the
@@ -422,7 +423,7 @@ fn drone_counts(
         .iter()
         .enumerate()
         .map(|(i, p)| {
-            inside_len(grid, r.start_step, p).ok_or(FusionError::StartsOutside {
+            inside_len(grid, r.start_step, p).ok_or(FusionError::StepOverflow {
                 drone: r.drone,
                 rollout: i,
             })
@@ -444,7 +445,20 @@ fn drone_counts(
         .unwrap_or_default();
     let max_len = lens.iter().copied().max().unwrap_or(0) as u32;
     let first_step = certain.first().map_or(r.start_step, |c| c.0.min(r.start_step));
-    let last_step = (r.start_step + max_len - 1).max(certain.last().map_or(0, |c| c.0));
+    let last_step = match (max_len, certain.last()) {
+        // Every rollout outside the stage and nothing certain: no tile at all.
+        (0, None) => {
+            return Ok(DroneCounts {
+                drone: r.drone,
+                n,
+                first_step,
+                ranges: Vec::new(),
+                cells: Vec::new(),
+            });
+        }
+        (0, Some(c)) => c.0,
+        (m, c) => (r.start_step + m - 1).max(c.map_or(0, |c| c.0)),
+    };
     let rad = body.radius;
     let mut out = DroneCounts {
         drone: r.drone,
@@ -1083,18 +1097,18 @@ mod tests {
             ),
             Err(FusionError::NoRollouts(4))
         );
-        let outside = vec![vec![Point3::new(100.0, 0.0, 10.0)]];
-        assert!(matches!(
-            fall_occupancy(
-                &g,
-                &Body::default(),
-                &DroneRollouts {
-                    drone: 5,
-                    start_step: 0,
-                    paths: &outside
-                }
-            ),
-            Err(FusionError::StartsOutside { drone: 5, .. })
-        ));
+        // A drone outside the stage (flying home beyond it) occupies no tile.
+        let outside = vec![vec![Point3::new(100.0, 0.0, 10.0), Point3::new(101.0, 0.0, 10.0)]];
+        let occ = fall_occupancy(
+            &g,
+            &Body::default(),
+            &DroneRollouts {
+                drone: 5,
+                start_step: 0,
+                paths: &outside,
+            },
+        )
+        .unwrap();
+        assert!(occ.is_empty());
     }
 }

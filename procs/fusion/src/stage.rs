@@ -88,6 +88,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         band_k_lo: k_lo,
                         band_k_hi: k_hi,
                         n_fallen: nf as u32,
+                        episode: h.episode,
                         fallen: h.fallen,
                         detected_ns: h.detected_ns,
                         transit_ns,

@@ -12,7 +12,11 @@
 //!   prioritized planning against a space-time reservation table ([`reservation`]);
 //! * [`straight_line::StraightLine`] — the baseline: straight line to the nearest free
 //!   parking cell, no probabilities, collisions only reported.
+//!
+//! Across the detections of one incident the planner plans against the formation as
+//! commanded by its earlier plans ([`commanded`]).
 
+pub mod commanded;
 pub mod prioritized;
 pub mod reservation;
 pub mod risk;

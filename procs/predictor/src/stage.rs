@@ -117,6 +117,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         n_fallen: sets.len() as u32,
                         n_rollouts: p.rollouts as u32,
                         n_steps: (horizon + 1) as u32,
+                        episode: h.episode,
                         detected_ns: h.detected_ns,
                         transit_ns,
                         ..RolloutHeader::default()

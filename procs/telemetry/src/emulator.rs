@@ -26,7 +26,7 @@ use showguard_shared::config::Config;
 use showguard_shared::ipc::monotonic_ns;
 use showguard_shared::show::Show;
 use showguard_sim::dynamics::FailureMode;
-use showguard_sim::fleet::{Fleet, Status};
+use showguard_sim::fleet::{Fleet, Status, StepEvents};
 use showguard_sim::params::SimParams;
 use showguard_sim::scenario::{Layout, ModeWeights, Scenario, ScenarioParams};
 use std::net::{SocketAddr, UdpSocket};
@@ -167,15 +167,53 @@ struct Emitted {
     told: bool,
 }
 
-/// Runs the emulator until the show ends, `duration_s` passes or `stop` is set; `on_onset`
-/// is called for each failure as it happens.
+/// What the caller of [`run`] sees of the emulated fleet. A closure `FnMut(&Onset)` is
+/// one (it only hears the failures).
+pub trait FleetHooks {
+    /// A drone failed (called in the step its failure shows).
+    fn on_onset(&mut self, onset: &Onset);
+    /// Before each step: e.g. hand the fleet the trajectories the base station
+    /// commanded, as real drones would fly them.
+    fn before_step(&mut self, _fleet: &mut Fleet) {}
+    /// After each step, with what happened in it (the simulator's ground truth).
+    fn after_step(&mut self, _fleet: &Fleet, _events: &StepEvents) {}
+}
+
+impl<F: FnMut(&Onset)> FleetHooks for F {
+    fn on_onset(&mut self, onset: &Onset) {
+        self(onset);
+    }
+}
+
+/// The emulator's scenario (clustered failures of `p.fallen` drones with `p.modes`, seed
+/// `p.seed`) and the fleet about to fly it, `p.lead_in_s` before the first onset: what
+/// [`run`] flies, e.g. for flying the same incident without ShowGuard.
+pub fn scenario_fleet(
+    cfg: &Config,
+    show: Arc<Show>,
+    p: &EmulatorParams,
+) -> Result<(Scenario, Fleet), EmulatorError> {
+    let params = ScenarioParams {
+        fallen: p.fallen.min(show.drones().len()),
+        layout: Layout::Clustered,
+        modes: p.modes,
+        ..ScenarioParams::default()
+    };
+    let scenario = Scenario::random(show.clone(), &params, p.seed)
+        .map_err(|e| EmulatorError::Scenario(e.to_string()))?;
+    let fleet = scenario.fleet(SimParams::default(), cfg.drone.radius, p.lead_in_s);
+    Ok((scenario, fleet))
+}
+
+/// Runs the emulator until the show ends, `duration_s` passes or `stop` is set; `hooks`
+/// hear every failure as it happens and may steer the fleet between steps.
 pub fn run(
     cfg: &Config,
     show: Arc<Show>,
     origin: Origin,
     p: &EmulatorParams,
     stop: &AtomicBool,
-    mut on_onset: impl FnMut(&Onset),
+    mut hooks: impl FleetHooks,
 ) -> Result<EmulatorReport, EmulatorError> {
     if !(p.speed.is_finite() && p.speed > 0.0) {
         return Err(EmulatorError::Params(format!(
@@ -187,27 +225,7 @@ pub fn run(
         return Err(EmulatorError::Params("no target address".into()));
     }
     let n = show.drones().len();
-    let params = ScenarioParams {
-        fallen: p.fallen.min(n),
-        layout: Layout::Clustered,
-        modes: p.modes,
-        ..ScenarioParams::default()
-    };
-    let scenario = Scenario::random(show.clone(), &params, p.seed)
-        .map_err(|e| EmulatorError::Scenario(e.to_string()))?;
-    let sim = SimParams {
-        wind: scenario.wind,
-        ..SimParams::default()
-    };
-    let t0 = (scenario.first_onset() - p.lead_in_s).max(0.0);
-    let mut fleet = Fleet::new(
-        show.clone(),
-        sim,
-        cfg.drone.radius,
-        scenario.failures.clone(),
-        t0,
-        p.seed,
-    );
+    let (scenario, mut fleet) = scenario_fleet(cfg, show.clone(), p)?;
     let mapping = Mapping::new(&cfg.telemetry, n, p.targets.len());
     let key = cfg
         .telemetry
@@ -243,7 +261,7 @@ pub fn run(
     let mut buf = Vec::with_capacity(512);
     tracing::info!(
         drones = n,
-        fallen = params.fallen,
+        fallen = scenario.failures.len(),
         onset = scenario.first_onset(),
         "emulator flying"
     );
@@ -260,7 +278,9 @@ pub fn run(
             report.late_steps += 1;
         }
         k += 1;
-        fleet.advance();
+        hooks.before_step(&mut fleet);
+        let events = fleet.advance();
+        hooks.after_step(&fleet, &events);
         report.steps += 1;
         let t = fleet.time();
         let t_ms = (t * 1e3).round().max(0.0) as u32;
@@ -279,7 +299,7 @@ pub fn run(
                     // at k periods after the start: sim time runs one step ahead of it.
                     onset_ns: mono0 + ((onset - t_start - dt).max(0.0) / p.speed * 1e9) as u64,
                 };
-                on_onset(&o);
+                hooks.on_onset(&o);
                 report.onsets.push(o);
             }
             let Some((link, sysid, compid)) = mapping.address(i as u32) else {

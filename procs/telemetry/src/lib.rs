@@ -12,6 +12,7 @@
 
 pub mod detect;
 pub mod emulator;
+pub mod formation;
 pub mod fuzzing;
 pub mod geo;
 pub mod intake;

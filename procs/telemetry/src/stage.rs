@@ -2,16 +2,11 @@
 //! snapshots and incidents, and hands the plans it receives to the fleet.
 //!
 //! **Formation error.** Every tick the stage compares the picture the audience sees with
-//! the show's: each visible slot is shown by its own drone while that drone flies the show
-//! (not failed, no ShowGuard plan), or by the drone a recovery plan sent to it once that
-//! drone's LEDs are on; a slot shown by nobody is *missing*. A recovery plan lights a
-//! drone from the first step from which its plan coincides with a visible slot's show
-//! trajectory to the plan's end (the recovery topic's LED convention, see
-//! `showguard_recovery::lit_from`). The counters in the stage status: `formation_slots`,
-//! `formation_missing`, `formation_off` (shown more than [`OFF_M`] from the picture),
-//! `formation_rms_mm` and `formation_max_mm` (true position of the showing drone to the
-//! slot's picture point, over the shown slots), `recovery_lit`, `formation_step`.
+//! the show's ([`crate::formation`]) and reports it in its status counters:
+//! `formation_slots`, `formation_missing`, `formation_off`, `formation_rms_mm`,
+//! `formation_max_mm`, `recovery_lit`, `formation_step`.
 
+use crate::formation::FormationWatch;
 use crate::incident_windows;
 use showguard_shared::config::Config;
 use showguard_shared::ipc::{
@@ -21,7 +16,7 @@ use showguard_shared::ipc::{
 use showguard_shared::runtime::{Runtime, StageError, Wake};
 use showguard_shared::show::{DroneId, Show};
 use showguard_shared::showfile::pipeline_show;
-use showguard_sim::fleet::{Fleet, Status};
+use showguard_sim::fleet::{FailureCause, Fleet, Status};
 use showguard_sim::params::SimParams;
 use showguard_sim::scenario::{Layout, Scenario, ScenarioParams};
 use showguard_sim::telemetry::{Telemetry, TelemetryFrame};
@@ -33,82 +28,27 @@ use std::time::Duration;
 const MAX_NEIGHBOURS: usize = 8;
 /// Seconds of quiet after an incident before the next one starts (with `repeat`).
 const QUIET_S: f64 = 10.0;
-/// A shown slot further than this from its picture point counts in `formation_off`, m.
-pub const OFF_M: f64 = 1.0;
-/// Tolerance of the recovery topic's LED convention (positions went through `f32`), m.
-const LIT_TOL_M: f64 = 1e-3;
 
-/// The step from which `plan` flies a visible slot of `show` sample for sample to its end,
-/// with the slot: where a recovery drone lights up and which slot it shows.
-fn lit_slot(show: &Show, plan: &showguard_shared::Trajectory) -> Option<(DroneId, u32)> {
-    let end = plan.end_step();
-    let last = plan.at(end)?;
-    let slot = show.drones().iter().filter(|d| !d.hidden).find(|d| {
-        d.trajectory
-            .at(end)
-            .is_some_and(|q| (q - last).norm() <= LIT_TOL_M)
-    })?;
-    let same = |s: u32| match (plan.at(s), slot.trajectory.at(s)) {
-        (Some(a), Some(b)) => (a - b).norm() <= LIT_TOL_M,
-        _ => false,
-    };
-    let mut s = end;
-    while s > plan.start_step() && same(s - 1) {
-        s -= 1;
-    }
-    Some((slot.id, s))
+/// The simulator's ground truth of the current episode, in the stage status counters
+/// (`sim_secondary_hits`, `sim_cascades`, `sim_active_conflicts`, `sim_episode`): what
+/// `showguard demo --source sim` scores ShowGuard by.
+#[derive(Debug, Clone, Copy, Default)]
+struct Truth {
+    episode_seed: u64,
+    secondary_hits: u64,
+    cascades: u64,
+    active_conflicts: u64,
 }
 
-/// The formation error of the fleet at its current step (see the module docs).
-fn formation_counters(
-    show: &Show,
-    fleet: &Fleet,
-    planned: &[bool],
-    lit: &std::collections::BTreeMap<DroneId, (DroneId, u32)>,
-) -> [(&'static str, u64); 7] {
-    let step = fleet.step_index();
-    let mut shown_by: Vec<Option<usize>> = vec![None; show.drones().len()];
-    let mut n_lit = 0u64;
-    for (&hidden, &(slot, from)) in lit {
-        if step >= from
-            && matches!(fleet.status().get(hidden.0 as usize), Some(Status::Active))
-            && let Some(x) = shown_by.get_mut(slot.0 as usize)
-        {
-            *x = Some(hidden.0 as usize);
-            n_lit += 1;
-        }
+impl Truth {
+    fn counters(&self) -> [(&'static str, u64); 4] {
+        [
+            ("sim_secondary_hits", self.secondary_hits),
+            ("sim_cascades", self.cascades),
+            ("sim_active_conflicts", self.active_conflicts),
+            ("sim_episode", self.episode_seed),
+        ]
     }
-    let (mut slots, mut missing, mut off, mut sum2, mut max) = (0u64, 0u64, 0u64, 0.0f64, 0.0f64);
-    for d in show.drones().iter().filter(|d| !d.hidden) {
-        let i = d.id.0 as usize;
-        slots += 1;
-        let own = matches!(fleet.status()[i], Status::Active) && !planned[i];
-        let Some(by) = shown_by[i].or(own.then_some(i)) else {
-            missing += 1;
-            continue;
-        };
-        let e = (fleet.states()[by].p - d.trajectory.at_clamped(step)).norm();
-        if e > OFF_M {
-            off += 1;
-        }
-        sum2 += e * e;
-        max = max.max(e);
-    }
-    let shown = slots - missing;
-    let rms = if shown > 0 {
-        (sum2 / shown as f64).sqrt()
-    } else {
-        0.0
-    };
-    [
-        ("formation_slots", slots),
-        ("formation_missing", missing),
-        ("formation_off", off),
-        ("formation_rms_mm", (rms * 1e3).round() as u64),
-        ("formation_max_mm", (max * 1e3).round() as u64),
-        ("recovery_lit", n_lit),
-        ("formation_step", u64::from(step)),
-    ]
 }
 
 /// One simulated incident in flight.
@@ -117,9 +57,13 @@ struct Episode {
     telemetry: Telemetry,
     frames: VecDeque<TelemetryFrame>,
     quiet_since: Option<f64>,
+    truth: Truth,
 }
 
-fn episode(show: &Arc<Show>, cfg: &Config, seed: u64) -> Result<Episode, String> {
+/// The simulated fleet of the stage's episode `seed` (the incident of `pipeline.fallen`
+/// clustered or uniform failures), `pipeline.lead_in_s` before its first onset: what the
+/// stage flies, e.g. for flying the same incident without ShowGuard.
+pub fn episode_fleet(show: &Arc<Show>, cfg: &Config, seed: u64) -> Result<Fleet, String> {
     let p = &cfg.pipeline;
     let params = ScenarioParams {
         fallen: p.fallen.min(show.drones().len()),
@@ -131,31 +75,33 @@ fn episode(show: &Arc<Show>, cfg: &Config, seed: u64) -> Result<Episode, String>
         ..ScenarioParams::default()
     };
     let scenario = Scenario::random(show.clone(), &params, seed).map_err(|e| e.to_string())?;
-    let sim = SimParams {
-        wind: scenario.wind,
-        ..SimParams::default()
-    };
-    let t0 = (scenario.first_onset() - p.lead_in_s).max(0.0);
-    let fleet = Fleet::new(
-        show.clone(),
-        sim,
-        cfg.drone.radius,
-        scenario.failures.clone(),
-        t0,
-        seed,
-    );
-    let telemetry = Telemetry::new(sim.telemetry, show.drones().len(), show.dt(), seed);
+    let fleet = scenario.fleet(SimParams::default(), cfg.drone.radius, p.lead_in_s);
     tracing::info!(
         seed,
         onset = scenario.first_onset(),
         fallen = params.fallen,
         "new simulated incident"
     );
+    Ok(fleet)
+}
+
+fn episode(show: &Arc<Show>, cfg: &Config, seed: u64) -> Result<Episode, String> {
+    let fleet = episode_fleet(show, cfg, seed)?;
+    let telemetry = Telemetry::new(
+        SimParams::default().telemetry,
+        show.drones().len(),
+        show.dt(),
+        seed,
+    );
     Ok(Episode {
         fleet,
         telemetry,
         frames: VecDeque::new(),
         quiet_since: None,
+        truth: Truth {
+            episode_seed: seed,
+            ..Truth::default()
+        },
     })
 }
 
@@ -188,9 +134,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
     let (mut fleet_seq, mut incident_seq) = (0u64, 0u64);
     let tick = Duration::from_secs_f64(show.dt() / p.speed);
     let hidden: Vec<u8> = show.drones().iter().map(|d| u8::from(d.hidden)).collect();
-    let mut planned = vec![false; show.drones().len()];
-    // Recovery drones: hidden drone → (slot it shows, step its LEDs come on).
-    let mut lit: std::collections::BTreeMap<DroneId, (DroneId, u32)> = std::collections::BTreeMap::new();
+    let mut watch = FormationWatch::new(show.clone());
     rt.run(
         &[plans_in.listener(), recovery_in.listener()],
         tick,
@@ -201,21 +145,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     for (_h, items) in sub.take_all()? {
                         rt.count_in(1);
                         for (d, traj) in plans_of(&items) {
-                            if let Some(slot) = planned.get_mut(d as usize) {
-                                *slot = true;
-                            }
-                            if i == 1 {
-                                match lit_slot(&show, &traj) {
-                                    Some(x) => {
-                                        lit.insert(DroneId(d), x);
-                                    }
-                                    None => {
-                                        lit.remove(&DroneId(d));
-                                    }
-                                }
-                            } else {
-                                lit.remove(&DroneId(d));
-                            }
+                            watch.on_plan(DroneId(d), &traj, i == 1);
                             ep.fleet.set_plan(DroneId(d), traj);
                         }
                     }
@@ -224,12 +154,18 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     if ep.fleet.step_index() as usize + 1 >= show.n_steps() {
                         seed += 1;
                         ep = episode(&show, cfg, seed).map_err(|m| rt.fail(m))?;
-                        planned.iter_mut().for_each(|x| *x = false);
-                        lit.clear();
+                        watch.reset();
                     }
-                    ep.fleet.advance();
-                    let counters = formation_counters(&show, &ep.fleet, &planned, &lit);
-                    rt.set_counters(counters);
+                    let events = ep.fleet.advance();
+                    ep.truth.secondary_hits += events.secondary_hits.len() as u64;
+                    ep.truth.active_conflicts += events.active_conflicts.len() as u64;
+                    ep.truth.cascades += events
+                        .failed
+                        .iter()
+                        .filter(|(_, c)| *c == FailureCause::Cascade)
+                        .count() as u64;
+                    rt.set_counters(watch.error(&ep.fleet).counters());
+                    rt.set_counters(ep.truth.counters());
                     let (frame, newly) = ep.telemetry.observe(&ep.fleet);
                     ep.frames.push_back(frame);
                     while ep.frames.len() > p.window_steps {
@@ -248,7 +184,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             status: match ep.fleet.status()[i] {
                                 Status::Down { .. } => status::DOWN,
                                 _ if last.failed[i] => status::FAILED,
-                                _ if planned[i] => status::PLANNED,
+                                _ if watch.planned(i) => status::PLANNED,
                                 _ => status::ACTIVE,
                             },
                             hidden: hidden[i],
@@ -285,6 +221,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             t0_step: last.step,
                             n_fallen: fallen.len() as u32,
                             window: p.window_steps as u32,
+                            episode: seed as u32,
                             detected_ns,
                             ..IncidentHeader::default()
                         };
@@ -310,8 +247,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             if t - *ep.quiet_since.get_or_insert(t) >= QUIET_S {
                                 seed += 1;
                                 ep = episode(&show, cfg, seed).map_err(|m| rt.fail(m))?;
-                                planned.iter_mut().for_each(|x| *x = false);
-                                lit.clear();
+                                watch.reset();
                             }
                         }
                     }
