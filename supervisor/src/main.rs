@@ -1,6 +1,7 @@
 //! `showguard`: the ShowGuard command line.
 
 mod bench;
+mod bench_all;
 mod bench_predictor;
 mod bench_telemetry;
 mod eval_cmd;
@@ -51,9 +52,9 @@ enum Command {
     /// The simulator: scenarios, datasets.
     #[command(subcommand)]
     Sim(SimCmd),
-    /// Benchmarks, each printing a table with ratios against its baseline.
-    #[command(subcommand)]
-    Bench(BenchCmd),
+    /// Benchmarks, each printing a table with ratios against its baseline; without a group,
+    /// all of them and one combined table of their headline rows.
+    Bench(BenchArgs),
     /// The echo side of `bench ipc` (started by it).
     #[command(hide = true)]
     BenchEcho {
@@ -134,6 +135,16 @@ enum Command {
         #[command(subcommand)]
         what: eval_cmd::EvalCmd,
     },
+}
+
+/// `bench [GROUP]`: one group, or all of them (`bench_all`) when none is given.
+#[derive(Args, Debug)]
+#[command(args_conflicts_with_subcommands = true)]
+struct BenchArgs {
+    #[command(subcommand)]
+    group: Option<BenchCmd>,
+    #[command(flatten)]
+    all: bench_all::AllArgs,
 }
 
 #[derive(Subcommand, Debug)]
@@ -520,13 +531,17 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Logs { stage, follow } => daemon::cli::logs(&rt, &stage, follow)?,
         Command::Down => daemon::cli::down(&rt)?,
         Command::Train(args) => train_cmd::run(&args)?,
-        Command::Bench(BenchCmd::Predictor {
-            fallen,
-            rollouts,
-            steps,
-            iterations,
-            model,
-            format,
+        Command::Bench(BenchArgs {
+            group:
+                Some(BenchCmd::Predictor {
+                    fallen,
+                    rollouts,
+                    steps,
+                    iterations,
+                    model,
+                    format,
+                }),
+            ..
         }) => {
             let bar = indicatif::ProgressBar::new(0);
             let report = bench_predictor::run(fallen, rollouts, steps, iterations, model.as_deref(), &bar)?;
@@ -534,7 +549,14 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             emit(format, &report, &report.table())?;
         }
         Command::Eval { what } => eval_cmd::run(what, &cfg)?,
-        Command::Bench(BenchCmd::Ipc { format }) => {
+        Command::Bench(BenchArgs { group: None, all }) => {
+            let exe = std::env::current_exe().context("locating the showguard executable")?;
+            return bench_all::run(&exe, &cfg, &all);
+        }
+        Command::Bench(BenchArgs {
+            group: Some(BenchCmd::Ipc { format }),
+            ..
+        }) => {
             let exe = std::env::current_exe().context("locating the showguard executable")?;
             let dir = tempfile_dir()?;
             let bar = indicatif::ProgressBar::new((bench::SIZES.len() * 3) as u64);
@@ -543,16 +565,23 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             let _ = std::fs::remove_dir_all(&dir);
             emit(format, &report, &report.table())?;
         }
-        Command::Bench(BenchCmd::Telemetry(args)) => {
+        Command::Bench(BenchArgs {
+            group: Some(BenchCmd::Telemetry(args)),
+            ..
+        }) => {
             let exe = std::env::current_exe().context("locating the showguard executable")?;
             let report = bench_telemetry::run(&exe, &cfg, &args)?;
             emit(args.format, &report, &report.table())?;
         }
-        Command::Bench(BenchCmd::Pipeline {
-            drones,
-            incidents,
-            fallen,
-            format,
+        Command::Bench(BenchArgs {
+            group:
+                Some(BenchCmd::Pipeline {
+                    drones,
+                    incidents,
+                    fallen,
+                    format,
+                }),
+            ..
         }) => {
             let exe = std::env::current_exe().context("locating the showguard executable")?;
             let bar = indicatif::ProgressBar::new((drones.len() * incidents) as u64);
@@ -560,21 +589,29 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             bar.finish_and_clear();
             emit(format, &report, &report.table())?;
         }
-        Command::Bench(BenchCmd::Planner {
-            drones,
-            incidents,
-            fallen,
-            format,
+        Command::Bench(BenchArgs {
+            group:
+                Some(BenchCmd::Planner {
+                    drones,
+                    incidents,
+                    fallen,
+                    format,
+                }),
+            ..
         }) => {
             let bar = indicatif::ProgressBar::new(incidents as u64);
             let report = bench::run_planner(drones, incidents, fallen, &bar)?;
             bar.finish_and_clear();
             emit(format, &report, &report.table())?;
         }
-        Command::Bench(BenchCmd::Recovery {
-            seeds,
-            repeats,
-            format,
+        Command::Bench(BenchArgs {
+            group:
+                Some(BenchCmd::Recovery {
+                    seeds,
+                    repeats,
+                    format,
+                }),
+            ..
         }) => {
             let bar = indicatif::ProgressBar::new(seeds.len() as u64);
             let mut rows = Vec::new();

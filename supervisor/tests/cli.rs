@@ -393,3 +393,80 @@ fn bench_recovery_compares_the_bottleneck_assigner_with_greedy() {
         "the bottleneck assignment is never slower to recover than greedy: {v}"
     );
 }
+
+#[test]
+fn bench_without_a_group_prints_one_combined_table_with_stable_keys() {
+    let o = showguard(&["bench", "--only", "recovery", "--format", "json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    let rows = v["bench"].as_array().expect("bench rows");
+    assert!(!rows.is_empty(), "{v}");
+    for r in rows {
+        for key in [
+            "group",
+            "case",
+            "metric",
+            "value",
+            "unit",
+            "baseline",
+            "baseline_value",
+            "ratio",
+            "error",
+        ] {
+            assert!(r.get(key).is_some(), "missing key {key}: {r}");
+        }
+        assert_eq!(r["group"], "recovery");
+        assert_eq!(r["baseline"], "greedy");
+        assert!(r["error"].is_null(), "{r}");
+        let (value, base, ratio) = (
+            r["value"].as_f64().unwrap(),
+            r["baseline_value"].as_f64().unwrap(),
+            r["ratio"].as_f64().expect("numeric ratio"),
+        );
+        assert!(
+            (ratio - value / base).abs() < 1e-9,
+            "ratio is value / baseline value: {r}"
+        );
+    }
+    assert!(
+        rows.iter().any(|r| r["metric"] == "full recovery"),
+        "the bottleneck-vs-greedy headline: {v}"
+    );
+}
+
+#[test]
+fn bench_only_rejects_an_unknown_group_by_name() {
+    let o = showguard(&["bench", "--only", "recovery,nope"]);
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert!(
+        err.contains("nope") && err.contains("recovery") && err.contains("telemetry"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_failing_bench_group_becomes_an_error_row_and_a_non_zero_exit() {
+    // The ipc group makes its socket directory under TMPDIR: a regular file makes it fail.
+    let dir = tempfile::tempdir().unwrap();
+    let not_a_dir = dir.path().join("file");
+    std::fs::write(&not_a_dir, b"").unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_showguard"))
+        .args(["bench", "--only", "predictor,ipc", "--format", "json"])
+        .env("TMPDIR", &not_a_dir)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    let rows = v["bench"].as_array().unwrap();
+    assert_eq!(rows[0]["group"], "ipc", "ipc runs first: {v}");
+    assert!(rows[0]["error"].as_str().is_some_and(|e| !e.is_empty()), "{v}");
+    assert!(rows[0]["ratio"].is_null(), "{v}");
+    assert!(
+        rows[1..]
+            .iter()
+            .any(|r| r["group"] == "predictor" && r["ratio"].as_f64().is_some()),
+        "the groups after a failed one still run: {v}"
+    );
+    assert!(stderr(&o).contains("failed: ipc"), "{}", stderr(&o));
+}
