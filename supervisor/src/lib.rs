@@ -11,12 +11,14 @@
 //! * [`plot`]: PNG charts with the embedded font and palette (`eval predictor`).
 //! * [`strategies`]: the evacuation strategies (pipeline in process) of the closed-loop
 //!   evaluation; [`eval_strategies`]: `showguard eval strategies` over many scenarios.
+//! * [`service`]: deployment, the systemd unit of the supervisor (`showguard service`).
 
 pub mod control;
 pub mod daemon;
 pub mod eval_strategies;
 pub mod output;
 pub mod plot;
+pub mod service;
 pub mod sim_report;
 pub mod strategies;
 pub mod summary;

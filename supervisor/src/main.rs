@@ -18,6 +18,7 @@ use showguard_sim::evaluate::{DoNothing, EvalConfig, Trace, evaluate};
 use showguard_sim::scenario::{Layout, Scenario, ScenarioParams};
 use showguard_supervisor::daemon::{self, RuntimeDir, cli::StageVerb};
 use showguard_supervisor::output::{Format, emit};
+use showguard_supervisor::service;
 use showguard_supervisor::sim_report::outcome_table;
 use showguard_supervisor::summary::ShowSummary;
 use std::path::PathBuf;
@@ -134,6 +135,32 @@ enum Command {
         /// What to evaluate.
         #[command(subcommand)]
         what: eval_cmd::EvalCmd,
+    },
+    /// Deployment: the systemd unit that runs the supervisor.
+    #[command(subcommand)]
+    Service(ServiceCmd),
+}
+
+#[derive(Subcommand, Debug)]
+enum ServiceCmd {
+    /// Write `showguard.service` (runs this executable's `up --foreground`, with --config
+    /// and --runtime-dir when given): a user unit in $XDG_CONFIG_HOME/systemd/user by default.
+    Install {
+        /// A system unit in /etc/systemd/system (needs root) instead of a user unit.
+        #[arg(long)]
+        system: bool,
+        /// Print the unit instead of writing it.
+        #[arg(long)]
+        print: bool,
+        /// Replace an existing unit with other content.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Remove `showguard.service` (and its enablement link).
+    Uninstall {
+        /// The system unit instead of the user unit.
+        #[arg(long)]
+        system: bool,
     },
 }
 
@@ -531,6 +558,31 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Logs { stage, follow } => daemon::cli::logs(&rt, &stage, follow)?,
         Command::Down => daemon::cli::down(&rt)?,
         Command::Train(args) => train_cmd::run(&args)?,
+        Command::Service(ServiceCmd::Install { system, print, force }) => {
+            let scope = service::Scope::from_system_flag(system);
+            let exe = std::env::current_exe().context("locating the showguard executable")?;
+            let unit = service::Unit::new(scope, &exe, cli.config.as_deref(), cli.runtime_dir.as_deref())?;
+            if print {
+                print!("{}", unit.text());
+            } else {
+                let path = service::unit_path(scope)?;
+                match service::install(&unit, &path, force)? {
+                    service::Installed::Written => println!("wrote {}", path.display()),
+                    service::Installed::Unchanged => println!("{} is up to date", path.display()),
+                }
+                print!("{}", service::next_steps(scope));
+            }
+        }
+        Command::Service(ServiceCmd::Uninstall { system }) => {
+            let scope = service::Scope::from_system_flag(system);
+            let path = service::unit_path(scope)?;
+            if service::uninstall(scope, &path)? {
+                println!("removed {}", path.display());
+                print!("{}", service::after_uninstall(scope));
+            } else {
+                println!("no unit at {}", path.display());
+            }
+        }
         Command::Bench(BenchArgs {
             group:
                 Some(BenchCmd::Predictor {
