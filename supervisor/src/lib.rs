@@ -13,6 +13,7 @@
 //! * [`plot`]: PNG charts with the embedded font and palette (`eval predictor`).
 //! * [`strategies`]: the evacuation strategies (pipeline in process) of the closed-loop
 //!   evaluation; [`eval_strategies`]: `showguard eval strategies` over many scenarios.
+//! * [`service`]: deployment, the systemd unit of the supervisor (`showguard service`).
 
 pub mod control;
 pub mod daemon;
@@ -20,6 +21,7 @@ pub mod demo;
 pub mod eval_strategies;
 pub mod output;
 pub mod plot;
+pub mod service;
 pub mod sim_report;
 pub mod strategies;
 pub mod summary;

@@ -1,6 +1,7 @@
 //! `showguard`: the ShowGuard command line.
 
 mod bench;
+mod bench_all;
 mod bench_predictor;
 mod bench_telemetry;
 mod eval_cmd;
@@ -17,6 +18,7 @@ use showguard_sim::evaluate::{DoNothing, EvalConfig, Trace, evaluate};
 use showguard_sim::scenario::{Layout, Scenario, ScenarioParams};
 use showguard_supervisor::daemon::{self, RuntimeDir, cli::StageVerb};
 use showguard_supervisor::output::{Format, emit};
+use showguard_supervisor::service;
 use showguard_supervisor::sim_report::outcome_table;
 use showguard_supervisor::summary::ShowSummary;
 use std::path::PathBuf;
@@ -51,9 +53,9 @@ enum Command {
     /// The simulator: scenarios, datasets.
     #[command(subcommand)]
     Sim(SimCmd),
-    /// Benchmarks, each printing a table with ratios against its baseline.
-    #[command(subcommand)]
-    Bench(BenchCmd),
+    /// Benchmarks, each printing a table with ratios against its baseline; without a group,
+    /// all of them and one combined table of their headline rows.
+    Bench(BenchArgs),
     /// The echo side of `bench ipc` (started by it).
     #[command(hide = true)]
     BenchEcho {
@@ -144,6 +146,42 @@ enum Command {
         #[command(subcommand)]
         what: eval_cmd::EvalCmd,
     },
+    /// Deployment: the systemd unit that runs the supervisor.
+    #[command(subcommand)]
+    Service(ServiceCmd),
+}
+
+#[derive(Subcommand, Debug)]
+enum ServiceCmd {
+    /// Write `showguard.service` (runs this executable's `up --foreground`, with --config
+    /// and --runtime-dir when given): a user unit in $XDG_CONFIG_HOME/systemd/user by default.
+    Install {
+        /// A system unit in /etc/systemd/system (needs root) instead of a user unit.
+        #[arg(long)]
+        system: bool,
+        /// Print the unit instead of writing it.
+        #[arg(long)]
+        print: bool,
+        /// Replace an existing unit with other content.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Remove `showguard.service` (and its enablement link).
+    Uninstall {
+        /// The system unit instead of the user unit.
+        #[arg(long)]
+        system: bool,
+    },
+}
+
+/// `bench [GROUP]`: one group, or all of them (`bench_all`) when none is given.
+#[derive(Args, Debug)]
+#[command(args_conflicts_with_subcommands = true)]
+struct BenchArgs {
+    #[command(subcommand)]
+    group: Option<BenchCmd>,
+    #[command(flatten)]
+    all: bench_all::AllArgs,
 }
 
 #[derive(Subcommand, Debug)]
@@ -530,13 +568,42 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Logs { stage, follow } => daemon::cli::logs(&rt, &stage, follow)?,
         Command::Down => daemon::cli::down(&rt)?,
         Command::Train(args) => train_cmd::run(&args)?,
-        Command::Bench(BenchCmd::Predictor {
-            fallen,
-            rollouts,
-            steps,
-            iterations,
-            model,
-            format,
+        Command::Service(ServiceCmd::Install { system, print, force }) => {
+            let scope = service::Scope::from_system_flag(system);
+            let exe = std::env::current_exe().context("locating the showguard executable")?;
+            let unit = service::Unit::new(scope, &exe, cli.config.as_deref(), cli.runtime_dir.as_deref())?;
+            if print {
+                print!("{}", unit.text());
+            } else {
+                let path = service::unit_path(scope)?;
+                match service::install(&unit, &path, force)? {
+                    service::Installed::Written => println!("wrote {}", path.display()),
+                    service::Installed::Unchanged => println!("{} is up to date", path.display()),
+                }
+                print!("{}", service::next_steps(scope));
+            }
+        }
+        Command::Service(ServiceCmd::Uninstall { system }) => {
+            let scope = service::Scope::from_system_flag(system);
+            let path = service::unit_path(scope)?;
+            if service::uninstall(scope, &path)? {
+                println!("removed {}", path.display());
+                print!("{}", service::after_uninstall(scope));
+            } else {
+                println!("no unit at {}", path.display());
+            }
+        }
+        Command::Bench(BenchArgs {
+            group:
+                Some(BenchCmd::Predictor {
+                    fallen,
+                    rollouts,
+                    steps,
+                    iterations,
+                    model,
+                    format,
+                }),
+            ..
         }) => {
             let bar = indicatif::ProgressBar::new(0);
             let report = bench_predictor::run(fallen, rollouts, steps, iterations, model.as_deref(), &bar)?;
@@ -550,7 +617,14 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             let table = showguard_supervisor::demo::report::table(&summary, &args.out);
             emit(format, &summary, &table)?;
         }
-        Command::Bench(BenchCmd::Ipc { format }) => {
+        Command::Bench(BenchArgs { group: None, all }) => {
+            let exe = std::env::current_exe().context("locating the showguard executable")?;
+            return bench_all::run(&exe, &cfg, &all);
+        }
+        Command::Bench(BenchArgs {
+            group: Some(BenchCmd::Ipc { format }),
+            ..
+        }) => {
             let exe = std::env::current_exe().context("locating the showguard executable")?;
             let dir = tempfile_dir()?;
             let bar = indicatif::ProgressBar::new((bench::SIZES.len() * 3) as u64);
@@ -559,16 +633,23 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             let _ = std::fs::remove_dir_all(&dir);
             emit(format, &report, &report.table())?;
         }
-        Command::Bench(BenchCmd::Telemetry(args)) => {
+        Command::Bench(BenchArgs {
+            group: Some(BenchCmd::Telemetry(args)),
+            ..
+        }) => {
             let exe = std::env::current_exe().context("locating the showguard executable")?;
             let report = bench_telemetry::run(&exe, &cfg, &args)?;
             emit(args.format, &report, &report.table())?;
         }
-        Command::Bench(BenchCmd::Pipeline {
-            drones,
-            incidents,
-            fallen,
-            format,
+        Command::Bench(BenchArgs {
+            group:
+                Some(BenchCmd::Pipeline {
+                    drones,
+                    incidents,
+                    fallen,
+                    format,
+                }),
+            ..
         }) => {
             let exe = std::env::current_exe().context("locating the showguard executable")?;
             let bar = indicatif::ProgressBar::new((drones.len() * incidents) as u64);
@@ -576,21 +657,29 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             bar.finish_and_clear();
             emit(format, &report, &report.table())?;
         }
-        Command::Bench(BenchCmd::Planner {
-            drones,
-            incidents,
-            fallen,
-            format,
+        Command::Bench(BenchArgs {
+            group:
+                Some(BenchCmd::Planner {
+                    drones,
+                    incidents,
+                    fallen,
+                    format,
+                }),
+            ..
         }) => {
             let bar = indicatif::ProgressBar::new(incidents as u64);
             let report = bench::run_planner(drones, incidents, fallen, &bar)?;
             bar.finish_and_clear();
             emit(format, &report, &report.table())?;
         }
-        Command::Bench(BenchCmd::Recovery {
-            seeds,
-            repeats,
-            format,
+        Command::Bench(BenchArgs {
+            group:
+                Some(BenchCmd::Recovery {
+                    seeds,
+                    repeats,
+                    format,
+                }),
+            ..
         }) => {
             let bar = indicatif::ProgressBar::new(seeds.len() as u64);
             let mut rows = Vec::new();
