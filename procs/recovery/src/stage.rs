@@ -35,6 +35,9 @@ struct Pending {
     first: u64,
     header: PlanHeader,
     received: Instant,
+    /// Transport time up to this stage's receipt of the plan, ns (the wait for `t_end`
+    /// that follows is not transport).
+    transit_ns: u64,
 }
 
 /// What the stage knows of the fleet.
@@ -212,6 +215,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     first,
                     header: h,
                     received: Instant::now(),
+                    transit_ns: h.transit_ns + monotonic_ns().saturating_sub(h.stamp_ns),
                 });
             }
             let Some(p) = pending.as_ref() else {
@@ -236,9 +240,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     h.t_end_step
                 }
             };
-            let first = p.first;
+            let (first, transit_ns) = (p.first, p.transit_ns);
             pending = None;
-            let transit_ns = h.transit_ns + monotonic_ns().saturating_sub(h.stamp_ns);
             let nf = (h.n_fallen as usize).min(MAX_FALLEN);
             let fallen: Vec<DroneId> = h.fallen[..nf].iter().map(|&d| DroneId(d)).collect();
             let start = now_step.max(h.t_end_step);

@@ -197,6 +197,8 @@ pub struct Run {
     pub stages: Vec<(String, String, u64)>,
     /// The flight ended because the show was recovered (not the time limit).
     pub complete: bool,
+    /// Why the flight ended.
+    pub stop_reason: String,
     /// Seconds flown.
     pub flight_s: f64,
     /// Seconds for the whole demo.
@@ -275,7 +277,7 @@ pub fn run(exe: &Path, base: &Config, a: &DemoArgs) -> Result<report::Summary> {
         fallen: a.fallen,
         seed: a.seed,
         speed: 1.0,
-        duration_s: Some(a.max_flight_s),
+        duration_s: None,
         lead_in_s: cfg.pipeline.lead_in_s,
         targets: ports
             .iter()
@@ -298,8 +300,8 @@ pub fn run(exe: &Path, base: &Config, a: &DemoArgs) -> Result<report::Summary> {
     let flight = Instant::now();
     let mut quiet = Instant::now();
     let mut complete = false;
-    let mut emulator_done = false;
-    while flight.elapsed().as_secs_f64() < a.max_flight_s + 5.0 {
+    let mut stop_reason = String::new();
+    while flight.elapsed().as_secs_f64() < a.max_flight_s {
         let seen = record.incidents.len();
         let new = observer.poll(&mut record)?;
         let fresh = !new.is_empty() || record.incidents.len() != seen;
@@ -314,21 +316,38 @@ pub fn run(exe: &Path, base: &Config, a: &DemoArgs) -> Result<report::Summary> {
         let recovered = record
             .recovery_end_step(&show)
             .is_some_and(|end| step >= end + 10);
-        if record.all_answered()
-            && record.airborne_failed() == 0
-            && recovered
-            && quiet.elapsed() > Duration::from_secs(2)
-        {
+        if record.all_answered() && recovered && quiet.elapsed() > Duration::from_secs(2) {
             complete = true;
             break;
         }
+        stop_reason = if record.incidents.is_empty() {
+            "time limit: no incident was detected".into()
+        } else {
+            let mut why = Vec::new();
+            if record.unanswered() > 0 {
+                why.push(format!("{} incidents without a plan and a recovery plan", record.unanswered()));
+            }
+            if !recovered {
+                why.push("the recovery drones had not all joined their slots".into());
+            }
+            format!("time limit: {}", why.join(", "))
+        };
         if emulator.as_ref().is_some_and(|h| h.is_finished()) {
-            emulator_done = true;
+            stop_reason = stop_reason.replacen("time limit", "the emulated show ended", 1);
             break;
         }
         std::thread::sleep(Duration::from_millis(20));
     }
     let flight_s = flight.elapsed().as_secs_f64();
+    if !complete {
+        tracing::warn!("demo flight ended early: {stop_reason}");
+    }
+    if complete {
+        stop_reason = format!(
+            "recovered: every incident answered, the recovery drones in their slots ({} failed drones still descending or flying home)",
+            record.airborne_failed()
+        );
+    }
     stop.store(true, Ordering::Relaxed);
     let _ = observer.poll(&mut record)?;
     let stages = stage_rows(&rt);
@@ -339,9 +358,6 @@ pub fn run(exe: &Path, base: &Config, a: &DemoArgs) -> Result<report::Summary> {
                 .map_err(|_| anyhow::anyhow!("the fleet emulator panicked"))?
                 .context("the MAVLink fleet emulator")?;
             tracing::info!(sent = report.sent, late = report.late_steps, "emulator finished");
-            if emulator_done && !complete {
-                tracing::warn!("the emulated show ended before the incident was over");
-            }
             truth.lock().map(|t| t.clone()).unwrap_or_default()
         }
         None => sim_truth(&rt)?,
@@ -358,8 +374,14 @@ pub fn run(exe: &Path, base: &Config, a: &DemoArgs) -> Result<report::Summary> {
             showguard_telemetry::stage::episode_fleet(&show, &cfg, a.seed).map_err(anyhow::Error::msg)?
         }
     };
+    // Over the same show steps as ShowGuard's flight, so that both are counted alike.
+    let flown = match (record.frames.first(), record.frames.last()) {
+        (Some(a), Some(b)) => b.step.saturating_sub(fleet.step_index().min(a.step)),
+        _ => 0,
+    };
+    let last = fleet.step_index() + flown;
     let mut do_nothing = Truth::default();
-    while fleet.incident_in_progress() && (fleet.step_index() as usize) + 1 < show.n_steps() {
+    while fleet.step_index() < last && (fleet.step_index() as usize) + 1 < show.n_steps() {
         let ev = fleet.advance();
         do_nothing.count(&ev);
     }
@@ -372,6 +394,7 @@ pub fn run(exe: &Path, base: &Config, a: &DemoArgs) -> Result<report::Summary> {
         do_nothing,
         stages,
         complete,
+        stop_reason,
         flight_s,
         wall_s: started.elapsed().as_secs_f64(),
     };

@@ -59,17 +59,22 @@ pub struct Record {
 }
 
 impl Record {
-    /// Whether every incident has a plan and a recovery plan covering it.
-    pub fn all_answered(&self) -> bool {
+    /// Incidents without a plan or a recovery plan covering them.
+    pub fn unanswered(&self) -> usize {
         let covered = |recs: &[PlanRec], id: u64| {
             recs.iter()
                 .any(|r| (r.header.first_incident_id..=r.header.incident_id).contains(&id))
         };
-        !self.incidents.is_empty()
-            && self
-                .incidents
-                .iter()
-                .all(|(h, _)| covered(&self.plans, h.incident_id) && covered(&self.recoveries, h.incident_id))
+        self.incidents
+            .iter()
+            .filter(|(h, _)| !(covered(&self.plans, h.incident_id) && covered(&self.recoveries, h.incident_id)))
+            .count()
+    }
+
+    /// Whether there was an incident and every incident has a plan and a recovery plan
+    /// covering it.
+    pub fn all_answered(&self) -> bool {
+        !self.incidents.is_empty() && self.unanswered() == 0
     }
 
     /// The step by which every drone of the recovery plans has joined its slot (lit).

@@ -3,7 +3,7 @@
 //! JSON path in a `data-key` attribute, so a check can compare them one by one).
 //!
 //! `summary.json` keys: `source`, `show`, `drones`, `spares`, `fallen`, `seed`,
-//! `complete`, `flight_s`, `wall_s`, `showguard` and `do_nothing` (each
+//! `complete`, `stop_reason`, `flight_s`, `wall_s`, `showguard` and `do_nothing` (each
 //! `secondary_hits`, `cascades`, `active_conflicts`), `hits_vs_do_nothing`, `incidents`,
 //! `plans`, `recoveries`, `moved_drones`, `evacuated`, `detoured`, `plans_collision_free`,
 //! `plans_valid`, `unplaced`, `t_end_s`, `latency_ms` (`onset_to_detect`,
@@ -113,6 +113,8 @@ pub struct Summary {
     pub seed: u64,
     /// The show was recovered before the time limit.
     pub complete: bool,
+    /// Why the flight ended.
+    pub stop_reason: String,
     /// Seconds flown.
     pub flight_s: f64,
     /// Seconds of the whole demo.
@@ -318,6 +320,7 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
         fallen: a.fallen,
         seed: a.seed,
         complete: run.complete,
+        stop_reason: run.stop_reason.clone(),
         flight_s: (run.flight_s * 10.0).round() / 10.0,
         wall_s: (run.wall_s * 10.0).round() / 10.0,
         hits_vs_do_nothing: (dn.secondary_hits > 0)
@@ -1044,10 +1047,10 @@ pub fn table(s: &Summary, out: &Path) -> String {
         s.formation.rms_mm_after
     ));
     t.push_str(&format!(
-        "  flight {:.1} s, demo {:.1} s, complete {}\n  report: {}\n",
+        "  flight {:.1} s, demo {:.1} s ({})\n  report: {}\n",
         s.flight_s,
         s.wall_s,
-        s.complete,
+        s.stop_reason,
         out.join("report.html").display()
     ));
     t
