@@ -239,7 +239,7 @@ pub struct RolloutHeader {
     pub seq: u64,
     /// The incident sample it answers.
     pub answers_seq: u64,
-    /// Step of the first rollout point.
+    /// Step of detection of the incident (t0).
     pub t0_step: u32,
     /// Number of fallen drones.
     pub n_fallen: u32,
@@ -253,6 +253,10 @@ pub struct RolloutHeader {
     pub _pad: u32,
     /// The fallen drones, in item order.
     pub fallen: [u32; MAX_FALLEN],
+    /// Step of each fallen drone's first rollout point (entry `i` for `fallen[i]`): a
+    /// drone predicted at an earlier detection keeps its rollouts (and start step), only
+    /// newly detected drones are predicted.
+    pub start_steps: [u32; MAX_FALLEN],
     /// Monotonic publication time, ns.
     pub stamp_ns: u64,
     /// Detection time carried from the incident, ns.
@@ -277,6 +281,7 @@ impl Default for RolloutHeader {
             episode: 0,
             _pad: 0,
             fallen: [0; MAX_FALLEN],
+            start_steps: [0; MAX_FALLEN],
             stamp_ns: 0,
             detected_ns: 0,
             transit_ns: 0,

@@ -138,6 +138,13 @@ impl Occupancy {
         &self.pr
     }
 
+    /// Drops the tiles before `step` (history: no plan from `step` on can meet them).
+    pub fn retain_from_step(&mut self, grid: &Grid, step: u32) {
+        // Keys are `step · n_cells + cell`: the earlier steps are a prefix.
+        let cut = self.pr.partition_point(|(t, _)| grid.split_tile_key(*t).1 < step);
+        self.pr.drain(..cut);
+    }
+
     /// Combines independent occupancies: `Pr = 1 − Π (1 − Pr_v)`, accumulated in log space.
     pub fn combine<'a>(parts: impl IntoIterator<Item = &'a Occupancy>) -> Occupancy {
         // Per tile: Σ ln(1 − Pr_v); −∞ once some Pr_v = 1. Sorted runs merged pairwise.

@@ -374,14 +374,7 @@ impl Strategy for PipelineStrategy {
         // Tiles before t0 are history: no plan from t0 on can meet them. Drop them from the
         // kept occupancies (which shrinks the work of every later call).
         for occ in self.occupancy.values_mut() {
-            if occ.iter().any(|(t, _)| grid.split_tile_key(t).1 < t0) {
-                let mut kept = Occupancy::new();
-                for (t, p) in occ.iter().filter(|(t, _)| grid.split_tile_key(*t).1 >= t0) {
-                    // The probabilities come from a valid occupancy.
-                    let _ = kept.set(t, p);
-                }
-                *occ = kept;
-            }
+            occ.retain_from_step(grid, t0);
         }
         let parts = self.occupancy.iter().map(|(d, o)| (*d, o.clone())).collect();
         let fusion = fuse_parts(grid, t0, parts, &self.params.fusion);

@@ -11,7 +11,11 @@ fn leaves(prefix: &str, v: &serde_json::Value, out: &mut Vec<(String, String)>) 
     match v {
         serde_json::Value::Object(m) => {
             for (k, x) in m {
-                let p = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                let p = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
                 leaves(&p, x, out);
             }
         }
@@ -26,7 +30,10 @@ fn leaves(prefix: &str, v: &serde_json::Value, out: &mut Vec<(String, String)>) 
 }
 
 fn html_escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
 }
 
 #[test]
@@ -34,7 +41,9 @@ fn shortened_demo_runs_the_supervised_pipeline_and_reports_consistently() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
     let o = Command::new(env!("CARGO_BIN_EXE_showguard"))
-        .args(["demo", "--drones", "100", "--fallen", "10", "--format", "json", "--out"])
+        .args([
+            "demo", "--drones", "100", "--fallen", "10", "--format", "json", "--out",
+        ])
         .arg(&out)
         .output()
         .unwrap();
@@ -46,7 +55,12 @@ fn shortened_demo_runs_the_supervised_pipeline_and_reports_consistently() {
     assert_eq!(printed, summary, "--format json prints summary.json");
 
     // The real pipeline ran: incidents answered by plans and a recovery, every stage up.
-    let n = |k: &str| summary.pointer(k).and_then(serde_json::Value::as_f64).unwrap_or(f64::NAN);
+    let n = |k: &str| {
+        summary
+            .pointer(k)
+            .and_then(serde_json::Value::as_f64)
+            .unwrap_or(f64::NAN)
+    };
     assert!(n("/incidents") >= 1.0, "{text}");
     assert!(n("/plans") >= 1.0 && n("/recoveries") >= 1.0, "{text}");
     assert_eq!(summary["plans_collision_free"], true, "{text}");
@@ -64,19 +78,34 @@ fn shortened_demo_runs_the_supervised_pipeline_and_reports_consistently() {
     }
     // ShowGuard does better than doing nothing on the simulator's ground truth, and the
     // spares refill slots.
-    assert!(n("/do_nothing/secondary_hits") > n("/showguard/secondary_hits"), "{text}");
+    assert!(
+        n("/do_nothing/secondary_hits") > n("/showguard/secondary_hits"),
+        "{text}"
+    );
     assert!(n("/formation/refilled") >= 1.0, "{text}");
-    assert!(n("/formation/missing_after") < n("/formation/missing_at_t_end"), "{text}");
+    assert!(
+        n("/formation/missing_after") < n("/formation/missing_at_t_end"),
+        "{text}"
+    );
 
     // The report: every PNG written and embedded, every summary value in the HTML.
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     let figures = summary["figures"].as_array().unwrap();
-    for f in ["hits.png", "timeline.png", "occupancy.png", "paths.png", "formation.png"] {
+    for f in [
+        "hits.png",
+        "timeline.png",
+        "occupancy.png",
+        "paths.png",
+        "formation.png",
+    ] {
         assert!(figures.iter().any(|x| x == f), "figure {f} missing: {text}");
         let bytes = std::fs::read(out.join(f)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{f}");
     }
-    assert_eq!(html.matches("src=\"data:image/png;base64,").count(), figures.len());
+    assert_eq!(
+        html.matches("src=\"data:image/png;base64,").count(),
+        figures.len()
+    );
     let mut rows = Vec::new();
     leaves("", &summary, &mut rows);
     assert!(rows.len() > 40);

@@ -1,14 +1,20 @@
 //! The fusion stage process: rollouts in, occupancy (tiles, hit zone, parking) out.
+//!
+//! Each fallen drone's `Pr_v` is computed once per prediction (drone and start step, see
+//! `RolloutHeader::start_steps`) and kept for the later detections of the same show, its
+//! tiles before the newest `t0` dropped; the drones are then combined ([`fuse_parts`]).
 
-use crate::{DroneRollouts, FusionParams, fuse};
+use crate::{DroneRollouts, FusionParams, fall_occupancy, fuse_parts};
 use nalgebra::Point3;
 use showguard_shared::config::Config;
 use showguard_shared::grid::Grid;
 use showguard_shared::ipc::{
     GridTag, MAX_FALLEN, OccupancyHeader, OccupancyItem, RolloutHeader, RolloutPoint, monotonic_ns, topic,
 };
+use showguard_shared::occupancy::Occupancy;
 use showguard_shared::runtime::{Runtime, StageError, Wake};
 use showguard_shared::showfile::pipeline_show;
+use std::collections::BTreeMap;
 use std::time::Duration;
 
 /// Runs the stage until SIGTERM.
@@ -28,6 +34,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
         .bus()
         .publisher::<OccupancyHeader, OccupancyItem>(topic::OCCUPANCY, cap.max_drones * cap.max_steps * 8)?;
     let mut seq = 0u64;
+    let mut known: BTreeMap<(u32, u32), Occupancy> = BTreeMap::new();
+    let mut episode: Option<u32> = None;
     rt.run(&[input.listener()], Duration::from_millis(200), |rt, wake| {
         match wake {
             Wake::Tick => output.refresh()?,
@@ -49,9 +57,18 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             items.len()
                         )));
                     }
-                    let paths: Vec<Vec<Vec<Point3<f64>>>> = (0..nf)
-                        .map(|f| {
-                            (0..nr)
+                    if episode.is_some_and(|e| e != h.episode) {
+                        known.clear();
+                    }
+                    episode = Some(h.episode);
+                    let t0 = h.t0_step;
+                    // Pr_v of each drone once per prediction (drone, start step); the
+                    // tiles before t0 are history and dropped.
+                    let mut parts = Vec::with_capacity(nf);
+                    for f in 0..nf {
+                        let key = (h.fallen[f], h.start_steps[f]);
+                        if !known.contains_key(&key) {
+                            let paths: Vec<Vec<Point3<f64>>> = (0..nr)
                                 .map(|r| {
                                     let base = (f * nr + r) * ns;
                                     items[base..base + ns]
@@ -59,18 +76,25 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                                         .map(|q| Point3::from(q.p.map(f64::from)))
                                         .collect()
                                 })
-                                .collect()
-                        })
-                        .collect();
-                    let rollouts: Vec<DroneRollouts<'_>> = (0..nf)
-                        .map(|f| DroneRollouts {
-                            drone: h.fallen[f],
-                            start_step: h.t0_step,
-                            paths: &paths[f],
-                        })
-                        .collect();
-                    let fusion =
-                        fuse(&grid, &cfg.drone, h.t0_step, &rollouts, &params).map_err(|e| rt.fail(e))?;
+                                .collect();
+                            let occ = fall_occupancy(
+                                &grid,
+                                &cfg.drone,
+                                &DroneRollouts {
+                                    drone: key.0,
+                                    start_step: key.1,
+                                    paths: &paths,
+                                },
+                            )
+                            .map_err(|e| rt.fail(e))?;
+                            known.insert(key, occ);
+                        }
+                        if let Some(occ) = known.get_mut(&key) {
+                            occ.retain_from_step(&grid, t0);
+                            parts.push((key.0, occ.clone()));
+                        }
+                    }
+                    let fusion = fuse_parts(&grid, t0, parts, &params);
                     let n_tiles = fusion.combined.len();
                     let blocked = fusion.parking.blocked();
                     let (k_lo, k_hi) = fusion.parking.band();

@@ -129,7 +129,10 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             }
                         }
                         let failed = gone.clone();
+                        let started = std::time::Instant::now();
                         let now = commanded.show(&show).map_err(|e| rt.fail(e))?;
+                        let built = started.elapsed();
+                        let (mut held_n, mut held_at) = (0, built);
                         let outcome = match &straight {
                             Some(p) => p.plan(&now, &grid, &cfg.drone, &fusion, &failed),
                             None => {
@@ -141,6 +144,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                                     fusion.t0,
                                     fusion.t_end,
                                 );
+                                held_n = held.len();
+                                held_at = started.elapsed();
                                 rrt.plan_with(&now, &grid, &cfg.drone, &fusion, &failed, &held, h.incident_id)
                             }
                         }
@@ -188,6 +193,10 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             incident = h.incident_id,
                             movers = outcome.movers.len(),
                             commanded = whole.plans.len(),
+                            show_ms = built.as_secs_f64() * 1e3,
+                            held = held_n,
+                            held_ms = (held_at - built).as_secs_f64() * 1e3,
+                            total_ms = started.elapsed().as_secs_f64() * 1e3,
                             "plan published"
                         );
                     }

@@ -1,15 +1,21 @@
 //! The predictor stage process: incident in, rollouts out.
+//!
+//! An incident lists every failed drone still in the air; the drones predicted at an
+//! earlier detection of the same show (`episode`) keep their rollouts and start steps
+//! (`RolloutHeader::start_steps`), so a cascade of detections costs one prediction per
+//! fallen drone, not one per drone and detection.
 
 use crate::baseline::{Ballistic, ConstantVelocity};
 use crate::learned::Learned;
 use crate::weights::ModelError;
-use crate::{FallenInput, Predictor, RolloutSpec, WindowPose};
+use crate::{FallenInput, Predictor, RolloutSet, RolloutSpec, WindowPose};
 use nalgebra::{Point3, Vector3};
 use showguard_shared::config::{Config, PipelineConfig};
 use showguard_shared::ipc::{
     IncidentHeader, MAX_FALLEN, RolloutHeader, RolloutPoint, WindowSample, monotonic_ns, topic,
 };
 use showguard_shared::runtime::{Runtime, StageError, Wake};
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
 
@@ -94,6 +100,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
     let dt = cfg.grid.dt;
     let horizon = ((p.horizon_s / dt).ceil() as usize).clamp(1, cap.max_steps - 1);
     let mut seq = 0u64;
+    let mut known: BTreeMap<u32, RolloutSet> = BTreeMap::new();
+    let mut episode: Option<u32> = None;
     rt.run(&[input.listener()], Duration::from_millis(200), |rt, wake| {
         match wake {
             Wake::Tick => output.refresh()?,
@@ -101,19 +109,32 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 // Answer only the newest pending incident; it covers the older ones.
                 if let Some((first, h, items)) = rt.take_newest(&input, |h| (h.incident_id, h.incident_id))? {
                     let transit_ns = monotonic_ns().saturating_sub(h.stamp_ns);
-                    let inputs = inputs_of(&h, &items);
+                    // Drones predicted at an earlier detection of this show keep their
+                    // rollouts; only the newly detected ones are predicted.
+                    if episode.is_some_and(|e| e != h.episode) {
+                        known.clear();
+                    }
+                    episode = Some(h.episode);
+                    let inputs: Vec<_> = inputs_of(&h, &items)
+                        .into_iter()
+                        .filter(|f| !known.contains_key(&f.drone))
+                        .collect();
                     let spec = RolloutSpec {
                         n: p.rollouts,
                         horizon,
                         dt,
                         seed: h.incident_id,
                     };
-                    let sets = model.predict(&inputs, &spec).map_err(|e| rt.fail(e))?;
+                    for s in model.predict(&inputs, &spec).map_err(|e| rt.fail(e))? {
+                        known.insert(s.drone, s);
+                    }
+                    let nf = (h.n_fallen as usize).min(MAX_FALLEN);
+                    let sets: Vec<&RolloutSet> = h.fallen[..nf].iter().filter_map(|d| known.get(d)).collect();
                     let mut out = RolloutHeader {
                         incident_id: h.incident_id,
                         first_incident_id: first,
                         answers_seq: h.seq,
-                        t0_step: sets.first().map_or(h.t0_step, |s| s.start_step),
+                        t0_step: h.t0_step,
                         n_fallen: sets.len() as u32,
                         n_rollouts: p.rollouts as u32,
                         n_steps: (horizon + 1) as u32,
@@ -124,6 +145,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     };
                     for (i, s) in sets.iter().enumerate() {
                         out.fallen[i] = s.drone;
+                        out.start_steps[i] = s.start_step;
                     }
                     seq += 1;
                     out.seq = seq;

@@ -82,11 +82,15 @@ pub struct Truth {
     /// Failures of the scenario, in onset order (MAVLink source only).
     #[serde(skip)]
     pub onsets: Vec<Onset>,
+    /// Show time of each secondary hit, s (MAVLink source and do-nothing only).
+    #[serde(skip)]
+    pub hit_times: Vec<f64>,
 }
 
 impl Truth {
     fn count(&mut self, ev: &StepEvents) {
         self.secondary_hits += ev.secondary_hits.len() as u64;
+        self.hit_times.extend(ev.secondary_hits.iter().map(|c| c.t));
         self.active_conflicts += ev.active_conflicts.len() as u64;
         self.cascades += ev
             .failed
@@ -325,7 +329,10 @@ pub fn run(exe: &Path, base: &Config, a: &DemoArgs) -> Result<report::Summary> {
         } else {
             let mut why = Vec::new();
             if record.unanswered() > 0 {
-                why.push(format!("{} incidents without a plan and a recovery plan", record.unanswered()));
+                why.push(format!(
+                    "{} incidents without a plan and a recovery plan",
+                    record.unanswered()
+                ));
             }
             if !recovered {
                 why.push("the recovery drones had not all joined their slots".into());
@@ -472,6 +479,7 @@ fn sim_truth(rt: &RuntimeDir) -> Result<Truth> {
         cascades: get("sim_cascades"),
         active_conflicts: get("sim_active_conflicts"),
         onsets: Vec::new(),
+        hit_times: Vec::new(),
     })
 }
 

@@ -67,7 +67,9 @@ impl Record {
         };
         self.incidents
             .iter()
-            .filter(|(h, _)| !(covered(&self.plans, h.incident_id) && covered(&self.recoveries, h.incident_id)))
+            .filter(|(h, _)| {
+                !(covered(&self.plans, h.incident_id) && covered(&self.recoveries, h.incident_id))
+            })
             .count()
     }
 

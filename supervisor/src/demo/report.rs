@@ -4,7 +4,9 @@
 //!
 //! `summary.json` keys: `source`, `show`, `drones`, `spares`, `fallen`, `seed`,
 //! `complete`, `stop_reason`, `flight_s`, `wall_s`, `showguard` and `do_nothing` (each
-//! `secondary_hits`, `cascades`, `active_conflicts`), `hits_vs_do_nothing`, `incidents`,
+//! `secondary_hits`, `cascades`, `active_conflicts`), `hits_vs_do_nothing`,
+//! `first_plan_t0_s`, `showguard_hits_before_first_plan`,
+//! `do_nothing_hits_before_first_plan`, `incidents`,
 //! `plans`, `recoveries`, `moved_drones`, `evacuated`, `detoured`, `plans_collision_free`,
 //! `plans_valid`, `unplaced`, `t_end_s`, `latency_ms` (`onset_to_detect`,
 //! `detect_to_rollouts`, `detect_to_occupancy`, `detect_to_plan`, `detect_to_recovery`,
@@ -125,6 +127,12 @@ pub struct Summary {
     pub do_nothing: Outcome,
     /// ShowGuard's secondary hits over do-nothing's (`None` when do-nothing had none).
     pub hits_vs_do_nothing: Option<f64>,
+    /// Show time of the first plan's `t0`, s: hits before it came before any plan.
+    pub first_plan_t0_s: Option<f64>,
+    /// ShowGuard's hits before the first plan's `t0` (`None` without hit times).
+    pub showguard_hits_before_first_plan: Option<u64>,
+    /// Do-nothing's hits before the first plan's `t0`.
+    pub do_nothing_hits_before_first_plan: Option<u64>,
     /// Incidents published.
     pub incidents: usize,
     /// Formation plans.
@@ -310,6 +318,12 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
             .find(|(f, e)| f.step >= te && e.missing <= e_after.missing)
             .map(|(f, _)| f64::from(f.step - te) * dt);
     }
+    let first_plan_t0 = rec.plans.first().map(|p| f64::from(p.header.t0_step) * dt);
+    let before_plan = |t: &Truth| -> Option<u64> {
+        let t0 = first_plan_t0?;
+        (t.secondary_hits == 0 || !t.hit_times.is_empty())
+            .then(|| t.hit_times.iter().filter(|&&h| h < t0).count() as u64)
+    };
     let sg = Outcome::from(&run.truth);
     let dn = Outcome::from(&run.do_nothing);
     let mut summary = Summary {
@@ -325,6 +339,9 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
         wall_s: (run.wall_s * 10.0).round() / 10.0,
         hits_vs_do_nothing: (dn.secondary_hits > 0)
             .then(|| (sg.secondary_hits as f64 / dn.secondary_hits as f64 * 1000.0).round() / 1000.0),
+        first_plan_t0_s: first_plan_t0.map(|t| (t * 10.0).round() / 10.0),
+        showguard_hits_before_first_plan: before_plan(&run.truth),
+        do_nothing_hits_before_first_plan: before_plan(&run.do_nothing),
         showguard: sg,
         do_nothing: dn,
         incidents: rec.incidents.len(),
