@@ -67,32 +67,30 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     let mut parts = Vec::with_capacity(nf);
                     for f in 0..nf {
                         let key = (h.fallen[f], h.start_steps[f]);
-                        if !known.contains_key(&key) {
-                            let paths: Vec<Vec<Point3<f64>>> = (0..nr)
-                                .map(|r| {
-                                    let base = (f * nr + r) * ns;
-                                    items[base..base + ns]
-                                        .iter()
-                                        .map(|q| Point3::from(q.p.map(f64::from)))
-                                        .collect()
-                                })
-                                .collect();
-                            let occ = fall_occupancy(
-                                &grid,
-                                &cfg.drone,
-                                &DroneRollouts {
+                        let occ = match known.entry(key) {
+                            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+                            std::collections::btree_map::Entry::Vacant(e) => {
+                                let paths: Vec<Vec<Point3<f64>>> = (0..nr)
+                                    .map(|r| {
+                                        let base = (f * nr + r) * ns;
+                                        items[base..base + ns]
+                                            .iter()
+                                            .map(|q| Point3::from(q.p.map(f64::from)))
+                                            .collect()
+                                    })
+                                    .collect();
+                                let rollouts = DroneRollouts {
                                     drone: key.0,
                                     start_step: key.1,
                                     paths: &paths,
-                                },
-                            )
-                            .map_err(|e| rt.fail(e))?;
-                            known.insert(key, occ);
-                        }
-                        if let Some(occ) = known.get_mut(&key) {
-                            occ.retain_from_step(&grid, t0);
-                            parts.push((key.0, occ.clone()));
-                        }
+                                };
+                                e.insert(
+                                    fall_occupancy(&grid, &cfg.drone, &rollouts).map_err(|e| rt.fail(e))?,
+                                )
+                            }
+                        };
+                        occ.retain_from_step(&grid, t0);
+                        parts.push((key.0, occ.clone()));
                     }
                     let fusion = fuse_parts(&grid, t0, parts, &params);
                     let n_tiles = fusion.combined.len();
