@@ -358,8 +358,9 @@ pub fn heat_color(v: f64) -> RGBColor {
     RGBColor(mix(a.0, b.0), mix(a.1, b.1), mix(a.2, b.2))
 }
 
-/// Draws `panels` in a grid of `cols` columns under `title`: cells on the heat scale (its
-/// legend shows 0.1, 0.5 and 1.0) and marker layers with a legend.
+/// Draws `panels` in a grid of `cols` columns under `title`: cells on the heat scale (by
+/// the square root of their value, so that small probabilities stay visible; its legend
+/// shows 0.01, 0.1, 0.5 and 1) and marker layers with a legend.
 pub fn maps_png(
     path: &Path,
     title: &str,
@@ -394,16 +395,16 @@ pub fn maps_png(
                 panel
                     .cells
                     .iter()
-                    .map(|c| Rectangle::new([c.lo, c.hi], heat_color(c.value).filled())),
+                    .map(|c| Rectangle::new([c.lo, c.hi], heat_color(c.value.max(0.0).sqrt()).filled())),
             )
             .map_err(|e| err(e.to_string()))?;
         if !panel.heat_label.is_empty() {
-            for v in [0.1, 0.5, 1.0] {
-                let color = heat_color(v);
+            for v in [0.01, 0.1, 0.5, 1.0] {
+                let color = heat_color(f64::sqrt(v));
                 chart
                     .draw_series(std::iter::empty::<Rectangle<(f64, f64)>>())
                     .map_err(|e| err(e.to_string()))?
-                    .label(format!("{} {v:.1}", panel.heat_label))
+                    .label(format!("{} {v}", panel.heat_label))
                     .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], color.filled()));
             }
         }

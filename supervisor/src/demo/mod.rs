@@ -249,7 +249,7 @@ pub fn run(exe: &Path, base: &Config, a: &DemoArgs) -> Result<report::Summary> {
     );
     bar.enable_steady_tick(Duration::from_millis(120));
     bar.set_message("starting the supervisor and the five stages …");
-    let observer = Observer::new(&ns)?;
+    let mut observer = Observer::new(&ns)?;
     let mut pipeline = Pipeline {
         exe: exe.to_path_buf(),
         rt: rt.clone(),
@@ -357,6 +357,7 @@ pub fn run(exe: &Path, base: &Config, a: &DemoArgs) -> Result<report::Summary> {
     }
     stop.store(true, Ordering::Relaxed);
     let _ = observer.poll(&mut record)?;
+    observer.finish(&mut record);
     let stages = stage_rows(&rt);
     let truth = match emulator {
         Some(h) => {

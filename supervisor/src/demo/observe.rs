@@ -111,6 +111,8 @@ pub struct Observer {
     occupancy: showguard_shared::ipc::Sub<OccupancyHeader, OccupancyItem>,
     plans: showguard_shared::ipc::Sub<PlanHeader, PlanPoint>,
     recoveries: showguard_shared::ipc::Sub<PlanHeader, PlanPoint>,
+    /// The newest occupancy, held in place (millions of tiles: copied once, at the end).
+    newest_occupancy: Option<showguard_shared::ipc::Received<OccupancyHeader, OccupancyItem>>,
 }
 
 /// What one [`Observer::poll`] brought that the fleet must fly.
@@ -127,13 +129,14 @@ impl Observer {
             occupancy: bus.subscriber(topic::OCCUPANCY)?,
             plans: bus.subscriber(topic::PLAN)?,
             recoveries: bus.subscriber(topic::RECOVERY)?,
+            newest_occupancy: None,
             _bus: bus,
         })
     }
 
     /// Takes everything pending into `rec`; returns the plans received (drone,
     /// trajectory, whether from the recovery stage), in order.
-    pub fn poll(&self, rec: &mut Record) -> Result<NewPlans> {
+    pub fn poll(&mut self, rec: &mut Record) -> Result<NewPlans> {
         let now = monotonic_ns();
         for (h, items) in self.fleet.take_all()? {
             rec.frames.push(Frame {
@@ -148,9 +151,10 @@ impl Observer {
         for (h, _) in self.rollouts.take_all()? {
             rec.rollouts.push((h, now));
         }
-        for (h, items) in self.occupancy.take_all()? {
-            rec.occupancy.push((h, now));
-            rec.last_occupancy = Some((h, items));
+        let (headers, newest) = self.occupancy.take_newest_in_place()?;
+        rec.occupancy.extend(headers.into_iter().map(|h| (h, now)));
+        if newest.is_some() {
+            self.newest_occupancy = newest;
         }
         let mut new = Vec::new();
         for (sub, recovery) in [(&self.plans, false), (&self.recoveries, true)] {
@@ -173,5 +177,12 @@ impl Observer {
             }
         }
         Ok(new)
+    }
+
+    /// Copies the newest occupancy into `rec` (call once, at the end).
+    pub fn finish(&mut self, rec: &mut Record) {
+        if let Some(r) = self.newest_occupancy.take() {
+            rec.last_occupancy = Some((r.header(), r.to_vec()));
+        }
     }
 }

@@ -141,9 +141,10 @@ pub struct Summary {
     pub recoveries: usize,
     /// Drones that received a formation plan.
     pub moved_drones: usize,
-    /// Of the last plan: drones in the hit zone at its `t0`.
+    /// Of the last (whole-formation) plan: drones in the hit zone at its `t0`.
     pub evacuated: usize,
-    /// Of the last plan: the others (their path entered the hit zone).
+    /// Of the last plan: the other drones it moves (detours, and drones parked by earlier
+    /// detections of the incident).
     pub detoured: usize,
     /// Every plan said collision-free.
     pub plans_collision_free: bool,
@@ -274,7 +275,7 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
     let (mut evacuated, mut detoured) = (0, 0);
     if let Some(p) = last_plan {
         for (_, t) in &p.plans {
-            let t0 = t.start_step();
+            let t0 = p.header.t0_step.max(t.start_step());
             let hit = t
                 .at(t0)
                 .and_then(|x| grid.cell_of(&x).ok())
@@ -435,7 +436,7 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
             plot::maps_png(
                 &out.join("occupancy.png"),
                 &format!(
-                    "Predicted occupancy of the fallen drones (incident {} fallen, {} rollouts each)",
+                    "Predicted occupancy of the {} fallen drones of the last incident ({} rollouts each)",
                     h.n_fallen, run.cfg.pipeline.rollouts
                 ),
                 3,
@@ -450,7 +451,7 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
             let (mut evac, mut detour, mut parked) = (Vec::new(), Vec::new(), Vec::new());
             for (_, t) in &p.plans {
                 let pts: Vec<(f64, f64)> = t.points().iter().map(|q| (q.x, q.y)).collect();
-                let t0 = t.start_step();
+                let t0 = p.header.t0_step.max(t.start_step());
                 let hit = t
                     .at(t0)
                     .and_then(|x| grid.cell_of(&x).ok())
@@ -503,7 +504,7 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
                         points: evac,
                     },
                     Layer {
-                        label: "detour path".into(),
+                        label: "detour path (or parked earlier)".into(),
                         color: PALETTE[0],
                         alpha: 0.9,
                         mark: Mark::Line(2),
