@@ -85,12 +85,17 @@ pub struct Truth {
     /// Show time of each secondary hit, s (MAVLink source and do-nothing only).
     #[serde(skip)]
     pub hit_times: Vec<f64>,
+    /// Each secondary hit: (show time s, failed drone, drone hit).
+    #[serde(skip)]
+    pub hits: Vec<(f64, u32, u32)>,
 }
 
 impl Truth {
     fn count(&mut self, ev: &StepEvents) {
         self.secondary_hits += ev.secondary_hits.len() as u64;
         self.hit_times.extend(ev.secondary_hits.iter().map(|c| c.t));
+        self.hits
+            .extend(ev.secondary_hits.iter().map(|c| (c.t, c.a.0, c.b.0)));
         self.active_conflicts += ev.active_conflicts.len() as u64;
         self.cascades += ev
             .failed
@@ -481,6 +486,7 @@ fn sim_truth(rt: &RuntimeDir) -> Result<Truth> {
         active_conflicts: get("sim_active_conflicts"),
         onsets: Vec::new(),
         hit_times: Vec::new(),
+        hits: Vec::new(),
     })
 }
 

@@ -6,7 +6,8 @@
 //! `complete`, `stop_reason`, `flight_s`, `wall_s`, `showguard` and `do_nothing` (each
 //! `secondary_hits`, `cascades`, `active_conflicts`), `hits_vs_do_nothing`,
 //! `first_plan_t0_s`, `showguard_hits_before_first_plan`,
-//! `do_nothing_hits_before_first_plan`, `incidents`,
+//! `do_nothing_hits_before_first_plan`, `hits` (`t_s`, `failed`, `hit`, `planned_from_s`),
+//! `incidents`,
 //! `plans`, `recoveries`, `moved_drones`, `evacuated`, `detoured`, `plans_collision_free`,
 //! `plans_valid`, `unplaced`, `t_end_s`, `latency_ms` (`onset_to_detect`,
 //! `detect_to_rollouts`, `detect_to_occupancy`, `detect_to_plan`, `detect_to_recovery`,
@@ -87,6 +88,20 @@ pub struct Formation {
     pub max_mm_after: f64,
 }
 
+/// One secondary hit of ShowGuard's flight.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Hit {
+    /// Show time, s.
+    pub t_s: f64,
+    /// The failed drone.
+    pub failed: u32,
+    /// The active drone it touched.
+    pub hit: u32,
+    /// Show time from which the hit drone flew a ShowGuard plan (received before the
+    /// hit), s; `None` if it was flying its show.
+    pub planned_from_s: Option<f64>,
+}
+
 /// A stage at the end of the demo.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct StageRow {
@@ -133,6 +148,8 @@ pub struct Summary {
     pub showguard_hits_before_first_plan: Option<u64>,
     /// Do-nothing's hits before the first plan's `t0`.
     pub do_nothing_hits_before_first_plan: Option<u64>,
+    /// ShowGuard's hits one by one (MAVLink source).
+    pub hits: Vec<Hit>,
     /// Incidents published.
     pub incidents: usize,
     /// Formation plans.
@@ -343,6 +360,32 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
         first_plan_t0_s: first_plan_t0.map(|t| (t * 10.0).round() / 10.0),
         showguard_hits_before_first_plan: before_plan(&run.truth),
         do_nothing_hits_before_first_plan: before_plan(&run.do_nothing),
+        hits: run
+            .truth
+            .hits
+            .iter()
+            .map(|&(t, a, b)| {
+                let step = (t / dt).floor() as u32;
+                let planned_from_s = rec
+                    .plans
+                    .iter()
+                    .filter_map(|p| {
+                        p.plans
+                            .iter()
+                            .find(|(d, _)| d.0 == b)
+                            .map(|(_, tr)| tr.start_step())
+                    })
+                    .filter(|&s| s <= step)
+                    .min()
+                    .map(|s| (f64::from(s) * dt * 10.0).round() / 10.0);
+                Hit {
+                    t_s: (t * 10.0).round() / 10.0,
+                    failed: a,
+                    hit: b,
+                    planned_from_s,
+                }
+            })
+            .collect(),
         showguard: sg,
         do_nothing: dn,
         incidents: rec.incidents.len(),
