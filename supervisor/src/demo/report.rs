@@ -636,7 +636,7 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
         ("after recovery", after),
     ] {
         let Some((f, e)) = pick else { continue };
-        panels.push(picture(run, f, e, name, &series, rec));
+        panels.push(picture(run, f, e, name));
     }
     if !panels.is_empty() {
         let missing: Vec<(f64, f64)> = rec
@@ -777,15 +777,9 @@ fn dots(
 }
 
 /// The front view of the picture at frame `f`: lit drones, missing slots.
-fn picture(
-    run: &Run,
-    f: &super::observe::Frame,
-    e: &FormationError,
-    name: &str,
-    _series: &[FormationError],
-    rec: &super::observe::Record,
-) -> MapPanel {
+fn picture(run: &Run, f: &super::observe::Frame, e: &FormationError, name: &str) -> MapPanel {
     let show = &run.show;
+    let rec = &run.record;
     let stage = show.stage();
     // Who shows which slot at this frame: replay the plans received by then.
     let mut watch = FormationWatch::new(show.clone());
@@ -912,35 +906,33 @@ fn timeline(run: &Run, lat: &Latency, t_end_step: Option<u32>, series: &[Formati
     if let (Some(te), Some(p)) = (t_end_step, rec.plans.first())
         && let Some(t) = frame_time(te)
     {
-        {
+        spans.push(Span {
+            name: "park (until t_end)".into(),
+            start: at(p.recv_ns),
+            end: t,
+            note: format!("t_end at show time {:.1} s", f64::from(te) * run.show.dt()),
+        });
+        if let Some(r) = rec.recoveries.last() {
             spans.push(Span {
-                name: "park (until t_end)".into(),
-                start: at(p.recv_ns),
-                end: t,
-                note: format!("t_end at show time {:.1} s", f64::from(te) * run.show.dt()),
+                name: "recovery plan".into(),
+                start: t,
+                end: at(r.recv_ns).max(t),
+                note: format!("{:.0} ms after t_end", (at(r.recv_ns) - t).max(0.0) * 1e3),
             });
-            if let Some(r) = rec.recoveries.last() {
+            let done = rec
+                .frames
+                .iter()
+                .zip(series)
+                .filter(|(f, _)| f.recv_ns >= r.recv_ns)
+                .min_by_key(|(_, e)| e.missing)
+                .map(|(f, e)| (at(f.recv_ns), e.missing));
+            if let Some((end, missing)) = done {
                 spans.push(Span {
-                    name: "recovery plan".into(),
-                    start: t,
-                    end: at(r.recv_ns).max(t),
-                    note: format!("{:.0} ms after t_end", (at(r.recv_ns) - t).max(0.0) * 1e3),
+                    name: "recover (spares fly in)".into(),
+                    start: at(r.recv_ns),
+                    end,
+                    note: format!("{missing} slots still missing"),
                 });
-                let done = rec
-                    .frames
-                    .iter()
-                    .zip(series)
-                    .filter(|(f, _)| f.recv_ns >= r.recv_ns)
-                    .min_by_key(|(_, e)| e.missing)
-                    .map(|(f, e)| (at(f.recv_ns), e.missing));
-                if let Some((end, missing)) = done {
-                    spans.push(Span {
-                        name: "recover (spares fly in)".into(),
-                        start: at(r.recv_ns),
-                        end,
-                        note: format!("{missing} slots still missing"),
-                    });
-                }
             }
         }
     }
