@@ -292,13 +292,7 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
     let (mut evacuated, mut detoured) = (0, 0);
     if let Some(p) = last_plan {
         for (_, t) in &p.plans {
-            let t0 = p.header.t0_step.max(t.start_step());
-            let hit = t
-                .at(t0)
-                .and_then(|x| grid.cell_of(&x).ok())
-                .and_then(|c| grid.cell_key(c).ok())
-                .is_some_and(|k| tiles.get(&grid.tile_key_of(k, t0).0).is_some_and(|&pr| pr > 0.0));
-            if hit {
+            if evacuee(&grid, &tiles, p.header.t0_step, t) {
                 evacuated += 1;
             } else {
                 detoured += 1;
@@ -494,12 +488,7 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
             let (mut evac, mut detour, mut parked) = (Vec::new(), Vec::new(), Vec::new());
             for (_, t) in &p.plans {
                 let pts: Vec<(f64, f64)> = t.points().iter().map(|q| (q.x, q.y)).collect();
-                let t0 = p.header.t0_step.max(t.start_step());
-                let hit = t
-                    .at(t0)
-                    .and_then(|x| grid.cell_of(&x).ok())
-                    .and_then(|c| grid.cell_key(c).ok())
-                    .is_some_and(|k| tiles.get(&grid.tile_key_of(k, t0).0).is_some_and(|&pr| pr > 0.0));
+                let hit = evacuee(&grid, &tiles, p.header.t0_step, t);
                 if let Some(l) = pts.last() {
                     parked.push(*l);
                 }
@@ -682,6 +671,16 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
     std::fs::write(out.join("summary.json"), &json).context("writing summary.json")?;
     std::fs::write(out.join("report.html"), html(&summary, out)?).context("writing report.html")?;
     Ok(summary)
+}
+
+/// Whether a drone flying `t` is in the hit zone (a tile of `tiles` with Pr > 0) at the
+/// plan's `t0` (or its own first step, if later): an evacuee rather than a detour.
+fn evacuee(grid: &Grid, tiles: &BTreeMap<u64, f32>, t0: u32, t: &showguard_shared::Trajectory) -> bool {
+    let t0 = t0.max(t.start_step());
+    t.at(t0)
+        .and_then(|x| grid.cell_of(&x).ok())
+        .and_then(|c| grid.cell_key(c).ok())
+        .is_some_and(|k| tiles.get(&grid.tile_key_of(k, t0).0).is_some_and(|&pr| pr > 0.0))
 }
 
 fn round_latency(l: Latency) -> Latency {
