@@ -275,16 +275,6 @@ impl Drop for StageProc {
     }
 }
 
-fn free_ports(n: usize) -> Result<Vec<u16>> {
-    let socks: Vec<std::net::UdpSocket> = (0..n)
-        .map(|_| std::net::UdpSocket::bind("127.0.0.1:0"))
-        .collect::<std::io::Result<_>>()?;
-    Ok(socks
-        .iter()
-        .map(|s| s.local_addr().map(|a| a.port()).unwrap_or(0))
-        .collect())
-}
-
 fn spawn_stage(exe: &Path, toml: &str, ns: &str) -> Result<StageProc> {
     let dir = std::env::temp_dir().join(format!("showguard-benchtel-{ns}"));
     std::fs::create_dir_all(&dir)?;
@@ -412,7 +402,7 @@ fn latency_run(exe: &Path, cfg: &Config, a: &TelemetryArgs, detector: &str) -> R
     ecfg.pipeline.drones = a.drones;
     let show = Arc::new(pipeline_show(&ecfg)?);
     let links = show.drones().len().div_ceil(per);
-    let ports = free_ports(links)?;
+    let ports = showguard_supervisor::demo::free_udp_ports(links)?;
     let ns = format!("sg-benchtel-{}-{detector}", std::process::id());
     let toml = stage_toml(a.drones, &ports);
     ecfg = Config::from_toml(&toml, "bench")?;
@@ -499,7 +489,7 @@ fn load_run(exe: &Path, cfg: &Config, a: &TelemetryArgs) -> Result<LoadRow> {
     ecfg.pipeline.drones = a.load_drones;
     let show = Arc::new(pipeline_show(&ecfg)?);
     let links = show.drones().len().div_ceil(per);
-    let ports = free_ports(links)?;
+    let ports = showguard_supervisor::demo::free_udp_ports(links)?;
     let ns = format!("sg-benchtel-{}-load", std::process::id());
     let toml = stage_toml(a.load_drones, &ports);
     ecfg = Config::from_toml(&toml, "bench")?;

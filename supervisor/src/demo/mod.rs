@@ -157,7 +157,9 @@ impl Drop for Pipeline {
     }
 }
 
-fn free_udp_ports(n: usize) -> Result<Vec<u16>> {
+/// `n` free UDP ports on 127.0.0.1 (bound together, so distinct, then released): the
+/// listen ports of a telemetry stage fed by the emulator (the demo, `bench telemetry`).
+pub fn free_udp_ports(n: usize) -> Result<Vec<u16>> {
     let socks: Vec<std::net::UdpSocket> = (0..n)
         .map(|_| std::net::UdpSocket::bind("127.0.0.1:0"))
         .collect::<std::io::Result<_>>()
