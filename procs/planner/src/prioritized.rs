@@ -7,6 +7,9 @@
 //! priority order — riskiest first, by `α · (−log Psafe)` of the show path they would fly
 //! if nothing were done — each planned so that its body never shares a tile with a body
 //! already in the table, and parks keeping the parking spacing from those already parked.
+//! The movers not planned yet are in the table too, for their first action only (where
+//! they are when the plan starts and one action on, as commanded): a drone planned early
+//! must not take the room a later one needs to start moving at all.
 //!
 //! Both cores plan in parallel (crossbeam scoped threads) in batches: the next `batch`
 //! pending drones (2 by default, one per core) are planned against the table as it stands;
@@ -159,7 +162,17 @@ impl RrtDagPlanner {
         let mut unplaced = Vec::new();
         let batch = self.batch.max(1);
         while !pending.is_empty() {
-            let tables = [&base, &fixed];
+            // Where the movers still to be planned are during their first action: a
+            // drone planned earlier must leave them room to start (each one's own entry
+            // is ignored when it is planned).
+            let mut starts = base.empty_like();
+            for &(id, _) in &pending {
+                if let Some(d) = show.drone(id) {
+                    starts.reserve(id, &d.trajectory, fusion.t0, fusion.t0 + m);
+                }
+            }
+            starts.seal();
+            let tables = [&base, &fixed, &starts];
             let scene = Scene {
                 grid,
                 body,
@@ -177,7 +190,21 @@ impl RrtDagPlanner {
                 match path {
                     Err(_) if attempt + 1 < self.max_attempts => again.push((id, attempt + 1)),
                     Err(why) => {
-                        tracing::warn!(drone = %id, attempts = attempt + 1, "no parking path found: {why}");
+                        // Who blocks its first action (a conflict it starts in).
+                        let blocker = show.drone(id).and_then(|d| {
+                            let w = d
+                                .trajectory
+                                .window(fusion.t0, (fusion.t0 + m).min(d.trajectory.end_step()))?;
+                            [&base, &fixed]
+                                .iter()
+                                .find_map(|t| t.trajectory_conflicts(id, &w, fusion.t0))
+                        });
+                        tracing::warn!(
+                            drone = %id,
+                            attempts = attempt + 1,
+                            blocked_by = ?blocker,
+                            "no parking path found: {why}"
+                        );
                         // It keeps flying its show: the others must avoid it, so the plans
                         // already accepted that meet its show path are taken back and
                         // planned again (each drone ends unplaced at most once, so this

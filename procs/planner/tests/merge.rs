@@ -4,6 +4,7 @@
 
 use nalgebra::Vector3;
 use showguard_fusion::{DroneRollouts, Fusion, FusionParams, fuse};
+use showguard_planner::commanded::{By, Commanded};
 use showguard_planner::prioritized::RrtDagPlanner;
 use showguard_planner::risk::RiskField;
 use showguard_planner::straight_line::StraightLine;
@@ -27,6 +28,11 @@ struct Incident {
 
 /// `fallen` drones nearest to a random drone fail at a random time of the performance.
 fn incident(drones: usize, fallen: usize, seed: u64) -> Incident {
+    incident_at(drones, fallen, seed, 0)
+}
+
+/// [`incident`], detected `later` steps later.
+fn incident_at(drones: usize, fallen: usize, seed: u64, later: u32) -> Incident {
     let show = generate(&GenerateParams {
         drones,
         seed,
@@ -36,7 +42,7 @@ fn incident(drones: usize, fallen: usize, seed: u64) -> Incident {
     let grid = Grid::new(*show.stage(), GridSpec::default()).unwrap();
     let body = Body::default();
     let (a, b) = showguard_sim::scenario::performance_window(&show, 15.0).unwrap();
-    let t0 = a + (b - a) * (1 + seed as u32 % 7) / 9;
+    let t0 = a + (b - a) * (1 + seed as u32 % 7) / 9 + later;
     let visible: Vec<&showguard_shared::show::Drone> = show.drones().iter().filter(|d| !d.hidden).collect();
     // Around a drone high in the formation, so that the falls cross it.
     let mut high: Vec<&&showguard_shared::show::Drone> = visible.iter().collect();
@@ -200,6 +206,55 @@ fn rrt_dag_plans_are_valid_collision_free_and_parked() {
                 }
             }
         }
+    }
+}
+
+/// A cascade as the planner stage sees it: the first detection (part of the cluster) is
+/// planned against the show; one second later the whole cluster is planned against the
+/// formation as the first plan commanded it, the parked drones in the way moved again.
+/// Every mover of both plans is placed, and the whole formation (both plans, the drones
+/// still flying their show) is collision-free.
+#[test]
+fn a_later_detection_is_planned_over_the_earlier_plan() {
+    for seed in 1..=8 {
+        let first = incident(150, 4, seed);
+        let second = incident_at(150, 9, seed, 10);
+        let (grid, body) = (&second.grid, &second.body);
+        let out1 = planner()
+            .plan(&first.show, grid, body, &first.fusion, &first.failed, seed)
+            .unwrap();
+        assert!(
+            out1.valid(),
+            "seed {seed}: first plan unplaced {:?}",
+            out1.unplaced
+        );
+        let mut commanded = Commanded::new();
+        commanded.record(By::Planner, &out1.plan);
+        let mut failed = second.failed.clone();
+        failed.extend(first.failed.iter().filter(|d| !second.failed.contains(d)));
+        let now = commanded.show(&second.show).unwrap();
+        let (t0, t_end) = (second.fusion.t0, second.fusion.t_end);
+        let held = commanded.held_in_the_way(&now, grid, body, &failed, t0, t_end);
+        let out2 = planner()
+            .plan_with(&now, grid, body, &second.fusion, &failed, &held, seed)
+            .unwrap();
+        eprintln!(
+            "seed {seed}: first {} movers, then {} movers ({} held in the way)",
+            out1.movers.len(),
+            out2.movers.len(),
+            held.len()
+        );
+        assert!(
+            out2.unplaced.is_empty(),
+            "seed {seed}: unplaced {:?}",
+            out2.unplaced
+        );
+        assert_eq!(out2.collision, Ok(()), "seed {seed}");
+        commanded.record(By::Planner, &out2.plan);
+        let whole = commanded.planner_formation(&failed, t_end).unwrap();
+        let end = whole.plans.iter().map(|p| p.trajectory.end_step()).max().unwrap();
+        let check = formation_with_show(&now, &whole, t0, end, &failed).check_collision_free(grid, body);
+        assert_eq!(check, Ok(()), "seed {seed}: the whole formation collides");
     }
 }
 
