@@ -76,6 +76,10 @@ pub enum EvalCmd {
         /// Comma-separated strategies (default: all seven).
         #[arg(long, value_delimiter = ',')]
         strategies: Option<Vec<String>>,
+        /// Scenarios flown side by side (default: the cores; the results do not depend on
+        /// it, the planning times do; use 1 for clean timings).
+        #[arg(long)]
+        jobs: Option<usize>,
         /// Directory for results.csv, strategies.md and strategies.png.
         #[arg(long, default_value = "strategies-eval")]
         out: PathBuf,
@@ -114,6 +118,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
             strategies,
             recovery,
             replan_interval,
+            jobs,
             out,
             format,
         } => {
@@ -141,6 +146,9 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
                 seed,
                 layouts: if cluster { Layouts::Clustered } else { layouts },
                 replan_interval,
+                jobs: jobs
+                    .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+                    .max(1),
                 strategies: strategies.unwrap_or_else(|| {
                     showguard_supervisor::strategies::NAMES
                         .iter()

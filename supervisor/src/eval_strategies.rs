@@ -71,6 +71,9 @@ pub struct RunParams {
     pub strategies: Vec<String>,
     /// Minimum time between two calls of a strategy, s.
     pub replan_interval: f64,
+    /// Scenarios flown side by side (each worker has its own strategies; the report does
+    /// not depend on it, the timings do: workers share the cores).
+    pub jobs: usize,
 }
 
 /// Per strategy, summed over the scenarios. JSON keys (stable): `strategy`, `scenarios`,
@@ -235,34 +238,68 @@ pub fn run(
         return Err(EvalError::Args("--scenarios must be at least 1".into()));
     }
     let params = StrategyParams::from_config(cfg);
-    let mut built = run
-        .strategies
-        .iter()
-        .map(|n| strategies::build(n, &params))
-        .collect::<Result<Vec<_>, _>>()?;
     let eval = EvalConfig {
         grid: cfg.grid,
         body: cfg.drone,
         replan_interval: run.replan_interval,
         ..EvalConfig::default()
     };
-    let mut rows = Vec::new();
-    for k in 0..run.scenarios {
-        let (sc, layout) = scenario(&show, run, k)?;
-        for s in built.iter_mut() {
-            progress.set_message(format!("scenario {k}: {}", s.name()));
-            let outcome = evaluate::<std::io::Sink>(&sc, s.as_mut(), &eval, None)?;
-            rows.push(Row {
-                scenario: k,
-                seed: sc.seed,
-                layout,
-                fallen: sc.failures.len(),
-                outcome,
-            });
-            progress.inc(1);
+    let jobs = run.jobs.clamp(1, run.scenarios);
+    // Each worker takes the next scenario and flies it with every strategy; rows are put
+    // back in (scenario, strategy) order, so the report is the same for any `jobs`.
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let worker = || -> Result<Vec<(usize, usize, Row)>, EvalError> {
+        let mut built = run
+            .strategies
+            .iter()
+            .map(|n| strategies::build(n, &params))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut rows = Vec::new();
+        loop {
+            let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            if k >= run.scenarios {
+                return Ok(rows);
+            }
+            let (sc, layout) = scenario(&show, run, k)?;
+            for (i, s) in built.iter_mut().enumerate() {
+                progress.set_message(format!("scenario {k}: {}", s.name()));
+                let outcome = evaluate::<std::io::Sink>(&sc, s.as_mut(), &eval, None)?;
+                rows.push((
+                    k,
+                    i,
+                    Row {
+                        scenario: k,
+                        seed: sc.seed,
+                        layout,
+                        fallen: sc.failures.len(),
+                        outcome,
+                    },
+                ));
+                progress.inc(1);
+            }
         }
+    };
+    let parts = crossbeam::thread::scope(|scope| {
+        let handles: Vec<_> = (0..jobs).map(|_| scope.spawn(|_| worker())).collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .map_err(|_| EvalError::Args("an evaluation worker panicked".into()))
+            })
+            .collect::<Vec<_>>()
+    })
+    .map_err(|_| EvalError::Args("an evaluation worker panicked".into()))?;
+    let mut rows = Vec::new();
+    for part in parts {
+        rows.extend(part??);
     }
-    Ok(summarize(&show, run, rows))
+    rows.sort_by_key(|(k, i, _)| (*k, *i));
+    Ok(summarize(
+        &show,
+        run,
+        rows.into_iter().map(|(_, _, r)| r).collect(),
+    ))
 }
 
 fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {

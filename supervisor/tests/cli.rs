@@ -291,7 +291,7 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
         "--format",
         "json",
     ];
-    let o = showguard(&args);
+    let o = showguard(&[&args[..], &["--jobs", "3"]].concat());
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
     let rows = v["strategies"].as_array().expect("strategies");
@@ -351,13 +351,41 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
         1 + 3 * 7,
         "one row per scenario and strategy"
     );
-    // The seed fully determines the scenarios and the realized outcomes.
-    let again = showguard(&args);
+    // The seed fully determines the scenarios and the realized outcomes, whether the
+    // scenarios are flown side by side (above) or one after the other.
+    let again = showguard(&[&args[..], &["--jobs", "1"]].concat());
+    assert!(again.status.success(), "{}", stderr(&again));
     let w: serde_json::Value = serde_json::from_str(&stdout(&again)).expect("json");
     for (a, b) in rows.iter().zip(w["strategies"].as_array().unwrap()) {
-        assert_eq!(a["secondary_hits"], b["secondary_hits"], "{}", a["strategy"]);
-        assert_eq!(a["cascades"], b["cascades"], "{}", a["strategy"]);
+        for key in [
+            "secondary_hits",
+            "cascades",
+            "conflicts",
+            "valid_rate",
+            "collision_free_rate",
+        ] {
+            assert_eq!(a[key], b[key], "{} {key}", a["strategy"]);
+        }
     }
+    let timing_free = |csv: &str| -> Vec<String> {
+        // Drop plan_ms_max (column 15), the only column that depends on the machine.
+        csv.lines()
+            .map(|l| {
+                l.split(',')
+                    .enumerate()
+                    .filter(|(i, _)| *i != 15)
+                    .map(|(_, c)| c)
+                    .collect::<Vec<_>>()
+                    .join(",")
+            })
+            .collect()
+    };
+    let csv1 = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    assert_eq!(
+        timing_free(&csv),
+        timing_free(&csv1),
+        "results.csv depends on --jobs"
+    );
 }
 
 #[test]
