@@ -21,7 +21,8 @@
 //!   ([`showguard_planner::reservation::Reservations`]) holding the drones that keep
 //!   flying, the hidden drones that stay idle, the transits already fixed and the slot
 //!   trajectories still to be joined. A conflicting transit is re-timed (a later
-//!   rendezvous on the same slot), then detoured through a waypoint; when nothing fits,
+//!   rendezvous on the same slot), then detoured through a waypoint, then (a drone at
+//!   rest) flown after a wait for the way to clear; when nothing fits,
 //!   the pair is forbidden and the vacancy is assigned again in the next round. The final
 //!   plan is verified once more; an assignment still in conflict is dropped, so the
 //!   reported plan is collision-free ([`RecoveryPlan::collision`] says so).
@@ -52,6 +53,7 @@ use showguard_shared::grid::{Grid, Tile};
 use showguard_shared::plan::{DronePlan, FormationPlan, PlanConflict};
 use showguard_shared::show::{DroneId, Show};
 use std::collections::HashSet;
+use std::sync::atomic::{AtomicBool, Ordering};
 use transit::{Leg, Transit, assemble};
 
 /// Errors of recovery planning.
@@ -74,6 +76,12 @@ pub enum RecoveryError {
         /// End of the incident.
         t_end: u32,
     },
+    /// A merge was cancelled (only the speculative greedy merge is).
+    #[error("the recovery merge was cancelled")]
+    Cancelled,
+    /// A planning thread panicked.
+    #[error("a recovery planning thread panicked")]
+    Worker,
     /// The bench's show or grid cannot be built.
     #[error("bench setup: {0}")]
     Setup(String),
@@ -526,25 +534,42 @@ fn first_conflict(
 /// Plans the recovery of `input` with `params`.
 ///
 /// With [`Assigner::Bottleneck`], when the merge had to delay arrivals past the
-/// assignment's bottleneck (transits re-timed around other drones), the greedy assignment
-/// is merged as well and the better plan is kept (more vacancies filled, then the earlier
-/// full recovery); [`RecoveryMetrics::greedy_fallback`] tells which.
+/// assignment's bottleneck (transits re-timed around other drones), the greedy assignment's
+/// merge is the fallback and the better plan is kept (more vacancies filled, then the
+/// earlier full recovery); [`RecoveryMetrics::greedy_fallback`] tells which. The greedy
+/// merge runs on a second thread beside the bottleneck one and is cancelled when it is not
+/// needed, so the fallback costs no wall time on two cores.
 pub fn plan_recovery(
     input: &RecoveryInput<'_>,
     params: &RecoveryParams,
 ) -> Result<RecoveryPlan, RecoveryError> {
-    let plan = plan_with(input, params)?;
+    let prep = prepare(input, params)?;
+    if params.assigner != Assigner::Bottleneck {
+        let never = AtomicBool::new(false);
+        return merge_with(input, params, &prep, params.assigner, &never)?.ok_or(RecoveryError::Cancelled);
+    }
+    // The greedy merge runs on the other core while the bottleneck one does, and is
+    // cancelled as soon as the bottleneck plan turns out not to need it.
+    let cancel = AtomicBool::new(false);
+    let never = AtomicBool::new(false);
+    let (plan, greedy) = std::thread::scope(|s| {
+        let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &cancel));
+        let plan = merge_with(input, params, &prep, Assigner::Bottleneck, &never);
+        let needed =
+            matches!(&plan, Ok(Some(p)) if p.metrics.recovery_s > p.metrics.assigned_recovery_s + 1e-9);
+        if !needed {
+            cancel.store(true, Ordering::Relaxed);
+        }
+        (plan, greedy.join())
+    });
+    let plan = plan?.ok_or(RecoveryError::Cancelled)?;
     let m = &plan.metrics;
-    if params.assigner != Assigner::Bottleneck || m.recovery_s <= m.assigned_recovery_s + 1e-9 {
+    if m.recovery_s <= m.assigned_recovery_s + 1e-9 {
         return Ok(plan);
     }
-    let greedy = plan_with(
-        input,
-        &RecoveryParams {
-            assigner: Assigner::Greedy,
-            ..*params
-        },
-    )?;
+    let Some(greedy) = greedy.map_err(|_| RecoveryError::Worker)?? else {
+        return Ok(plan);
+    };
     let better = greedy.collision.is_ok()
         && (greedy.metrics.filled > m.filled
             || (greedy.metrics.filled == m.filled && greedy.metrics.recovery_s < m.recovery_s - 1e-9));
@@ -564,13 +589,23 @@ pub fn plan_recovery(
     Ok(out)
 }
 
-/// [`plan_recovery`] with one assigner, no fallback.
-fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<RecoveryPlan, RecoveryError> {
+/// What every assigner's merge starts from: the vacancies' slots, every (vacancy, hidden
+/// drone) leg, the parked drones' idle plans and the cost table.
+struct Prepared<'a> {
+    slots: Vec<&'a Trajectory>,
+    legs: Vec<Vec<Leg<'a>>>,
+    idles: Vec<Trajectory>,
+    idle_conflict: Vec<Option<PlanConflict>>,
+    table: CostTable,
+}
+
+/// Checks the input and builds what both assigners share.
+fn prepare<'a>(input: &RecoveryInput<'a>, params: &RecoveryParams) -> Result<Prepared<'a>, RecoveryError> {
     check_input(input)?;
     let show = input.show;
     let dt = show.dt();
     let start = input.start;
-    let slots: Vec<&Trajectory> = input
+    let slots: Vec<&'a Trajectory> = input
         .vacancies
         .iter()
         .map(|&id| {
@@ -580,10 +615,9 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
         })
         .collect::<Result<_, _>>()?;
     let max_transit = (params.max_transit_s.max(0.0) / dt).round() as u32;
-    let retime = (params.retime_s.max(0.0) / dt).round() as u32;
-    let legs: Vec<Vec<Leg<'_>>> = slots
+    let legs: Vec<Vec<Leg<'a>>> = slots
         .iter()
-        .map(|slot| {
+        .map(|&slot| {
             input
                 .hidden
                 .iter()
@@ -602,11 +636,39 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
         ms = clock.elapsed().as_secs_f64() * 1e3,
         "idle plans of the parked drones"
     );
-    let mut table = cost_table(input, &legs, start.saturating_add(max_transit));
+    let table = cost_table(input, &legs, start.saturating_add(max_transit));
     tracing::debug!(ms = clock.elapsed().as_secs_f64() * 1e3, "cost table");
+    Ok(Prepared {
+        slots,
+        legs,
+        idles,
+        idle_conflict,
+        table,
+    })
+}
+
+/// Assigns with `assigner` and merges the transits; `None` when `cancel` was set.
+fn merge_with(
+    input: &RecoveryInput<'_>,
+    params: &RecoveryParams,
+    prep: &Prepared<'_>,
+    assigner: Assigner,
+    cancel: &AtomicBool,
+) -> Result<Option<RecoveryPlan>, RecoveryError> {
+    let start = input.start;
+    let retime = (params.retime_s.max(0.0) / input.show.dt()).round() as u32;
+    let Prepared {
+        slots,
+        legs,
+        idles,
+        idle_conflict,
+        table,
+    } = prep;
+    let mut table = table.clone();
+    let clock = std::time::Instant::now();
     let (rows, cols) = (table.rows, table.cols);
     let distance = |r: usize, c: usize| (input.hidden[c].p - slots[r].at_clamped(start)).norm();
-    let assign = |t: &CostTable| match params.assigner {
+    let assign = |t: &CostTable| match assigner {
         Assigner::Bottleneck => assign::bottleneck(t),
         Assigner::Greedy => assign::greedy(t, distance),
         Assigner::Off => Vec::new(),
@@ -715,6 +777,9 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
         order.sort_by(|a, b| b.2.cmp(&a.2).then(a.0.cmp(&b.0)));
         let mut failed = 0usize;
         for (r, c, earliest) in order {
+            if cancel.load(Ordering::Relaxed) {
+                return Ok(None);
+            }
             let me = input.hidden[c].id;
             let tables = [&idle, &fixed, &pending, keep];
             let found = merge_one(
@@ -759,7 +824,7 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
     // Final check; an assignment still in conflict (with a drone that fell back to idle)
     // is dropped and its drone goes idle, until none is left in conflict.
     let keep = keep_table;
-    let mut collision = verify(input, &idles, &accepted, keep.as_ref());
+    let mut collision = verify(input, idles, &accepted, keep.as_ref());
     while let Err((conflict, culprit)) = &collision {
         let Some(i) = culprit.and_then(|d| accepted.iter().position(|a| input.hidden[a.col].id == d)) else {
             tracing::warn!("recovery formation not collision-free: {conflict}");
@@ -767,7 +832,7 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
         };
         let a = accepted.remove(i);
         tracing::debug!(slot = %input.vacancies[a.row], "assignment dropped in the final check: {conflict}");
-        collision = verify(input, &idles, &accepted, keep.as_ref());
+        collision = verify(input, idles, &accepted, keep.as_ref());
     }
     let taken: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
     let inherited = collision.clone().unwrap_or_default();
@@ -793,7 +858,7 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
     let idle_moves: Vec<DronePlan> = input
         .hidden
         .iter()
-        .zip(&idles)
+        .zip(idles.iter())
         .enumerate()
         .filter(|(c, (h, idle))| !taken.contains(c) && h.idle != **idle)
         .map(|(_, (h, idle))| DronePlan {
@@ -801,10 +866,10 @@ fn plan_with(input: &RecoveryInput<'_>, params: &RecoveryParams) -> Result<Recov
             trajectory: idle.clone(),
         })
         .collect();
-    let mut plan = finish(input, params.assigner, accepted, first, rounds, collision);
+    let mut plan = finish(input, assigner, accepted, first, rounds, collision);
     plan.idle_moves = idle_moves;
     plan.inherited = inherited;
-    Ok(plan)
+    Ok(Some(plan))
 }
 
 /// Rejects inputs the planner cannot work with.
@@ -947,8 +1012,38 @@ fn merge_one(
             }
         }
     }
+    // A drone at rest whose every way out meets someone passing by waits for them to pass:
+    // it hovers for a while, then flies the direct transit (at the earliest rendezvous
+    // that wait allows, and within the re-timing budget after it).
+    if leg.v.norm() <= REST_SPEED {
+        for wait in DEPARTURE_WAITS {
+            let late = Leg {
+                start: start + wait,
+                ..*leg
+            };
+            let first = earliest + wait;
+            let latest = (last + wait).min(slot.end_step());
+            for r in [first, first + (latest.saturating_sub(first)) / 2, latest] {
+                if r > latest {
+                    continue;
+                }
+                if let Some(tr) = late.direct(r, dt, lim, input.grid)
+                    && let Some(found) = try_transit(r, Transit::after_hold(leg.p, f64::from(wait) * dt, tr))?
+                {
+                    return Ok(Some(found));
+                }
+            }
+        }
+    }
     Ok(None)
 }
+
+/// A hidden drone slower than this (m/s) can hover where it is before it leaves.
+const REST_SPEED: f64 = 0.05;
+
+/// The waits (steps) a drone at rest tries before it leaves, when leaving at once meets
+/// someone.
+const DEPARTURE_WAITS: [u32; 3] = [5, 10, 20];
 
 /// The idle plan of every hidden drone: its own, except for a parked drone whose
 /// hovering would meet a show trajectory (of the drones that keep flying, the idle spares

@@ -139,6 +139,21 @@ impl Transit {
         self.pieces.last().map_or_else(Point3::origin, |h| h.q)
     }
 
+    /// `then`, flown after hovering at `p` for `hold` s (a drone at rest waiting for the
+    /// way to clear before it leaves).
+    pub fn after_hold(p: Point3<f64>, hold: f64, then: Transit) -> Transit {
+        let rest = Hermite {
+            p,
+            v: Vector3::zeros(),
+            q: p,
+            u: Vector3::zeros(),
+            t: hold,
+        };
+        Transit {
+            pieces: std::iter::once(rest).chain(then.pieces).collect(),
+        }
+    }
+
     /// Arc length, m.
     pub fn length(&self) -> f64 {
         self.pieces.iter().map(Hermite::length).sum()
@@ -302,6 +317,30 @@ mod tests {
             GridSpec::default(),
         )
         .unwrap()
+    }
+
+    #[test]
+    fn a_transit_after_a_hold_hovers_then_flies_the_transit() {
+        let p = Point3::new(1.0, 2.0, 10.0);
+        let go = Transit {
+            pieces: vec![Hermite {
+                p,
+                v: Vector3::zeros(),
+                q: Point3::new(5.0, 2.0, 10.0),
+                u: Vector3::zeros(),
+                t: 4.0,
+            }],
+        };
+        let late = Transit::after_hold(p, 1.5, go.clone());
+        assert!((late.duration() - 5.5).abs() < 1e-12);
+        assert!((late.length() - go.length()).abs() < 1e-12);
+        for s in [0.0, 0.7, 1.5] {
+            assert!((late.at(s) - p).norm() < 1e-12, "moved at {s} s");
+        }
+        for s in [0.5, 2.0, 4.0] {
+            assert!((late.at(1.5 + s) - go.at(s)).norm() < 1e-12);
+        }
+        assert!(late.within(&MotionLimits::default(), &grid()));
     }
 
     #[test]
