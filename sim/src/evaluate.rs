@@ -139,8 +139,8 @@ impl Default for EvalConfig {
 /// What happened in one scenario.
 ///
 /// JSON keys (stable): `strategy`, `drones`, `scheduled_failures`, `detected`,
-/// `secondary_hits`, `cascade_failures`, `active_conflicts`, `down`, `planned_drones`,
-/// `parked`, `plan_collision_free`, `plan_valid`, `compute_time_s`, `t_first_onset_s`,
+/// `secondary_hits`, `hits_undetected`, `hits_on_planned`, `cascade_failures`,
+/// `active_conflicts`, `down`, `planned_drones`, `parked`, `plan_collision_free`, `plan_valid`, `compute_time_s`, `t_first_onset_s`,
 /// `t_last_down_s`, `t_end_s`, `responses`, `response_ms`, `expected_hits`, `path_m`,
 /// `vacancies`, `refilled`, `hidden`, `recovery_collision_free`, `recovery_s`, `hits`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -155,6 +155,13 @@ pub struct Outcome {
     pub detected: usize,
     /// Contacts of a failed drone's body with an active drone's.
     pub secondary_hits: usize,
+    /// Of those, the ones by a failed drone the base station had not detected yet (no
+    /// strategy could have acted on it).
+    #[serde(default)]
+    pub hits_undetected: usize,
+    /// Of those, the ones on a drone flying a plan of the strategy at that moment.
+    #[serde(default)]
+    pub hits_on_planned: usize,
     /// Active drones knocked out by such contacts.
     pub cascade_failures: usize,
     /// Contacts between two active drones.
@@ -275,6 +282,8 @@ pub fn evaluate<W: Write>(
         scheduled_failures: scenario.failures.len(),
         detected: 0,
         secondary_hits: 0,
+        hits_undetected: 0,
+        hits_on_planned: 0,
         cascade_failures: 0,
         active_conflicts: 0,
         down: 0,
@@ -340,6 +349,13 @@ pub fn evaluate<W: Write>(
             .iter()
             .filter(|(_, c)| *c == FailureCause::Cascade)
             .count();
+        for h in &ev.secondary_hits {
+            if detected.binary_search(&h.a).is_err() {
+                out.hits_undetected += 1;
+            } else if commanded.contains_key(&h.b) {
+                out.hits_on_planned += 1;
+            }
+        }
         out.hits.extend(ev.secondary_hits);
         let (frame, newly) = telemetry.observe(&fleet);
         frames.push_back(frame);

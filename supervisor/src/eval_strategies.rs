@@ -77,7 +77,7 @@ pub struct RunParams {
 }
 
 /// Per strategy, summed over the scenarios. JSON keys (stable): `strategy`, `scenarios`,
-/// `secondary_hits`, `cascades`, `hits_vs_do_nothing`, `expected_hits`, `valid_rate`,
+/// `secondary_hits`, `hits_undetected`, `hits_on_planned`, `cascades`, `hits_vs_do_nothing`, `expected_hits`, `valid_rate`,
 /// `collision_free_rate`, `parked_rate`, `conflicts`, `mean_path_m`, `plan_ms_p50`, `plan_ms_p99`,
 /// `responses`, `vacancies_refilled_rate`, `vacancies_refilled_rate_qualifying`,
 /// `qualifying_scenarios`, `recovery_collision_free_rate`, `recovery_s_p50`,
@@ -90,6 +90,11 @@ pub struct StrategySummary {
     pub scenarios: usize,
     /// Realized secondary hits (a failed drone's body touching an active drone's).
     pub secondary_hits: usize,
+    /// Of the secondary hits, those by a failed drone not detected yet (out of any
+    /// strategy's reach).
+    pub hits_undetected: usize,
+    /// Of the secondary hits, those on a drone flying one of the strategy's plans.
+    pub hits_on_planned: usize,
     /// Active drones knocked out by secondary hits.
     pub cascades: usize,
     /// Secondary hits over do-nothing's (`None` without a do-nothing run or hits).
@@ -332,6 +337,8 @@ fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {
                 strategy: name.clone(),
                 scenarios: mine.len(),
                 secondary_hits: mine.iter().map(|o| o.secondary_hits).sum(),
+                hits_undetected: mine.iter().map(|o| o.hits_undetected).sum(),
+                hits_on_planned: mine.iter().map(|o| o.hits_on_planned).sum(),
                 cascades: mine.iter().map(|o| o.cascade_failures).sum(),
                 hits_vs_do_nothing: None,
                 expected_hits: (!expected.is_empty()).then(|| expected.iter().sum()),
@@ -414,17 +421,19 @@ impl Report {
             self.scenarios, self.drones, self.fallen[0], self.fallen[1], self.layouts, self.seed
         );
         s.push_str(
-            "| strategy | secondary hits | vs do-nothing | cascades | expected hits | valid | parked | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max |\n\
-             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+            "| strategy | secondary hits | vs do-nothing | by undetected drones | on planned drones | cascades | expected hits | valid | parked | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for r in &self.strategies {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} |",
                 r.strategy,
                 r.secondary_hits,
                 r.hits_vs_do_nothing
                     .map_or_else(|| "—".into(), |x| format!("{:.1} %", 100.0 * x)),
+                r.hits_undetected,
+                r.hits_on_planned,
                 r.cascades,
                 opt(r.expected_hits, 1),
                 opt(r.valid_rate, 3),
@@ -464,7 +473,7 @@ impl Report {
     /// `results.csv`: one row per scenario and strategy.
     pub fn csv(&self) -> String {
         let mut s = String::from(
-            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m,vacancies,refilled,hidden,recovery_collision_free,recovery_s\n",
+            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,hits_undetected,hits_on_planned,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m,vacancies,refilled,hidden,recovery_collision_free,recovery_s\n",
         );
         let b = |v: Option<bool>| v.map_or(String::new(), |x| x.to_string());
         for r in &self.rows {
@@ -473,7 +482,7 @@ impl Report {
             let path = (!o.path_m.is_empty()).then(|| o.path_m.iter().sum::<f64>() / o.path_m.len() as f64);
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
                 r.scenario,
                 r.seed,
                 match r.layout {
@@ -484,6 +493,8 @@ impl Report {
                 o.strategy,
                 o.detected,
                 o.secondary_hits,
+                o.hits_undetected,
+                o.hits_on_planned,
                 o.cascade_failures,
                 o.active_conflicts,
                 o.down,

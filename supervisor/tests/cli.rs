@@ -328,7 +328,15 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
         }
         assert_eq!(r["scenarios"], 3);
     }
+    for r in rows {
+        let n = |k: &str| r[k].as_u64().unwrap();
+        assert!(
+            n("hits_undetected") + n("hits_on_planned") <= n("secondary_hits"),
+            "the hit split exceeds the hits: {r}"
+        );
+    }
     let get = |name: &str| rows.iter().find(|r| r["strategy"] == name).unwrap();
+    assert_eq!(get("do-nothing")["hits_on_planned"], 0, "do-nothing plans nobody");
     let hits = |name: &str| get(name)["secondary_hits"].as_u64().unwrap();
     assert!(
         hits("do-nothing") > 0,
@@ -368,12 +376,12 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
         }
     }
     let timing_free = |csv: &str| -> Vec<String> {
-        // Drop plan_ms_max (column 15), the only column that depends on the machine.
+        // Drop plan_ms_max (column 17), the only column that depends on the machine.
         csv.lines()
             .map(|l| {
                 l.split(',')
                     .enumerate()
-                    .filter(|(i, _)| *i != 15)
+                    .filter(|(i, _)| *i != 17)
                     .map(|(_, c)| c)
                     .collect::<Vec<_>>()
                     .join(",")
