@@ -201,6 +201,10 @@ pub struct PlannerConfig {
     pub threads: usize,
     /// Weight α of each drone in the score `Σ α Psafe`.
     pub alpha: f64,
+    /// A parking spot must stay clear of the drones that keep flying for this long after
+    /// `t_end` too, s: the show goes on around parked drones, and the recovery needs time
+    /// before it can move one.
+    pub hold_margin_s: f64,
 }
 
 impl Default for PlannerConfig {
@@ -212,6 +216,7 @@ impl Default for PlannerConfig {
             max_attempts: 3,
             threads: 2,
             alpha: 1.0,
+            hold_margin_s: 5.0,
         }
     }
 }
@@ -541,6 +546,13 @@ impl Config {
                 "planner.alpha",
                 pl.alpha.to_string(),
                 "must be a positive number",
+            ));
+        }
+        if !(pl.hold_margin_s.is_finite() && (0.0..=600.0).contains(&pl.hold_margin_s)) {
+            return Err(planner_bad(
+                "planner.hold_margin_s",
+                pl.hold_margin_s.to_string(),
+                "must be between 0 and 600 seconds",
             ));
         }
         let rc = &self.recovery;

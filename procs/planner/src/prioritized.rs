@@ -49,6 +49,9 @@ pub struct RrtDagPlanner {
     pub batch: usize,
     /// Weight α of every drone in the score `Σ α Psafe`.
     pub alpha: f64,
+    /// How long after the deadline a parking spot must stay clear of the drones that keep
+    /// flying, s.
+    pub hold_margin_s: f64,
 }
 
 impl Default for RrtDagPlanner {
@@ -60,6 +63,7 @@ impl Default for RrtDagPlanner {
             threads: 2,
             batch: 2,
             alpha: 1.0,
+            hold_margin_s: 5.0,
         }
     }
 }
@@ -90,6 +94,7 @@ impl RrtDagPlanner {
             max_attempts: pc.max_attempts,
             threads: pc.threads,
             alpha: pc.alpha,
+            hold_margin_s: pc.hold_margin_s,
             ..Self::default()
         }
     }
@@ -132,13 +137,15 @@ impl RrtDagPlanner {
         let risk = RiskField::new(grid, body, &fusion.combined);
         let m = self.dag.action_steps.max(1);
         let park_by = fusion.t_end.max(fusion.t0 + 2 * m);
-        // The drones that keep flying, over the whole planning window.
+        let hold_until = park_by + (self.hold_margin_s.max(0.0) / grid.spec().dt).round() as u32;
+        // The drones that keep flying, over the whole planning window and the hold margin
+        // after it.
         let mut base = Reservations::with_wire_margin(grid, body);
         for d in show.drones() {
             if failed.contains(&d.id) || movers.iter().any(|(id, _)| *id == d.id) {
                 continue;
             }
-            base.reserve(d.id, &d.trajectory, fusion.t0, park_by);
+            base.reserve(d.id, &d.trajectory, fusion.t0, hold_until);
         }
         base.seal();
         // Priority: the risk each mover runs if nothing is done.
@@ -182,6 +189,7 @@ impl RrtDagPlanner {
                 reserved: &tables,
                 t0: fusion.t0,
                 park_by,
+                hold_until,
             };
             let take = batch.min(pending.len());
             let results = self.plan_round(show, &scene, &pending[..take], dt, seed)?;
@@ -229,7 +237,7 @@ impl RrtDagPlanner {
                             }
                             for &u in &unplaced {
                                 if let Some(du) = show.drone(u) {
-                                    fixed.reserve(u, &du.trajectory, fusion.t0, park_by);
+                                    fixed.reserve(u, &du.trajectory, fusion.t0, hold_until);
                                 }
                             }
                             fixed.seal();

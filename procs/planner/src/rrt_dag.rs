@@ -87,8 +87,11 @@ pub struct Scene<'a> {
     pub reserved: &'a [&'a Reservations],
     /// First step (the incident's `t0`).
     pub t0: u32,
-    /// Movers must be parked by this step and hover there until it.
+    /// Movers must be parked by this step.
     pub park_by: u32,
+    /// A parked drone must be free to hover until this step (≥ `park_by`): the drones
+    /// that keep flying go on around it after the deadline.
+    pub hold_until: u32,
 }
 
 /// Weight of a certain tile (`Pr = 1`): far above any path through uncertain tiles only (a
@@ -225,7 +228,7 @@ impl Scene<'_> {
                 .reserved
                 .iter()
                 .all(|r| r.spacing_ok(p, self.limits.parking_spacing))
-            && (step..=self.park_by).all(|s| !self.conflicts(me, s, p, p))
+            && (step..=self.hold_until.max(self.park_by)).all(|s| !self.conflicts(me, s, p, p))
     }
 
     /// Parking cells near `start` (cell centres, nearest first), at most `n`.

@@ -139,6 +139,17 @@ fn full_check(inc: &Incident, out: &PlanOutcome) -> Result<(), showguard_shared:
         .check_collision_free(&inc.grid, &inc.body)
 }
 
+/// `t` holding its last point until `until`.
+fn held_until(t: &showguard_shared::Trajectory, until: u32) -> showguard_shared::Trajectory {
+    let mut pts = t.points().to_vec();
+    let last = *pts.last().unwrap();
+    pts.extend(std::iter::repeat_n(
+        last,
+        until.saturating_sub(t.end_step()) as usize,
+    ));
+    showguard_shared::Trajectory::new(t.start_step(), pts).unwrap()
+}
+
 #[test]
 fn rrt_dag_plans_are_valid_collision_free_and_parked() {
     for seed in 1..=6 {
@@ -169,6 +180,27 @@ fn rrt_dag_plans_are_valid_collision_free_and_parked() {
             "seed {seed}: the independent check disagrees"
         );
         assert!(out.valid());
+        // The parked drones stay clear of the drones that keep flying for the hold margin
+        // after the deadline too (the show goes on around them until recovery moves them).
+        let margin = (planner().hold_margin_s / inc.grid.spec().dt).round() as u32;
+        let until = inc.fusion.t_end + margin;
+        let held = FormationPlan {
+            plans: out
+                .plan
+                .plans
+                .iter()
+                .map(|p| DronePlan {
+                    drone: p.drone,
+                    trajectory: held_until(&p.trajectory, until),
+                })
+                .collect(),
+        };
+        assert_eq!(
+            formation_with_show(&inc.show, &held, inc.fusion.t0, until, &inc.failed)
+                .check_collision_free(&inc.grid, &inc.body),
+            Ok(()),
+            "seed {seed}: a parked drone meets the show within the hold margin"
+        );
         let risk = RiskField::new(&inc.grid, &inc.body, &inc.fusion.combined);
         for p in &out.plan.plans {
             let t = &p.trajectory;
