@@ -387,9 +387,14 @@ impl Strategy for PipelineStrategy {
         let (plan, hit, movers, unplaced) = match self.motion {
             Motion::RrtDag | Motion::StraightLine => {
                 let out = if self.motion == Motion::RrtDag {
-                    let held = self
-                        .commanded
-                        .held_in_the_way(&show, grid, body, failed, t0, fusion.t_end);
+                    let held = self.commanded.held_in_the_way(
+                        &show,
+                        grid,
+                        body,
+                        failed,
+                        t0,
+                        self.params.rrt.hold_until(&fusion, grid.spec().dt),
+                    );
                     self.params
                         .rrt
                         .plan_with(&show, grid, body, &fusion, failed, &held, seed)?

@@ -116,7 +116,8 @@ impl Commanded {
     }
 
     /// Drones the planner commanded earlier whose commanded path (their plan, then its
-    /// last point held) meets another drone's between `t0` and `t_end` on `commanded` (the
+    /// last point held) meets another drone's between `t0` and `t_end` (the planners pass
+    /// the new incident's hold limit, [`crate::prioritized::RrtDagPlanner::hold_until`]) on `commanded` (the
     /// [`show`](Self::show)): an earlier plan was checked only until its own `t_end`, and
     /// the formation around it changed since, so a new plan must move them too (it checks
     /// only its movers against the rest).

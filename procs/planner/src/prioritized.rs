@@ -99,6 +99,14 @@ impl RrtDagPlanner {
         }
     }
 
+    /// The step until which a parked drone must be free to hover: the incident's deadline
+    /// (at least two actions after `t0`) plus the hold margin. Drones parked by earlier
+    /// plans are held to it too ([`crate::commanded::Commanded::held_in_the_way`]).
+    pub fn hold_until(&self, fusion: &Fusion, dt: f64) -> u32 {
+        let m = self.dag.action_steps.max(1);
+        fusion.t_end.max(fusion.t0 + 2 * m) + (self.hold_margin_s.max(0.0) / dt).round() as u32
+    }
+
     /// Plans every mover of an incident; `seed` fixes the random DAGs.
     pub fn plan(
         &self,
@@ -137,7 +145,7 @@ impl RrtDagPlanner {
         let risk = RiskField::new(grid, body, &fusion.combined);
         let m = self.dag.action_steps.max(1);
         let park_by = fusion.t_end.max(fusion.t0 + 2 * m);
-        let hold_until = park_by + (self.hold_margin_s.max(0.0) / grid.spec().dt).round() as u32;
+        let hold_until = self.hold_until(fusion, grid.spec().dt);
         // The drones that keep flying, over the whole planning window and the hold margin
         // after it.
         let mut base = Reservations::with_wire_margin(grid, body);

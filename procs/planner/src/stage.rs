@@ -142,7 +142,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                                     &cfg.drone,
                                     &failed,
                                     fusion.t0,
-                                    fusion.t_end,
+                                    rrt.hold_until(&fusion, grid.spec().dt),
                                 );
                                 held_n = held.len();
                                 held_at = started.elapsed();

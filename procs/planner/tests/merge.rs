@@ -266,7 +266,14 @@ fn a_later_detection_is_planned_over_the_earlier_plan() {
         failed.extend(first.failed.iter().filter(|d| !second.failed.contains(d)));
         let now = commanded.show(&second.show).unwrap();
         let (t0, t_end) = (second.fusion.t0, second.fusion.t_end);
-        let held = commanded.held_in_the_way(&now, grid, body, &failed, t0, t_end);
+        let held = commanded.held_in_the_way(
+            &now,
+            grid,
+            body,
+            &failed,
+            t0,
+            planner().hold_until(&second.fusion, grid.spec().dt),
+        );
         let out2 = planner()
             .plan_with(&now, grid, body, &second.fusion, &failed, &held, seed)
             .unwrap();
