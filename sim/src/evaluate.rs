@@ -350,11 +350,23 @@ pub fn evaluate<W: Write>(
             .filter(|(_, c)| *c == FailureCause::Cascade)
             .count();
         for h in &ev.secondary_hits {
-            if detected.binary_search(&h.a).is_err() {
+            let seen = detected.binary_search(&h.a).is_ok();
+            if !seen {
                 out.hits_undetected += 1;
             } else if commanded.contains_key(&h.b) {
                 out.hits_on_planned += 1;
             }
+            tracing::debug!(
+                strategy = strategy.name(),
+                step = fleet.step_index(),
+                failed = h.a.0,
+                hit = h.b.0,
+                detected = seen,
+                hit_on = commanded.get(&h.b).map_or("show".to_string(), |(t, _)| {
+                    format!("plan {}..{}", t.start_step(), t.end_step())
+                }),
+                "secondary hit"
+            );
         }
         out.hits.extend(ev.secondary_hits);
         let (frame, newly) = telemetry.observe(&fleet);
