@@ -154,6 +154,13 @@ impl RrtDagPlanner {
                 continue;
             }
             base.reserve(d.id, &d.trajectory, fusion.t0, hold_until);
+            // A drone that hovers from the deadline on (parked by an earlier plan, or a
+            // show drone holding still) gets the parking spacing like the new parkers: a
+            // drone parked just outside its tiles would be a contact away from it.
+            let at = d.trajectory.at_clamped(park_by);
+            if (park_by..=hold_until).all(|s| (d.trajectory.at_clamped(s) - at).norm() < 1e-6) {
+                base.park(d.id, at);
+            }
         }
         base.seal();
         // Priority: the risk each mover runs if nothing is done.

@@ -289,6 +289,26 @@ fn a_later_detection_is_planned_over_the_earlier_plan() {
             out2.unplaced
         );
         assert_eq!(out2.collision, Ok(()), "seed {seed}");
+        // The new parkers keep the parking spacing from the drones the first plan parked
+        // and the second left where they are.
+        let spacing = planner().limits.parking_spacing;
+        for p2 in &out2.plan.plans {
+            let e2 = p2.trajectory.at(p2.trajectory.end_step()).unwrap();
+            for p1 in
+                out1.plan.plans.iter().filter(|p| {
+                    !failed.contains(&p.drone) && !out2.plan.plans.iter().any(|q| q.drone == p.drone)
+                })
+            {
+                let e1 = p1.trajectory.at(p1.trajectory.end_step()).unwrap();
+                assert!(
+                    (e2 - e1).norm() >= spacing - 1e-9,
+                    "seed {seed}: {} parks {:.2} m from {}, parked earlier",
+                    p2.drone,
+                    (e2 - e1).norm(),
+                    p1.drone
+                );
+            }
+        }
         commanded.record(By::Planner, &out2.plan);
         let whole = commanded.planner_formation(&failed, t_end).unwrap();
         let end = whole.plans.iter().map(|p| p.trajectory.end_step()).max().unwrap();
