@@ -149,6 +149,7 @@ pub fn build(name: &str, params: &StrategyParams) -> Result<Box<dyn Strategy>, S
         seed: 0,
         occupancy: BTreeMap::new(),
         commanded: Commanded::new(),
+        took_over: BTreeMap::new(),
         last: None,
     }))
 }
@@ -176,6 +177,8 @@ pub struct PipelineStrategy {
     occupancy: BTreeMap<u32, Occupancy>,
     /// Plans already given, by drone.
     commanded: Commanded,
+    /// Slots taken over by the recoveries so far: hidden drone → slot.
+    took_over: BTreeMap<DroneId, DroneId>,
     last: Option<Decision>,
 }
 
@@ -330,6 +333,7 @@ impl Strategy for PipelineStrategy {
         self.seed = seed;
         self.occupancy.clear();
         self.commanded.clear();
+        self.took_over.clear();
         self.last = None;
     }
 
@@ -483,7 +487,7 @@ impl Strategy for PipelineStrategy {
             .filter(|&(d, by, _)| by == By::Planner && active(d))
             .map(|(d, _, t)| (d, t.at_clamped(now)))
             .collect();
-        let input = showguard_recovery::RecoveryInput::from_incident(
+        let mut input = showguard_recovery::RecoveryInput::from_incident(
             show,
             incident.grid,
             self.params.body,
@@ -493,6 +497,13 @@ impl Strategy for PipelineStrategy {
             incident.detected,
             &parked,
         )?;
+        // Drones an earlier recovery sent (into a slot, or down): they fly that plan, and a
+        // slot taken over by a drone still flying is not vacant again.
+        for (d, by, t) in self.commanded.iter() {
+            if by == By::Recovery && active(d) {
+                input = input.with_commanded(d, t, self.took_over.get(&d).copied());
+            }
+        }
         let plan = showguard_recovery::plan_recovery(&input, &self.params.recovery)?;
         if let Err(c) = &plan.collision {
             tracing::warn!(
@@ -503,6 +514,9 @@ impl Strategy for PipelineStrategy {
         }
         let formation = plan.formation();
         self.commanded.record(By::Recovery, &formation);
+        for a in &plan.assignments {
+            self.took_over.insert(a.hidden, a.slot);
+        }
         Ok(Some(Recovery {
             plan: formation,
             vacancies: input.vacancies.clone(),

@@ -139,6 +139,21 @@ pub struct RecoveryInput<'a> {
 }
 
 impl<'a> RecoveryInput<'a> {
+    /// `drone` flies `plan` (a slot it took over in an earlier recovery, or another
+    /// command): it is no longer hidden, keeps flying its plan, and `slot` (if given) is no
+    /// longer vacant.
+    pub fn with_commanded(mut self, drone: DroneId, plan: &Trajectory, slot: Option<DroneId>) -> Self {
+        if let Some(slot) = slot {
+            self.vacancies.retain(|s| *s != slot);
+        }
+        self.hidden.retain(|h| h.id != drone);
+        self.keep_flying.retain(|p| p.drone != drone);
+        if let Some(w) = plan.window(self.start.min(plan.end_step()), plan.end_step()) {
+            self.keep_flying.push(DronePlan { drone, trajectory: w });
+        }
+        self
+    }
+
     /// The input of an incident flown as planned: vacancies from `fallen` and `parked`,
     /// spares where the show has them at `start`, parked drones hovering at their parking
     /// point, every other visible drone that did not fall flying its show.
@@ -1408,6 +1423,39 @@ mod tests {
         .unwrap();
         assert_eq!(off.unfilled, fallen);
         assert_eq!(off.picture_at(&show, &input.vacancies, lit).len(), 58);
+        // A second recovery later (another drone fell): the slots taken over are not
+        // vacant again, their drones fly their plans and are avoided, not re-assigned.
+        let later = lit + 20;
+        let fallen2 = [DroneId(3), DroneId(10), DroneId(20)];
+        let mut again = RecoveryInput::from_incident(
+            &show,
+            &grid,
+            Body::default(),
+            MotionLimits::default(),
+            later,
+            later,
+            &fallen2,
+            &[],
+        )
+        .unwrap();
+        for a in &plan.assignments {
+            again = again.with_commanded(a.hidden, &a.trajectory, Some(a.slot));
+        }
+        assert_eq!(again.vacancies, vec![DroneId(20)]);
+        for a in &plan.assignments {
+            assert!(again.hidden.iter().all(|h| h.id != a.hidden));
+            let kept = again.keep_flying.iter().find(|p| p.drone == a.hidden).unwrap();
+            assert_eq!(kept.trajectory.start_step(), later);
+            assert_eq!(kept.trajectory.at(later), a.trajectory.at(later));
+        }
+        let second = plan_recovery(&again, &RecoveryParams::default()).unwrap();
+        assert!(second.complete(), "{:?} {:?}", second.unfilled, second.collision);
+        assert!(
+            second
+                .assignments
+                .iter()
+                .all(|b| plan.assignments.iter().all(|a| a.hidden != b.hidden))
+        );
     }
 
     #[test]
