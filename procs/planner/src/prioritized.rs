@@ -103,8 +103,13 @@ impl RrtDagPlanner {
     /// (at least two actions after `t0`) plus the hold margin. Drones parked by earlier
     /// plans are held to it too ([`crate::commanded::Commanded::held_in_the_way`]).
     pub fn hold_until(&self, fusion: &Fusion, dt: f64) -> u32 {
-        let m = self.dag.action_steps.max(1);
-        fusion.t_end.max(fusion.t0 + 2 * m) + (self.hold_margin_s.max(0.0) / dt).round() as u32
+        self.park_by(fusion) + (self.hold_margin_s.max(0.0) / dt).round() as u32
+    }
+
+    /// The step by which every mover is parked: the incident's deadline, at least two
+    /// actions after `t0`.
+    fn park_by(&self, fusion: &Fusion) -> u32 {
+        fusion.t_end.max(fusion.t0 + 2 * self.dag.action_steps.max(1))
     }
 
     /// Plans every mover of an incident; `seed` fixes the random DAGs.
@@ -144,7 +149,7 @@ impl RrtDagPlanner {
         let parking = widened.as_ref().unwrap_or(&fusion.parking);
         let risk = RiskField::new(grid, body, &fusion.combined);
         let m = self.dag.action_steps.max(1);
-        let park_by = fusion.t_end.max(fusion.t0 + 2 * m);
+        let park_by = self.park_by(fusion);
         let hold_until = self.hold_until(fusion, grid.spec().dt);
         // The drones that keep flying, over the whole planning window and the hold margin
         // after it.
