@@ -555,6 +555,15 @@ impl Config {
                 "must be between 0 and 600 seconds",
             ));
         }
+        let c = self.drone.clearance;
+        if !(c.is_finite() && (0.0..=1.0).contains(&c)) {
+            return Err(ConfigError::Invalid {
+                origin: origin.into(),
+                key: "drone.clearance",
+                value: c.to_string(),
+                reason: "must be between 0 and 1 metre",
+            });
+        }
         let rc = &self.recovery;
         let recovery_bad = |key: &'static str, value: String, reason: &'static str| ConfigError::Invalid {
             origin: origin.into(),
@@ -790,6 +799,10 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("cel") && e.contains("a.toml"), "{e}");
+        let e = Config::from_toml("[drone]\nclearance = 3.0\n", "b.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("drone.clearance"), "{e}");
         let e = Config::from_toml("[drone]\nradius = -1.0\n", "b.toml")
             .unwrap_err()
             .to_string();

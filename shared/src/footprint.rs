@@ -21,11 +21,36 @@ use serde::{Deserialize, Serialize};
 pub struct Body {
     /// Radius of the sphere that holds the drone, propellers included, metres.
     pub radius: f64,
+    /// Gap that planned motion keeps between two bodies beyond touching, metres: a real
+    /// drone flies its reference within a few centimetres (wind, controller lag), so two
+    /// plans whose bodies merely do not touch can touch in flight. Footprints and the
+    /// collision check use [`radius`](Self::radius); the planners' reservation tables use
+    /// [`planning_radius`](Self::planning_radius).
+    pub clearance: f64,
 }
 
 impl Default for Body {
     fn default() -> Self {
-        Self { radius: 0.3 }
+        Self {
+            radius: 0.3,
+            clearance: 0.2,
+        }
+    }
+}
+
+impl Body {
+    /// A body of `radius` with the default clearance.
+    pub fn of_radius(radius: f64) -> Self {
+        Self {
+            radius,
+            ..Self::default()
+        }
+    }
+
+    /// The radius planned bodies are kept apart with: two bodies of this radius that do
+    /// not touch are at least [`clearance`](Self::clearance) apart.
+    pub fn planning_radius(&self) -> f64 {
+        self.radius + 0.5 * self.clearance
     }
 }
 

@@ -47,7 +47,7 @@ proptest! {
     #[test]
     fn footprint_holds_the_centre_cell(p in inner_point(), r in radius(), step in 0u32..5000) {
         let g = grid();
-        let f = Footprint::of_pose(&g, &Body { radius: r }, &p, step).unwrap();
+        let f = Footprint::of_pose(&g, &Body::of_radius(r), &p, step).unwrap();
         let centre = g.tile_key(Tile { cell: g.cell_of(&p).unwrap(), step }).unwrap();
         prop_assert!(f.contains(centre));
     }
@@ -60,7 +60,7 @@ proptest! {
         let diag = g.spec().cell * 3f64.sqrt();
         let q = p + d.normalize() * (2.0 * r + diag + extra);
         prop_assume!(g.stage().contains(&q));
-        let body = Body { radius: r };
+        let body = Body::of_radius(r);
         let a = Footprint::of_pose(&g, &body, &p, 9).unwrap();
         let b = Footprint::of_pose(&g, &body, &q, 9).unwrap();
         prop_assert!(!a.intersects(&b));
@@ -72,7 +72,7 @@ proptest! {
         let d = nalgebra::Vector3::new(dir.0, dir.1, dir.2);
         prop_assume!(d.norm() > 1e-3);
         let q = p + d.normalize() * (2.0 * r * frac);
-        let body = Body { radius: r };
+        let body = Body::of_radius(r);
         let a = Footprint::of_pose(&g, &body, &p, 4).unwrap();
         let b = Footprint::of_pose(&g, &body, &q, 4).unwrap();
         prop_assert!(a.intersects(&b));
@@ -83,7 +83,7 @@ proptest! {
         let g = grid();
         // Keep segments to a realistic one-step length (≤ 3 m) so the test stays fast.
         let b = a + (b - a).cap_magnitude(3.0);
-        let body = Body { radius: r };
+        let body = Body::of_radius(r);
         let seg = Footprint::of_segment(&g, &body, &a, &b, 2).unwrap();
         for t in ts {
             let p = a + (b - a) * t;

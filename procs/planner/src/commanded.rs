@@ -140,7 +140,7 @@ impl Commanded {
             return mine;
         }
         let to = t_end.max(t0 + 1);
-        let mut table = Reservations::with_wire_margin(grid, body);
+        let mut table = Reservations::for_plans(grid, body);
         for d in commanded.drones() {
             if !failed.contains(&d.id) {
                 table.reserve(d.id, &d.trajectory, t0, to);

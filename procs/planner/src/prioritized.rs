@@ -153,7 +153,7 @@ impl RrtDagPlanner {
         let hold_until = self.hold_until(fusion, grid.spec().dt);
         // The drones that keep flying, over the whole planning window and the hold margin
         // after it.
-        let mut base = Reservations::with_wire_margin(grid, body);
+        let mut base = Reservations::for_plans(grid, body);
         for d in show.drones() {
             if failed.contains(&d.id) || movers.iter().any(|(id, _)| *id == d.id) {
                 continue;
@@ -183,7 +183,7 @@ impl RrtDagPlanner {
             .collect();
         order.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         let mut pending: Vec<(DroneId, u32)> = order.iter().map(|(id, _)| (*id, 0)).collect();
-        let mut fixed = Reservations::with_wire_margin(grid, body);
+        let mut fixed = Reservations::for_plans(grid, body);
         fixed.seal();
         let mut accepted: Vec<DronePath> = Vec::new();
         let mut unplaced = Vec::new();

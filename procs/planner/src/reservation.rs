@@ -30,7 +30,7 @@ struct Segment {
     owner: DroneId,
 }
 
-/// How much larger than the body the bodies of [`Reservations::with_wire_margin`] are, m:
+/// How much larger than the body the bodies of [`Reservations::for_plans`] are, m:
 /// `f32` rounding of a coordinate below 1 km moves it by less than 0.07 mm.
 pub const WIRE_MARGIN: f64 = 1e-3;
 
@@ -85,21 +85,19 @@ impl Reservations {
         }
     }
 
-    /// A table for plans that travel over IPC: bodies [`WIRE_MARGIN`] larger than
-    /// `body`. A [`PlanPoint`](showguard_shared::ipc::PlanPoint) carries `f32` positions,
-    /// and rounding moves a point by far less than the margin on any stage, so a plan
-    /// this table finds collision-free stays collision-free for
+    /// The table the planners fix plans in: bodies of the
+    /// [planning radius](Body::planning_radius) (the body plus half the clearance, so
+    /// that plans it accepts keep the clearance between bodies and a drone's tracking
+    /// error in flight does not make them touch) plus [`WIRE_MARGIN`]. A
+    /// [`PlanPoint`](showguard_shared::ipc::PlanPoint) carries `f32` positions, and
+    /// rounding moves a point by far less than the margin on any stage, so a plan this
+    /// table finds collision-free stays collision-free for
     /// [`FormationPlan::check_collision_free`] after the trip (a capsule moved by `δ`
     /// lies inside the one of radius `r + δ` around the original).
     ///
     /// [`FormationPlan::check_collision_free`]: showguard_shared::plan::FormationPlan::check_collision_free
-    pub fn with_wire_margin(grid: &Grid, body: &Body) -> Self {
-        Self::new(
-            grid,
-            &Body {
-                radius: body.radius + WIRE_MARGIN,
-            },
-        )
+    pub fn for_plans(grid: &Grid, body: &Body) -> Self {
+        Self::new(grid, &Body::of_radius(body.planning_radius() + WIRE_MARGIN))
     }
 
     fn bucket_of(&self, p: &Point3<f64>) -> [i64; 3] {

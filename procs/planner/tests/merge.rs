@@ -135,8 +135,16 @@ fn full_check(inc: &Incident, out: &PlanOutcome) -> Result<(), showguard_shared:
             .collect(),
     };
     assert_eq!(wire.plans.len(), out.plan.plans.len());
-    formation_with_show(&inc.show, &wire, inc.fusion.t0, end, &inc.failed)
-        .check_collision_free(&inc.grid, &inc.body)
+    let whole = formation_with_show(&inc.show, &wire, inc.fusion.t0, end, &inc.failed);
+    whole.check_collision_free(&inc.grid, &inc.body)?;
+    // The movers keep the clearance from everyone: bodies of the planning radius do not
+    // touch either (the show drones among themselves are the show's business).
+    let movers: std::collections::HashSet<DroneId> = out.plan.plans.iter().map(|p| p.drone).collect();
+    whole.check_collision_free_for(
+        &inc.grid,
+        &Body::of_radius(inc.body.planning_radius()),
+        &movers,
+    )
 }
 
 /// `t` holding its last point until `until`.

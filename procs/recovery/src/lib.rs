@@ -748,7 +748,7 @@ fn merge_with(
             .max(latest.saturating_add(retime))
             .saturating_add(1);
         if keep_table.as_ref().is_none_or(|(end, _)| *end < window_end) {
-            let mut k = Reservations::with_wire_margin(input.grid, &input.body);
+            let mut k = Reservations::for_plans(input.grid, &input.body);
             for p in &input.keep_flying {
                 reserve(&mut k, p.drone, &p.trajectory, start, window_end);
             }
@@ -1195,7 +1195,7 @@ fn verify(
     let keep = match keep {
         Some((end, k)) if *end >= window_end => k,
         _ => {
-            let mut k = Reservations::with_wire_margin(input.grid, &input.body);
+            let mut k = Reservations::for_plans(input.grid, &input.body);
             for p in &input.keep_flying {
                 reserve(&mut k, p.drone, &p.trajectory, start, window_end);
             }

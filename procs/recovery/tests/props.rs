@@ -20,7 +20,9 @@ use showguard_planner::MotionLimits;
 use showguard_recovery::bench::synthetic_incident;
 use showguard_recovery::{Assigner, RecoveryInput, RecoveryParams, RecoveryPlan, plan_recovery};
 use showguard_shared::grid::{Grid, GridSpec};
-use showguard_shared::show::Show;
+use showguard_shared::footprint::Body;
+use showguard_shared::show::{DroneId, Show};
+use std::collections::HashSet;
 use showguard_shared::showgen::{GenerateParams, generate};
 use std::sync::LazyLock;
 
@@ -152,7 +154,12 @@ proptest! {
         );
         for p in [&b, &g] {
             prop_assert!(p.collision.is_ok(), "{:?}: {:?}", p.assigner, p.collision);
-            prop_assert_eq!(p.merged_formation(&input).check_collision_free(grid, &input.body), Ok(()));
+            let merged = p.merged_formation(&input);
+            prop_assert_eq!(merged.check_collision_free(grid, &input.body), Ok(()));
+            // The drones the plan moves keep the clearance from everyone.
+            let moved: HashSet<DroneId> = p.formation().plans.iter().map(|q| q.drone).collect();
+            let planning = Body::of_radius(input.body.planning_radius());
+            prop_assert_eq!(merged.check_collision_free_for(grid, &planning, &moved), Ok(()));
             if let Err(e) = check_transits(&input, p) {
                 return Err(TestCaseError::fail(e));
             }
