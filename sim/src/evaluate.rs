@@ -78,8 +78,15 @@ pub trait Strategy {
     /// Called before each scenario with its seed: forget the previous scenario.
     fn reset(&mut self, _seed: u64) {}
     /// Called when new failures have been detected (at most every
-    /// [`EvalConfig::replan_interval`]).
+    /// [`EvalConfig::replan_interval`]), and when [`stale`](Strategy::stale) says so.
     fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError>;
+    /// Called when no detection is pending but some drone has failed (at most every
+    /// [`EvalConfig::replan_interval`]): whether what the strategy assumed about the
+    /// fallen drones no longer matches the telemetry, so that it wants to
+    /// [`respond`](Strategy::respond) again with no new detection. The default: never.
+    fn stale(&mut self, _incident: &Incident<'_>) -> bool {
+        false
+    }
     /// Called once the incident is over (the newest response's `t_end` has passed and no
     /// detection is pending). The default is "no recovery": the show goes on with holes.
     fn recover(&mut self, _incident: &Incident<'_>) -> Result<Option<Recovery>, StrategyError> {
@@ -120,6 +127,17 @@ pub struct EvalConfig {
     /// and are handed over together (the base station's pipeline answers one incident at
     /// a time). 0 calls the strategy at every step with a new detection.
     pub replan_interval: f64,
+    /// A hit that comes sooner than this after its hitter's detection, s, counts in
+    /// [`Outcome::hits_within_reaction`] (see [`reaction_time`]).
+    pub reaction_s: f64,
+}
+
+/// The time a drone at rest needs to move one contact distance (two body radii plus
+/// the planning clearance) at the acceleration limit `max_accel`, s: a hit that comes
+/// sooner than this after the hitter was detected could not have been avoided by any
+/// strategy, unless the drone hit was already moving out of the way.
+pub fn reaction_time(body: &Body, max_accel: f64) -> f64 {
+    (2.0 * (2.0 * body.radius + body.clearance) / max_accel.max(1e-9)).sqrt()
 }
 
 impl Default for EvalConfig {
@@ -132,6 +150,10 @@ impl Default for EvalConfig {
             tail: 5.0,
             history: 30,
             replan_interval: 1.0,
+            reaction_s: reaction_time(
+                &Body::default(),
+                showguard_shared::config::ShowLimits::default().max_accel,
+            ),
         }
     }
 }
@@ -139,7 +161,7 @@ impl Default for EvalConfig {
 /// What happened in one scenario.
 ///
 /// JSON keys (stable): `strategy`, `drones`, `scheduled_failures`, `detected`,
-/// `secondary_hits`, `hits_undetected`, `hits_on_planned`, `cascade_failures`,
+/// `secondary_hits`, `hits_undetected`, `hits_on_planned`, `hits_within_reaction`, `cascade_failures`,
 /// `active_conflicts`, `down`, `planned_drones`, `parked`, `plan_collision_free`, `plan_valid`, `compute_time_s`, `t_first_onset_s`,
 /// `t_last_down_s`, `t_end_s`, `responses`, `response_ms`, `expected_hits`, `path_m`,
 /// `vacancies`, `refilled`, `hidden`, `recovery_collision_free`, `recovery_s`, `hits`.
@@ -162,6 +184,11 @@ pub struct Outcome {
     /// Of those, the ones on a drone flying a plan of the strategy at that moment.
     #[serde(default)]
     pub hits_on_planned: usize,
+    /// Of those, the ones that came within [`EvalConfig::reaction_s`] of the hitter's
+    /// detection (out of reach of any strategy, unless the drone hit was already moving
+    /// away).
+    #[serde(default)]
+    pub hits_within_reaction: usize,
     /// Active drones knocked out by such contacts.
     pub cascade_failures: usize,
     /// Contacts between two active drones.
@@ -284,6 +311,7 @@ pub fn evaluate<W: Write>(
         secondary_hits: 0,
         hits_undetected: 0,
         hits_on_planned: 0,
+        hits_within_reaction: 0,
         cascade_failures: 0,
         active_conflicts: 0,
         down: 0,
@@ -317,6 +345,8 @@ pub fn evaluate<W: Write>(
         std::collections::BTreeMap::new();
     let mut hit_probability: std::collections::BTreeMap<DroneId, f64> = std::collections::BTreeMap::new();
     let mut detected: Vec<DroneId> = Vec::new();
+    // When each failed drone was detected, s (for the reaction-time count and the log).
+    let mut detected_at: std::collections::BTreeMap<DroneId, f64> = std::collections::BTreeMap::new();
     let mut pending: Vec<DroneId> = Vec::new();
     let mut last_call: Option<f64> = None;
     // The simulation runs at least until every plan has been flown to its end.
@@ -351,6 +381,12 @@ pub fn evaluate<W: Write>(
             .count();
         for h in &ev.secondary_hits {
             let seen = detected.binary_search(&h.a).is_ok();
+            if detected_at
+                .get(&h.a)
+                .is_some_and(|t| fleet.time() - t < cfg.reaction_s)
+            {
+                out.hits_within_reaction += 1;
+            }
             if !seen {
                 out.hits_undetected += 1;
             } else if commanded.contains_key(&h.b) {
@@ -362,6 +398,10 @@ pub fn evaluate<W: Write>(
                 failed = h.a.0,
                 hit = h.b.0,
                 detected = seen,
+                since_detection_s = detected_at.get(&h.a).map(|t| fleet.time() - t),
+                since_plan_s = commanded
+                    .get(&h.b)
+                    .map(|(t, _)| fleet.time() - f64::from(t.start_step()) * show.dt()),
                 hit_on = commanded.get(&h.b).map_or("show".to_string(), |(t, _)| {
                     format!("plan {}..{}", t.start_step(), t.end_step())
                 }),
@@ -375,21 +415,23 @@ pub fn evaluate<W: Write>(
             frames.pop_front();
         }
         out.detected += newly.len();
+        detected_at.extend(newly.iter().map(|d| (*d, fleet.time())));
         detected.extend_from_slice(&newly);
         detected.sort();
         pending.extend_from_slice(&newly);
         let due = last_call.is_none_or(|t| fleet.time() - t >= cfg.replan_interval - 1e-9);
-        if !pending.is_empty() && due {
+        let incident = Incident {
+            show,
+            grid: &grid,
+            step: fleet.step_index(),
+            telemetry: &frames,
+            newly_detected: &pending,
+            detected: &detected,
+            truth: &fleet,
+        };
+        let call = due && (!pending.is_empty() || (!detected.is_empty() && strategy.stale(&incident)));
+        if call {
             last_call = Some(fleet.time());
-            let incident = Incident {
-                show,
-                grid: &grid,
-                step: fleet.step_index(),
-                telemetry: &frames,
-                newly_detected: &pending,
-                detected: &detected,
-                truth: &fleet,
-            };
             let started = Instant::now();
             let response = strategy.respond(&incident).map_err(|e| {
                 crate::SimError::Strategy(format!("{} at step {}: {e}", strategy.name(), incident.step))

@@ -7,7 +7,9 @@ use showguard_shared::show::{Drone, DroneId, Show};
 use showguard_shared::showgen::{GenerateParams, generate};
 use showguard_shared::{Stage, Trajectory};
 use showguard_sim::dynamics::FailureMode;
-use showguard_sim::evaluate::{DoNothing, EvalConfig, Trace, evaluate};
+use showguard_sim::evaluate::{
+    DoNothing, EvalConfig, Incident, Response, Strategy, StrategyError, Trace, evaluate,
+};
 use showguard_sim::fleet::ScheduledFailure;
 use showguard_sim::params::{SimParams, Tumble, WindParams};
 use showguard_sim::scenario::{Layout, Scenario, ScenarioParams};
@@ -26,6 +28,10 @@ fn hover(name: &str, at: Point3<f64>) -> Drone {
 
 /// Drone A hovers 2 m above drone B (offset sideways by `offset`), then drops.
 fn drop_onto(offset: f64) -> showguard_sim::evaluate::Outcome {
+    drop_onto_with(offset, &mut DoNothing)
+}
+
+fn drop_onto_with(offset: f64, strategy: &mut dyn Strategy) -> showguard_sim::evaluate::Outcome {
     let stage = Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 100.0]).unwrap();
     let a = hover("A", Point3::new(0.0, 0.0, 52.0));
     let b = hover("B", Point3::new(offset, 0.0, 50.0));
@@ -59,7 +65,7 @@ fn drop_onto(offset: f64) -> showguard_sim::evaluate::Outcome {
         params,
         ..EvalConfig::default()
     };
-    evaluate::<std::io::Sink>(&scenario, &mut DoNothing, &cfg, None).unwrap()
+    evaluate::<std::io::Sink>(&scenario, strategy, &cfg, None).unwrap()
 }
 
 #[test]
@@ -69,9 +75,56 @@ fn drop_directly_onto_a_drone_below_is_one_hit_and_one_cascade() {
     assert_eq!(o.cascade_failures, 1);
     assert_eq!(o.hits[0].a, DroneId(0));
     assert_eq!(o.hits[0].b, DroneId(1));
+    // A fall of 1.4 m takes 0.53 s; the detection came 0.2–0.5 s after the onset, so
+    // the hit was within the reaction time (0.63 s for 0.3 m bodies kept 0.2 m apart).
+    assert_eq!(o.hits_within_reaction, 1);
     // Both end on the ground; C keeps flying.
     assert_eq!(o.down, 2);
     assert_eq!(o.active_conflicts, 0);
+}
+
+/// Does nothing, records when it is called, and says its picture is stale as told.
+struct Watcher {
+    stale: bool,
+    calls: Vec<(u32, usize)>,
+}
+
+impl Strategy for Watcher {
+    fn name(&self) -> &str {
+        "watcher"
+    }
+
+    fn stale(&mut self, _incident: &Incident<'_>) -> bool {
+        self.stale
+    }
+
+    fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
+        self.calls.push((incident.step, incident.newly_detected.len()));
+        Ok(Response::default())
+    }
+}
+
+#[test]
+fn a_stale_strategy_is_called_again_without_new_detections() {
+    let mut quiet = Watcher {
+        stale: false,
+        calls: Vec::new(),
+    };
+    drop_onto_with(3.0, &mut quiet);
+    assert_eq!(quiet.calls.len(), 1, "one detection, one call: {:?}", quiet.calls);
+    assert_eq!(quiet.calls[0].1, 1);
+    let mut stale = Watcher {
+        stale: true,
+        calls: Vec::new(),
+    };
+    drop_onto_with(3.0, &mut stale);
+    assert!(stale.calls.len() > 2, "{:?}", stale.calls);
+    assert_eq!(stale.calls[0], quiet.calls[0]);
+    // The later calls bring no detection and keep the replan interval (1 s = 10 steps).
+    for w in stale.calls.windows(2) {
+        assert_eq!(w[1].1, 0);
+        assert!(w[1].0 - w[0].0 >= 10, "{:?}", stale.calls);
+    }
 }
 
 #[test]

@@ -507,7 +507,13 @@ fn simulated_incident(
         .map(|i| showguard_shared::DroneId(i as u32))
         .take(showguard_shared::ipc::MAX_FALLEN)
         .collect();
-    let windows = showguard_telemetry::incident_windows(&frames, &failed, cfg.pipeline.neighbour_radius, 8);
+    let windows = showguard_telemetry::incident_windows(
+        &frames,
+        &failed,
+        cfg.pipeline.neighbour_radius,
+        8,
+        cfg.grid.dt,
+    );
     let id = k as u64 + 1;
     let mut h = IncidentHeader {
         incident_id: id,

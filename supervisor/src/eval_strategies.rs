@@ -77,7 +77,7 @@ pub struct RunParams {
 }
 
 /// Per strategy, summed over the scenarios. JSON keys (stable): `strategy`, `scenarios`,
-/// `secondary_hits`, `hits_undetected`, `hits_on_planned`, `cascades`, `hits_vs_do_nothing`, `expected_hits`, `valid_rate`,
+/// `secondary_hits`, `hits_undetected`, `hits_on_planned`, `hits_within_reaction`, `cascades`, `hits_vs_do_nothing`, `expected_hits`, `valid_rate`,
 /// `collision_free_rate`, `parked_rate`, `conflicts`, `mean_path_m`, `plan_ms_p50`, `plan_ms_p99`,
 /// `responses`, `vacancies_refilled_rate`, `vacancies_refilled_rate_qualifying`,
 /// `qualifying_scenarios`, `recovery_collision_free_rate`, `recovery_s_p50`,
@@ -95,6 +95,10 @@ pub struct StrategySummary {
     pub hits_undetected: usize,
     /// Of the secondary hits, those on a drone flying one of the strategy's plans.
     pub hits_on_planned: usize,
+    /// Of the secondary hits, those within the reaction time of the hitter's detection
+    /// (`showguard_sim::evaluate::reaction_time`: out of any strategy's reach unless the
+    /// drone hit was already moving away).
+    pub hits_within_reaction: usize,
     /// Active drones knocked out by secondary hits.
     pub cascades: usize,
     /// Secondary hits over do-nothing's (`None` without a do-nothing run or hits).
@@ -247,6 +251,7 @@ pub fn run(
         grid: cfg.grid,
         body: cfg.drone,
         replan_interval: run.replan_interval,
+        reaction_s: showguard_sim::evaluate::reaction_time(&cfg.drone, cfg.limits.max_accel),
         ..EvalConfig::default()
     };
     let jobs = run.jobs.clamp(1, run.scenarios);
@@ -339,6 +344,7 @@ fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {
                 secondary_hits: mine.iter().map(|o| o.secondary_hits).sum(),
                 hits_undetected: mine.iter().map(|o| o.hits_undetected).sum(),
                 hits_on_planned: mine.iter().map(|o| o.hits_on_planned).sum(),
+                hits_within_reaction: mine.iter().map(|o| o.hits_within_reaction).sum(),
                 cascades: mine.iter().map(|o| o.cascade_failures).sum(),
                 hits_vs_do_nothing: None,
                 expected_hits: (!expected.is_empty()).then(|| expected.iter().sum()),
@@ -421,19 +427,20 @@ impl Report {
             self.scenarios, self.drones, self.fallen[0], self.fallen[1], self.layouts, self.seed
         );
         s.push_str(
-            "| strategy | secondary hits | vs do-nothing | by undetected drones | on planned drones | cascades | expected hits | valid | parked | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max |\n\
-             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+            "| strategy | secondary hits | vs do-nothing | by undetected drones | on planned drones | within reaction time | cascades | expected hits | valid | parked | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for r in &self.strategies {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} |",
                 r.strategy,
                 r.secondary_hits,
                 r.hits_vs_do_nothing
                     .map_or_else(|| "—".into(), |x| format!("{:.1} %", 100.0 * x)),
                 r.hits_undetected,
                 r.hits_on_planned,
+                r.hits_within_reaction,
                 r.cascades,
                 opt(r.expected_hits, 1),
                 opt(r.valid_rate, 3),
@@ -473,7 +480,7 @@ impl Report {
     /// `results.csv`: one row per scenario and strategy.
     pub fn csv(&self) -> String {
         let mut s = String::from(
-            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,hits_undetected,hits_on_planned,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m,vacancies,refilled,hidden,recovery_collision_free,recovery_s\n",
+            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,hits_undetected,hits_on_planned,hits_within_reaction,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m,vacancies,refilled,hidden,recovery_collision_free,recovery_s\n",
         );
         let b = |v: Option<bool>| v.map_or(String::new(), |x| x.to_string());
         for r in &self.rows {
@@ -482,7 +489,7 @@ impl Report {
             let path = (!o.path_m.is_empty()).then(|| o.path_m.iter().sum::<f64>() / o.path_m.len() as f64);
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
                 r.scenario,
                 r.seed,
                 match r.layout {
@@ -495,6 +502,7 @@ impl Report {
                 o.secondary_hits,
                 o.hits_undetected,
                 o.hits_on_planned,
+                o.hits_within_reaction,
                 o.cascade_failures,
                 o.active_conflicts,
                 o.down,

@@ -832,6 +832,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             let eval = EvalConfig {
                 grid: cfg.grid,
                 body: cfg.drone,
+                reaction_s: showguard_sim::evaluate::reaction_time(&cfg.drone, cfg.limits.max_accel),
                 ..EvalConfig::default()
             };
             let outcome = match trace {

@@ -18,13 +18,15 @@
 //! evacuation set (in the hit zone at `t0`) and the detour set (show path enters it).
 //!
 //! Across the calls of one scenario a strategy keeps the rollouts of every fallen drone
-//! (predicted once, when it is first detected) and the plans it already gave; each call
+//! (predicted when it is first detected, and again whenever the telemetry shows the
+//! prediction no longer holds: [`showguard_fusion::is_stale`]) and the plans it already
+//! gave; each call
 //! fuses all fallen drones so far and plans against the formation **as commanded** (drones
 //! already sent away are where their plans put them), so a drone parked safely by an
 //! earlier call stays put unless a newer failure threatens it.
 
 use nalgebra::{Point3, Vector3};
-use showguard_fusion::{DroneRollouts, Fusion, FusionParams, fall_occupancy, fuse_parts};
+use showguard_fusion::{DroneRollouts, Fusion, FusionParams, fall_occupancy, fuse_parts, is_stale};
 use showguard_planner::commanded::{By, Commanded};
 use showguard_planner::prioritized::RrtDagPlanner;
 use showguard_planner::risk::RiskField;
@@ -42,6 +44,14 @@ use showguard_shared::plan::{DronePlan, FormationPlan};
 use showguard_shared::show::DroneId;
 use showguard_sim::evaluate::{DoNothing, Incident, Recovery, Response, Strategy, StrategyError};
 use std::collections::BTreeMap;
+
+/// A fallen drone seen within this many cells of its predicted tiles is where its
+/// prediction said (telemetry noise is 0.1–0.15 m).
+const STALE_REACH_CELLS: u32 = 1;
+
+/// A fallen drone this close to the stage floor, m, is down: its prediction no longer
+/// matters.
+const STALE_GROUND_M: f64 = 1.0;
 
 /// The strategy names of `eval strategies`, in report order.
 pub const NAMES: [&str; 7] = [
@@ -194,6 +204,36 @@ impl PipelineStrategy {
         self.last.as_ref()
     }
 
+    /// The fallen drones whose occupancy no longer describes them, judged on the newest
+    /// telemetry frame ([`is_stale`]: in the air, seen where none of their rollouts went).
+    fn stale_drones(&self, incident: &Incident<'_>) -> Vec<DroneId> {
+        let Some(frame) = incident.telemetry.back() else {
+            return Vec::new();
+        };
+        let step = showguard_telemetry::measured_step(frame, incident.show.dt());
+        // The tiles before the last call's `t0` were dropped: a pose measured before then
+        // cannot be judged (and the predictions are fresh anyway).
+        if self.last.as_ref().is_some_and(|d| step < d.fusion.t0 + 1) {
+            return Vec::new();
+        }
+        self.occupancy
+            .iter()
+            .filter(|(d, occ)| {
+                frame.poses.get(**d as usize).is_some_and(|pose| {
+                    is_stale(
+                        incident.grid,
+                        occ,
+                        &pose.p,
+                        step,
+                        STALE_REACH_CELLS,
+                        STALE_GROUND_M,
+                    )
+                })
+            })
+            .map(|(d, _)| DroneId(*d))
+            .collect()
+    }
+
     /// Rollouts for the newly detected drones.
     fn predict(
         &mut self,
@@ -209,6 +249,7 @@ impl PipelineStrategy {
                         chunk,
                         self.params.neighbour_radius,
                         8,
+                        incident.show.dt(),
                     );
                     let mut h = IncidentHeader {
                         n_fallen: chunk.len() as u32,
@@ -337,13 +378,22 @@ impl Strategy for PipelineStrategy {
         self.last = None;
     }
 
+    fn stale(&mut self, incident: &Incident<'_>) -> bool {
+        !self.stale_drones(incident).is_empty()
+    }
+
     fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
-        let new: Vec<DroneId> = incident
+        // The newly detected drones, and the fallen ones whose occupancy no longer says
+        // where they are going: predicted (again) from the telemetry now.
+        let mut new: Vec<DroneId> = incident
             .detected
             .iter()
             .copied()
             .filter(|d| !self.occupancy.contains_key(&d.0))
             .collect();
+        new.extend(self.stale_drones(incident));
+        new.sort();
+        new.dedup();
         let grid = incident.grid;
         let t0 = incident.step;
         let started = std::time::Instant::now();

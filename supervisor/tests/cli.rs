@@ -331,7 +331,8 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
     for r in rows {
         let n = |k: &str| r[k].as_u64().unwrap();
         assert!(
-            n("hits_undetected") + n("hits_on_planned") <= n("secondary_hits"),
+            n("hits_undetected") + n("hits_on_planned") <= n("secondary_hits")
+                && n("hits_undetected") + n("hits_within_reaction") <= n("secondary_hits"),
             "the hit split exceeds the hits: {r}"
         );
     }
@@ -376,12 +377,12 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
         }
     }
     let timing_free = |csv: &str| -> Vec<String> {
-        // Drop plan_ms_max (column 17), the only column that depends on the machine.
+        // Drop plan_ms_max (column 18), the only column that depends on the machine.
         csv.lines()
             .map(|l| {
                 l.split(',')
                     .enumerate()
-                    .filter(|(i, _)| *i != 17)
+                    .filter(|(i, _)| *i != 18)
                     .map(|(_, c)| c)
                     .collect::<Vec<_>>()
                     .join(",")

@@ -13,7 +13,9 @@
 //!   tile touches at any step from `t0` to `t_end`.
 //!
 //! A rollout that leaves the stage is cut where it leaves: the stage box bounds the risk
-//! ShowGuard manages.
+//! ShowGuard manages. A rollout that comes down is cut where it touches the ground: a
+//! drone on the ground threatens no one, so `t_end` is when the last fallen drone is
+//! predicted down or gone.
 //!
 //! Optional inputs and outputs (issue item 1): [`fuse_with`] takes each fallen drone's
 //! assigned show path ([`AssignedPath`]), whose tiles from its incident window's first step
@@ -379,11 +381,19 @@ impl DroneCounts {
     }
 }
 
-/// The steps a rollout covers inside the stage (cut where it leaves; 0 when it starts
-/// outside, e.g. a drone flying home beyond the stage box: it cannot hit anyone inside,
-/// and it still counts in `N`), or `None` when the steps overflow.
-fn inside_len(grid: &Grid, start: u32, path: &[Point3<f64>]) -> Option<usize> {
-    let inside = path.iter().take_while(|p| grid.stage().contains(p)).count();
+/// The steps a rollout is a hazard for: inside the stage and in the air. It is cut where
+/// it leaves the stage (0 when it starts outside, e.g. a drone flying home beyond the
+/// stage box: it cannot hit anyone inside, and it still counts in `N`) and after the
+/// point where it is down (its centre within `radius` of the stage floor: a drone on the
+/// ground is above nobody). `None` when the steps overflow.
+fn hazard_len(grid: &Grid, radius: f64, start: u32, path: &[Point3<f64>]) -> Option<usize> {
+    let stage = grid.stage();
+    let floor = stage.min().z + radius;
+    let inside = path.iter().take_while(|p| stage.contains(p)).count();
+    let inside = path[..inside]
+        .iter()
+        .position(|p| p.z <= floor)
+        .map_or(inside, |down| down + 1);
     let fits = u32::try_from(inside)
         .ok()
         .and_then(|n| start.checked_add(n))
@@ -423,7 +433,7 @@ fn drone_counts(
         .iter()
         .enumerate()
         .map(|(i, p)| {
-            inside_len(grid, r.start_step, p).ok_or(FusionError::StepOverflow {
+            hazard_len(grid, body.radius, r.start_step, p).ok_or(FusionError::StepOverflow {
                 drone: r.drone,
                 rollout: i,
             })
@@ -563,6 +573,44 @@ fn drone_counts(
         out.ranges.push((start, out.cells.len() as u32));
     }
     Ok(out)
+}
+
+/// Whether the occupancy `occ` of a fallen drone no longer describes it, seen at `pose`
+/// at `step`: it was seen where none of its rollouts went (knocked by a collision, a
+/// wind or a mode its predictor did not expect), so it must be predicted again. A drone
+/// on the ground (within `ground_clearance` of the stage floor) or off the stage is done
+/// and never stale. It is stale when no tile of `occ` at `step - 1..=step + 1` lies
+/// within `reach` cells of the pose's cell along each axis (the slack absorbs telemetry
+/// noise).
+pub fn is_stale(
+    grid: &Grid,
+    occ: &Occupancy,
+    pose: &Point3<f64>,
+    step: u32,
+    reach: u32,
+    ground_clearance: f64,
+) -> bool {
+    let stage = grid.stage();
+    if !stage.contains(pose) || pose.z < stage.min().z + ground_clearance {
+        return false;
+    }
+    let Ok(cell) = grid.cell_of(pose) else {
+        return false;
+    };
+    let r = i64::from(reach);
+    let near = |c: showguard_shared::grid::Cell| {
+        (i64::from(c.i) - i64::from(cell.i)).abs() <= r
+            && (i64::from(c.j) - i64::from(cell.j)).abs() <= r
+            && (i64::from(c.k) - i64::from(cell.k)).abs() <= r
+    };
+    let from = grid.tile_key_of(CellKey(0), step.saturating_sub(1));
+    let to = grid.tile_key_of(CellKey(0), step + 2);
+    let tiles = occ.as_slice();
+    let lo = tiles.partition_point(|(t, _)| *t < from);
+    let hi = tiles.partition_point(|(t, _)| *t < to);
+    !tiles[lo..hi]
+        .iter()
+        .any(|(t, _)| near(grid.cell(grid.split_tile_key(*t).0)))
 }
 
 /// `Pr_v = C/N` of one fallen drone.
@@ -838,6 +886,31 @@ mod tests {
     }
 
     #[test]
+    fn a_drone_seen_off_its_tiles_is_stale() {
+        let g = grid();
+        // One rollout falls 1 m per step from 40 m for 30 steps.
+        let paths = vec![column(0.0, 40.0, 30)];
+        let r = DroneRollouts {
+            drone: 1,
+            start_step: 50,
+            paths: &paths,
+        };
+        let occ = fall_occupancy(&g, &Body::default(), &r).unwrap();
+        let at = |x: f64, z: f64| Point3::new(x, 0.0, z);
+        // Where the rollout is at step 55 (35 m), with telemetry noise inside the reach.
+        assert!(!is_stale(&g, &occ, &at(0.0, 35.0), 55, 1, 1.0));
+        assert!(!is_stale(&g, &occ, &at(0.4, 35.3), 55, 1, 1.0));
+        // Three metres off, or where the rollout was five steps earlier: knocked away.
+        assert!(is_stale(&g, &occ, &at(3.0, 35.0), 55, 1, 1.0));
+        assert!(is_stale(&g, &occ, &at(0.0, 40.0), 55, 1, 1.0));
+        // After the rollouts end, still in the air: nothing says where it is.
+        assert!(is_stale(&g, &occ, &at(0.0, 5.0), 200, 1, 1.0));
+        // On the ground or off the stage: done, never stale.
+        assert!(!is_stale(&g, &occ, &at(5.0, 0.2), 95, 1, 1.0));
+        assert!(!is_stale(&g, &occ, &at(50.0, 30.0), 55, 1, 1.0));
+    }
+
+    #[test]
     fn pr_is_the_share_of_rollouts_covering_a_tile() {
         let g = grid();
         // Three rollouts fall at x = 0, one at x = 10: tiles near x = 0 get 3/4.
@@ -885,8 +958,9 @@ mod tests {
             },
         ];
         let f = fuse(&g, &Body::default(), 10, &rs, &FusionParams::default()).unwrap();
-        // Last step with risk: the longest rollout's last point (stays on the ground).
-        assert_eq!(f.t_end, 10 + 44);
+        // Last step with risk: the longest rollout touches the ground at step 40 (the
+        // steps it then rests there threaten no one).
+        assert_eq!(f.t_end, 10 + 40);
         let tile = g.tile_key_of(
             g.cell_key(g.cell_of(&Point3::new(0.1, 0.0, 25.2)).unwrap())
                 .unwrap(),
@@ -914,7 +988,12 @@ mod tests {
     fn reference_occupancy(g: &Grid, body: &Body, r: &DroneRollouts<'_>) -> Occupancy {
         let mut counts = std::collections::HashMap::new();
         for path in r.paths {
+            // In the stage, up to the point where it is down.
             let n = path.iter().take_while(|p| g.stage().contains(p)).count();
+            let n = path[..n]
+                .iter()
+                .position(|p| p.z <= g.stage().min().z + body.radius)
+                .map_or(n, |down| down + 1);
             let traj = Trajectory::new(r.start_step, path[..n].to_vec()).unwrap();
             let fp = showguard_shared::footprint::Footprint::of_trajectory(g, body, &traj).unwrap();
             for &t in fp.tiles() {

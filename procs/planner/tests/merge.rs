@@ -140,11 +140,7 @@ fn full_check(inc: &Incident, out: &PlanOutcome) -> Result<(), showguard_shared:
     // The movers keep the clearance from everyone: bodies of the planning radius do not
     // touch either (the show drones among themselves are the show's business).
     let movers: std::collections::HashSet<DroneId> = out.plan.plans.iter().map(|p| p.drone).collect();
-    whole.check_collision_free_for(
-        &inc.grid,
-        &Body::of_radius(inc.body.planning_radius()),
-        &movers,
-    )
+    whole.check_collision_free_for(&inc.grid, &Body::of_radius(inc.body.planning_radius()), &movers)
 }
 
 /// `t` holding its last point until `until`.

@@ -19,11 +19,11 @@ use proptest::prelude::*;
 use showguard_planner::MotionLimits;
 use showguard_recovery::bench::synthetic_incident;
 use showguard_recovery::{Assigner, RecoveryInput, RecoveryParams, RecoveryPlan, plan_recovery};
-use showguard_shared::grid::{Grid, GridSpec};
 use showguard_shared::footprint::Body;
+use showguard_shared::grid::{Grid, GridSpec};
 use showguard_shared::show::{DroneId, Show};
-use std::collections::HashSet;
 use showguard_shared::showgen::{GenerateParams, generate};
+use std::collections::HashSet;
 use std::sync::LazyLock;
 
 /// Three generated shows (80 visible drones, 16 spares) and their grids.

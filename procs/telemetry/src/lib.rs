@@ -29,12 +29,14 @@ use std::collections::VecDeque;
 
 /// The window items of an incident: for each fallen drone (at most [`MAX_FALLEN`]), its
 /// reported poses over the frames, then those of up to `max_neighbours` drones within
-/// `radius` of its newest pose (drones not known to have failed, nearest first).
+/// `radius` of its newest pose (drones not known to have failed, nearest first). Each pose
+/// is stamped with the step it was measured at ([`measured_step`]; `dt` is the step).
 pub fn incident_windows(
     frames: &VecDeque<TelemetryFrame>,
     fallen: &[DroneId],
     radius: f64,
     max_neighbours: usize,
+    dt: f64,
 ) -> Vec<WindowSample> {
     let Some(last) = frames.back() else {
         return Vec::new();
@@ -59,7 +61,7 @@ pub fn incident_windows(
                 out.push(WindowSample {
                     owner: f.0,
                     drone: j as u32,
-                    step: fr.step,
+                    step: measured_step(fr, dt),
                     _pad: 0,
                     p: [p.p.x as f32, p.p.y as f32, p.p.z as f32],
                     v: [p.v.x as f32, p.v.y as f32, p.v.z as f32],
@@ -68,4 +70,16 @@ pub fn incident_windows(
         }
     }
     out
+}
+
+/// The step at which a frame's poses were measured (its arrival step minus the
+/// telemetry delay): a window is stamped with it, because the predictor was trained on
+/// poses stamped when they were true, so its rollouts start where the drone was then.
+pub fn measured_step(frame: &TelemetryFrame, dt: f64) -> u32 {
+    let s = (frame.measured_t / dt).round();
+    if s.is_finite() && s >= 0.0 {
+        (s as u32).min(frame.step)
+    } else {
+        frame.step
+    }
 }

@@ -195,7 +195,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             .take(MAX_FALLEN)
             .collect();
         let ids: Vec<DroneId> = fallen.iter().map(|f| f.0).collect();
-        let windows = incident_windows(frames, &ids, p.neighbour_radius, MAX_NEIGHBOURS);
+        let windows = incident_windows(frames, &ids, p.neighbour_radius, MAX_NEIGHBOURS, show.dt());
         let detected_ns = newly
             .iter()
             .filter_map(|&d| intake.tracks()[d as usize].failed.map(|f| f.1))

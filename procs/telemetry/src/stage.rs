@@ -212,8 +212,13 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             .map(|i| DroneId(i as u32))
                             .take(MAX_FALLEN)
                             .collect();
-                        let windows =
-                            incident_windows(&ep.frames, &fallen, p.neighbour_radius, MAX_NEIGHBOURS);
+                        let windows = incident_windows(
+                            &ep.frames,
+                            &fallen,
+                            p.neighbour_radius,
+                            MAX_NEIGHBOURS,
+                            show.dt(),
+                        );
                         let mut h = IncidentHeader {
                             incident_id: (epoch << 20) | counter,
                             seq: incident_seq,
