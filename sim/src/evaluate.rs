@@ -552,7 +552,9 @@ pub fn evaluate<W: Write>(
             tr.record(&fleet)
                 .map_err(|e| crate::SimError::Io(format!("trace: {e}")))?;
         }
-        if fleet.incident_in_progress() || fleet.step_index() < plans_until {
+        // Flying on while an incident, a plan or a recovery that is due is not over.
+        let recovery_due = recover_at.is_some_and(|t| recovered_at.is_none_or(|r| r < t));
+        if fleet.incident_in_progress() || fleet.step_index() < plans_until || recovery_due {
             quiet_since = None;
         } else {
             let t = fleet.time();

@@ -19,14 +19,14 @@
 //!
 //! Across the calls of one scenario a strategy keeps the rollouts of every fallen drone
 //! (predicted when it is first detected, and again whenever the telemetry shows the
-//! prediction no longer holds: [`showguard_fusion::is_stale`]) and the plans it already
+//! prediction no longer holds: [`RolloutSet::is_stale`]) and the plans it already
 //! gave; each call
 //! fuses all fallen drones so far and plans against the formation **as commanded** (drones
 //! already sent away are where their plans put them), so a drone parked safely by an
 //! earlier call stays put unless a newer failure threatens it.
 
 use nalgebra::{Point3, Vector3};
-use showguard_fusion::{DroneRollouts, Fusion, FusionParams, fall_occupancy, fuse_parts, is_stale};
+use showguard_fusion::{DroneRollouts, Fusion, FusionParams, fall_occupancy, fuse_parts};
 use showguard_planner::commanded::{By, Commanded};
 use showguard_planner::prioritized::RrtDagPlanner;
 use showguard_planner::risk::RiskField;
@@ -34,7 +34,7 @@ use showguard_planner::straight_line::StraightLine;
 use showguard_planner::{MotionLimits, who_moves};
 use showguard_predictor::baseline::ConstantVelocity;
 use showguard_predictor::learned::Learned;
-use showguard_predictor::{Predictor, RolloutSet, RolloutSpec};
+use showguard_predictor::{Predictor, RolloutSet, RolloutSpec, Staleness};
 use showguard_shared::Trajectory;
 use showguard_shared::config::Config;
 use showguard_shared::footprint::Body;
@@ -44,14 +44,6 @@ use showguard_shared::plan::{DronePlan, FormationPlan};
 use showguard_shared::show::DroneId;
 use showguard_sim::evaluate::{DoNothing, Incident, Recovery, Response, Strategy, StrategyError};
 use std::collections::BTreeMap;
-
-/// A fallen drone seen within this many cells of its predicted tiles is where its
-/// prediction said (telemetry noise is 0.1–0.15 m).
-const STALE_REACH_CELLS: u32 = 1;
-
-/// A fallen drone this close to the stage floor, m, is down: its prediction no longer
-/// matters.
-const STALE_GROUND_M: f64 = 1.0;
 
 /// The strategy names of `eval strategies`, in report order.
 pub const NAMES: [&str; 7] = [
@@ -158,6 +150,7 @@ pub fn build(name: &str, params: &StrategyParams) -> Result<Box<dyn Strategy>, S
         params: params.clone(),
         seed: 0,
         occupancy: BTreeMap::new(),
+        rollouts: BTreeMap::new(),
         commanded: Commanded::new(),
         took_over: BTreeMap::new(),
         last: None,
@@ -185,6 +178,8 @@ pub struct PipelineStrategy {
     /// `Pr_v` of every fallen drone so far (from its rollouts when first detected), by
     /// drone; a drone that has left the stage has an empty one.
     occupancy: BTreeMap<u32, Occupancy>,
+    /// The rollouts behind each occupancy (to tell when they no longer hold).
+    rollouts: BTreeMap<u32, RolloutSet>,
     /// Plans already given, by drone.
     commanded: Commanded,
     /// Slots taken over by the recoveries so far: hidden drone → slot.
@@ -204,31 +199,21 @@ impl PipelineStrategy {
         self.last.as_ref()
     }
 
-    /// The fallen drones whose occupancy no longer describes them, judged on the newest
-    /// telemetry frame ([`is_stale`]: in the air, seen where none of their rollouts went).
+    /// The fallen drones whose rollouts no longer describe them, judged on the newest
+    /// telemetry frame ([`RolloutSet::is_stale`]: in the air, off every rollout).
     fn stale_drones(&self, incident: &Incident<'_>) -> Vec<DroneId> {
         let Some(frame) = incident.telemetry.back() else {
             return Vec::new();
         };
         let step = showguard_telemetry::measured_step(frame, incident.show.dt());
-        // The tiles before the last call's `t0` were dropped: a pose measured before then
-        // cannot be judged (and the predictions are fresh anyway).
-        if self.last.as_ref().is_some_and(|d| step < d.fusion.t0 + 1) {
-            return Vec::new();
-        }
-        self.occupancy
+        let rule = Staleness::default();
+        self.rollouts
             .iter()
-            .filter(|(d, occ)| {
-                frame.poses.get(**d as usize).is_some_and(|pose| {
-                    is_stale(
-                        incident.grid,
-                        occ,
-                        &pose.p,
-                        step,
-                        STALE_REACH_CELLS,
-                        STALE_GROUND_M,
-                    )
-                })
+            .filter(|(d, set)| {
+                frame
+                    .poses
+                    .get(**d as usize)
+                    .is_some_and(|pose| set.is_stale(incident.grid.stage(), &pose.p, step, &rule))
             })
             .map(|(d, _)| DroneId(*d))
             .collect()
@@ -373,6 +358,7 @@ impl Strategy for PipelineStrategy {
     fn reset(&mut self, seed: u64) {
         self.seed = seed;
         self.occupancy.clear();
+        self.rollouts.clear();
         self.commanded.clear();
         self.took_over.clear();
         self.last = None;
@@ -424,6 +410,7 @@ impl Strategy for PipelineStrategy {
                 fall_occupancy(grid, body, &r)?
             };
             self.occupancy.insert(set.drone, occ);
+            self.rollouts.insert(set.drone, set);
         }
         // Tiles before t0 are history: no plan from t0 on can meet them. Drop them from the
         // kept occupancies (which shrinks the work of every later call).

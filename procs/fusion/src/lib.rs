@@ -575,44 +575,6 @@ fn drone_counts(
     Ok(out)
 }
 
-/// Whether the occupancy `occ` of a fallen drone no longer describes it, seen at `pose`
-/// at `step`: it was seen where none of its rollouts went (knocked by a collision, a
-/// wind or a mode its predictor did not expect), so it must be predicted again. A drone
-/// on the ground (within `ground_clearance` of the stage floor) or off the stage is done
-/// and never stale. It is stale when no tile of `occ` at `step - 1..=step + 1` lies
-/// within `reach` cells of the pose's cell along each axis (the slack absorbs telemetry
-/// noise).
-pub fn is_stale(
-    grid: &Grid,
-    occ: &Occupancy,
-    pose: &Point3<f64>,
-    step: u32,
-    reach: u32,
-    ground_clearance: f64,
-) -> bool {
-    let stage = grid.stage();
-    if !stage.contains(pose) || pose.z < stage.min().z + ground_clearance {
-        return false;
-    }
-    let Ok(cell) = grid.cell_of(pose) else {
-        return false;
-    };
-    let r = i64::from(reach);
-    let near = |c: showguard_shared::grid::Cell| {
-        (i64::from(c.i) - i64::from(cell.i)).abs() <= r
-            && (i64::from(c.j) - i64::from(cell.j)).abs() <= r
-            && (i64::from(c.k) - i64::from(cell.k)).abs() <= r
-    };
-    let from = grid.tile_key_of(CellKey(0), step.saturating_sub(1));
-    let to = grid.tile_key_of(CellKey(0), step + 2);
-    let tiles = occ.as_slice();
-    let lo = tiles.partition_point(|(t, _)| *t < from);
-    let hi = tiles.partition_point(|(t, _)| *t < to);
-    !tiles[lo..hi]
-        .iter()
-        .any(|(t, _)| near(grid.cell(grid.split_tile_key(*t).0)))
-}
-
 /// `Pr_v = C/N` of one fallen drone.
 ///
 /// Per step, the cells every rollout sweeps (a tile counts once per rollout: a rollout
@@ -883,31 +845,6 @@ mod tests {
         (0..steps)
             .map(|k| Point3::new(x, 0.0, (z0 - k as f64).max(0.0)))
             .collect()
-    }
-
-    #[test]
-    fn a_drone_seen_off_its_tiles_is_stale() {
-        let g = grid();
-        // One rollout falls 1 m per step from 40 m for 30 steps.
-        let paths = vec![column(0.0, 40.0, 30)];
-        let r = DroneRollouts {
-            drone: 1,
-            start_step: 50,
-            paths: &paths,
-        };
-        let occ = fall_occupancy(&g, &Body::default(), &r).unwrap();
-        let at = |x: f64, z: f64| Point3::new(x, 0.0, z);
-        // Where the rollout is at step 55 (35 m), with telemetry noise inside the reach.
-        assert!(!is_stale(&g, &occ, &at(0.0, 35.0), 55, 1, 1.0));
-        assert!(!is_stale(&g, &occ, &at(0.4, 35.3), 55, 1, 1.0));
-        // Three metres off, or where the rollout was five steps earlier: knocked away.
-        assert!(is_stale(&g, &occ, &at(3.0, 35.0), 55, 1, 1.0));
-        assert!(is_stale(&g, &occ, &at(0.0, 40.0), 55, 1, 1.0));
-        // After the rollouts end, still in the air: nothing says where it is.
-        assert!(is_stale(&g, &occ, &at(0.0, 5.0), 200, 1, 1.0));
-        // On the ground or off the stage: done, never stale.
-        assert!(!is_stale(&g, &occ, &at(5.0, 0.2), 95, 1, 1.0));
-        assert!(!is_stale(&g, &occ, &at(50.0, 30.0), 55, 1, 1.0));
     }
 
     #[test]

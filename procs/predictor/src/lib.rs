@@ -84,6 +84,74 @@ pub struct RolloutSet {
     pub paths: Vec<Vec<Point3<f64>>>,
 }
 
+/// When a fallen drone's rollouts no longer describe it ([`RolloutSet::is_stale`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Staleness {
+    /// A pose farther than this from every rollout, m, is off its prediction (telemetry
+    /// noise is 0.1–0.15 m; the body radius and a grid cell fit in).
+    pub tolerance_m: f64,
+    /// A drone this close to the stage floor, m, is down: never stale.
+    pub ground_m: f64,
+}
+
+impl Default for Staleness {
+    fn default() -> Self {
+        Self {
+            tolerance_m: 0.8,
+            ground_m: 1.0,
+        }
+    }
+}
+
+/// Distance from `p` to the segment `a`–`b`.
+fn segment_distance(p: &Point3<f64>, a: &Point3<f64>, b: &Point3<f64>) -> f64 {
+    let ab = b - a;
+    let len2 = ab.norm_squared();
+    let t = if len2 > 0.0 {
+        ((p - a).dot(&ab) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (p - (a + ab * t)).norm()
+}
+
+impl RolloutSet {
+    /// Whether these rollouts no longer describe the drone, seen at `pose` at `step`: it
+    /// is in the air inside `stage` and farther than `rule.tolerance_m` from every
+    /// rollout's path between `step - 1` and `step + 1` (knocked by a collision, a wind
+    /// or a mode the predictor did not expect, or still flying after the rollouts end).
+    /// Such a drone must be predicted again from its newest window. A drone on the
+    /// ground or off the stage is done: never stale.
+    pub fn is_stale(
+        &self,
+        stage: &showguard_shared::Stage,
+        pose: &Point3<f64>,
+        step: u32,
+        rule: &Staleness,
+    ) -> bool {
+        if !stage.contains(pose) || pose.z < stage.min().z + rule.ground_m {
+            return false;
+        }
+        let Some(k) = step.checked_sub(self.start_step) else {
+            // Seen before the rollouts start: they are newer than the pose.
+            return false;
+        };
+        let k = k as usize;
+        !self.paths.iter().any(|path| {
+            let lo = k.saturating_sub(1);
+            let hi = (k + 1).min(path.len().saturating_sub(1));
+            if lo > hi {
+                return false;
+            }
+            (lo..=hi).any(|i| {
+                let a = &path[i];
+                let b = path.get(i + 1).filter(|_| i < hi).unwrap_or(a);
+                segment_distance(pose, a, b) <= rule.tolerance_m
+            })
+        })
+    }
+}
+
 /// Errors of prediction.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PredictError {
@@ -131,6 +199,36 @@ pub trait Predictor {
 mod tests {
     use super::baseline::{Ballistic, ConstantVelocity};
     use super::*;
+
+    #[test]
+    fn a_drone_seen_off_its_rollouts_is_stale() {
+        let stage = showguard_shared::Stage::new([-20.0, -20.0, 0.0], [20.0, 20.0, 60.0]).unwrap();
+        // One rollout falls 1 m per step from 40 m for 30 steps (steps 50..=79).
+        let set = RolloutSet {
+            drone: 1,
+            start_step: 50,
+            paths: vec![
+                (0..30)
+                    .map(|k| Point3::new(0.0, 0.0, 40.0 - f64::from(k)))
+                    .collect(),
+            ],
+        };
+        let rule = Staleness::default();
+        let at = |x: f64, z: f64| Point3::new(x, 0.0, z);
+        // On the path at step 55 (35 m), between two samples, or with noise: fine.
+        assert!(!set.is_stale(&stage, &at(0.0, 35.0), 55, &rule));
+        assert!(!set.is_stale(&stage, &at(0.0, 34.5), 55, &rule));
+        assert!(!set.is_stale(&stage, &at(0.4, 35.3), 55, &rule));
+        // Three metres off, or where the rollout was five steps earlier: knocked away.
+        assert!(set.is_stale(&stage, &at(3.0, 35.0), 55, &rule));
+        assert!(set.is_stale(&stage, &at(0.0, 40.0), 55, &rule));
+        // After the rollouts end, still in the air: nothing says where it is going.
+        assert!(set.is_stale(&stage, &at(0.0, 5.0), 200, &rule));
+        // On the ground, off the stage, or seen before the rollouts start: never stale.
+        assert!(!set.is_stale(&stage, &at(5.0, 0.2), 95, &rule));
+        assert!(!set.is_stale(&stage, &at(50.0, 30.0), 55, &rule));
+        assert!(!set.is_stale(&stage, &at(9.0, 30.0), 48, &rule));
+    }
 
     fn spec(n: usize, horizon: usize, seed: u64) -> RolloutSpec {
         RolloutSpec {

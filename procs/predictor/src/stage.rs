@@ -3,12 +3,14 @@
 //! An incident lists every failed drone still in the air; the drones predicted at an
 //! earlier detection of the same show (`episode`) keep their rollouts and start steps
 //! (`RolloutHeader::start_steps`), so a cascade of detections costs one prediction per
-//! fallen drone, not one per drone and detection.
+//! fallen drone, not one per drone and detection — unless the drone's newest pose is off
+//! all of its rollouts ([`RolloutSet::is_stale`]): then it is predicted again from its
+//! new window (a new start step, so the fusion computes its `Pr_v` again).
 
 use crate::baseline::{Ballistic, ConstantVelocity};
 use crate::learned::Learned;
 use crate::weights::ModelError;
-use crate::{FallenInput, Predictor, RolloutSet, RolloutSpec, WindowPose};
+use crate::{FallenInput, Predictor, RolloutSet, RolloutSpec, Staleness, WindowPose};
 use nalgebra::{Point3, Vector3};
 use showguard_shared::config::{Config, PipelineConfig};
 use showguard_shared::ipc::{
@@ -88,6 +90,9 @@ pub fn select(p: &PipelineConfig) -> Result<Box<dyn Predictor>, ModelError> {
 pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut rt = Runtime::new("predictor")?;
     let p = &cfg.pipeline;
+    let show = showguard_shared::showfile::pipeline_show(cfg).map_err(|e| rt.fail(e))?;
+    let stage = *show.stage();
+    let stale = Staleness::default();
     let mut model = select(p).map_err(|e| rt.fail(e))?;
     let cap = &p.capacity;
     let input = rt
@@ -110,14 +115,21 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 if let Some((first, h, items)) = rt.take_newest(&input, |h| (h.incident_id, h.incident_id))? {
                     let transit_ns = monotonic_ns().saturating_sub(h.stamp_ns);
                     // Drones predicted at an earlier detection of this show keep their
-                    // rollouts; only the newly detected ones are predicted.
+                    // rollouts while their newest pose is on them; the newly detected
+                    // ones and the stale ones are predicted.
                     if episode.is_some_and(|e| e != h.episode) {
                         known.clear();
                     }
                     episode = Some(h.episode);
                     let inputs: Vec<_> = inputs_of(&h, &items)
                         .into_iter()
-                        .filter(|f| !known.contains_key(&f.drone))
+                        .filter(|f| {
+                            known.get(&f.drone).is_none_or(|set| {
+                                f.window
+                                    .last()
+                                    .is_some_and(|w| set.is_stale(&stage, &w.p, w.step, &stale))
+                            })
+                        })
                         .collect();
                     let spec = RolloutSpec {
                         n: p.rollouts,
