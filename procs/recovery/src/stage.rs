@@ -13,8 +13,7 @@
 //! [`crate::lit_from`]). `n_unplaced` is the number of vacancies left unfilled,
 //! `collision_free` the merged formation's check, `valid` both.
 
-use crate::{Assigner, HiddenDrone, RecoveryInput, RecoveryParams, plan_recovery, vacancies};
-use nalgebra::Vector3;
+use crate::{Assigner, RecoveryInput, RecoveryParams, plan_recovery};
 use showguard_planner::MotionLimits;
 use showguard_shared::Trajectory;
 use showguard_shared::config::Config;
@@ -23,7 +22,6 @@ use showguard_shared::ipc::{
     DroneSample, FleetHeader, MAX_FALLEN, PlanHeader, PlanPoint, monotonic_ns, plan_point_count, plans_of,
     status, topic, write_plan_points,
 };
-use showguard_shared::plan::DronePlan;
 use showguard_shared::runtime::{Runtime, StageError, Wake};
 use showguard_shared::show::{DroneId, Show};
 use showguard_shared::showfile::pipeline_show;
@@ -81,7 +79,6 @@ fn input_of<'a>(
     fleet: &FleetView,
     flying: &Flying,
 ) -> Result<RecoveryInput<'a>, crate::RecoveryError> {
-    let dt = show.dt();
     let gone = |d: DroneId| {
         fallen.contains(&d)
             || fleet
@@ -89,76 +86,31 @@ fn input_of<'a>(
                 .get(d.0 as usize)
                 .is_some_and(|&s| s == status::FAILED || s == status::DOWN)
     };
-    let parked: Vec<DroneId> = flying.parked.keys().copied().filter(|&d| !gone(d)).collect();
-    let mut out_of_show: Vec<DroneId> = show.drones().iter().map(|d| d.id).filter(|&d| gone(d)).collect();
-    // A slot taken over earlier is vacant again only if its new drone is gone.
-    let mut taken: BTreeMap<DroneId, DroneId> = BTreeMap::new();
-    for (&h, (slot, _)) in &flying.took_over {
-        if !gone(h) {
-            taken.insert(*slot, h);
-        } else {
-            out_of_show.push(*slot);
-        }
-    }
-    let vac: Vec<DroneId> = vacancies(show, &out_of_show, &parked)
-        .into_iter()
-        .filter(|s| !taken.contains_key(s))
+    let out_of_show: Vec<DroneId> = show.drones().iter().map(|d| d.id).filter(|&d| gone(d)).collect();
+    let parked: Vec<(DroneId, nalgebra::Point3<f64>)> = flying
+        .parked
+        .iter()
+        .filter(|(d, _)| !gone(**d))
+        .map(|(d, plan)| (*d, plan.at_clamped(start)))
         .collect();
-    let last = show.n_steps().saturating_sub(1) as u32;
-    let hover_len = (last.max(start) - start + 1) as usize;
-    let mut hidden = Vec::new();
-    let mut keep_flying = Vec::new();
-    for d in show.drones() {
-        if gone(d.id) {
-            continue;
-        }
-        let rest = |t: &Trajectory| t.window(start.min(t.end_step()), t.end_step());
-        if let Some((_, plan)) = flying.took_over.get(&d.id) {
-            if let Some(w) = rest(plan) {
-                keep_flying.push(DronePlan {
-                    drone: d.id,
-                    trajectory: w,
-                });
-            }
-        } else if let Some(plan) = flying.parked.get(&d.id) {
-            let p = plan.at_clamped(start);
-            let idle = Trajectory::hover(start, p, hover_len)
-                .map_err(|source| crate::RecoveryError::Trajectory { drone: d.id, source })?;
-            hidden.push(HiddenDrone {
-                id: d.id,
-                p,
-                v: Vector3::zeros(),
-                own_slot: (!d.hidden).then_some(d.id),
-                idle,
-            });
-        } else if let Some(w) = rest(&d.trajectory) {
-            if d.hidden {
-                hidden.push(HiddenDrone {
-                    id: d.id,
-                    p: d.trajectory.at_clamped(start),
-                    v: d.trajectory.velocity(start.saturating_sub(1), dt),
-                    own_slot: None,
-                    idle: w,
-                });
-            } else {
-                keep_flying.push(DronePlan {
-                    drone: d.id,
-                    trajectory: w,
-                });
-            }
-        }
-    }
-    Ok(RecoveryInput {
+    let mut input = RecoveryInput::from_incident(
         show,
         grid,
-        body: cfg.drone,
-        limits: MotionLimits::from(&cfg.limits),
+        cfg.drone,
+        MotionLimits::from(&cfg.limits),
         t_end,
         start,
-        vacancies: vac,
-        hidden,
-        keep_flying,
-    })
+        &out_of_show,
+        &parked,
+    )?;
+    // A drone that took a slot over flies that plan, and the slot is not vacant while it
+    // does; a slot whose new drone is gone is vacant again (the drone is out of the show).
+    for (&h, (slot, plan)) in &flying.took_over {
+        if !gone(h) {
+            input = input.with_commanded(h, plan, Some(*slot));
+        }
+    }
+    Ok(input)
 }
 
 /// Runs the stage until SIGTERM.
