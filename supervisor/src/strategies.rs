@@ -175,8 +175,8 @@ pub struct PipelineStrategy {
     source: Source,
     params: StrategyParams,
     seed: u64,
-    /// `Pr_v` of every fallen drone so far (from its rollouts when first detected), by
-    /// drone; a drone that has left the stage has an empty one.
+    /// `Pr_v` of every fallen drone so far (from its newest rollouts), by drone; a drone
+    /// that has left the stage has an empty one.
     occupancy: BTreeMap<u32, Occupancy>,
     /// The rollouts behind each occupancy (to tell when they no longer hold).
     rollouts: BTreeMap<u32, RolloutSet>,
@@ -369,7 +369,7 @@ impl Strategy for PipelineStrategy {
     }
 
     fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
-        // The newly detected drones, and the fallen ones whose occupancy no longer says
+        // The newly detected drones, and the fallen ones whose rollouts no longer say
         // where they are going: predicted (again) from the telemetry now.
         let mut new: Vec<DroneId> = incident
             .detected
