@@ -50,6 +50,10 @@ pub struct Response {
     /// The incident's end as the strategy sees it (its fusion's `t_end`): from this step
     /// on, when no detection is pending, the evaluation asks it to [`recover`](Strategy::recover).
     pub t_end: Option<u32>,
+    /// The step from which the strategy can recover, when that is before `t_end` (it
+    /// plans its recovery around the fallen drones still in the air); the evaluation then
+    /// asks it to recover from this step on, and once more at `t_end`.
+    pub recover_at: Option<u32>,
     /// Drones that had to move but got no plan (they keep flying the show).
     pub unplaced: usize,
 }
@@ -236,7 +240,9 @@ pub struct Outcome {
     /// Whether the recovery plan was collision-free with the whole formation (`None`
     /// without recovery).
     pub recovery_collision_free: Option<bool>,
-    /// Time from the incident's `t_end` until the last slot is refilled, s.
+    /// Time from the first recovery (at the incident's `t_end`, or earlier when the
+    /// strategy recovers around the fallen drones still in the air) until the last
+    /// refilled slot is back, s.
     pub recovery_s: Option<f64>,
     /// Every secondary hit.
     pub hits: Vec<Contact>,
@@ -334,9 +340,13 @@ pub fn evaluate<W: Write>(
         recovery_s: None,
         hits: Vec::new(),
     };
+    // When to ask for a recovery: from the strategy's own recovery step, and again at the
+    // incident's end (the latest `t_end` answered).
     let mut recover_at: Option<u32> = None;
+    let mut t_end_at: Option<u32> = None;
     let mut recovered_at: Option<u32> = None;
-    let mut recovery: Option<Recovery> = None;
+    let mut recoveries: Vec<Recovery> = Vec::new();
+    let mut first_recovery: Option<u32> = None;
     // Per planned drone: the step its plan ends (parked by then) and whether it was.
     let mut parked_at: std::collections::BTreeMap<DroneId, (u32, bool)> = std::collections::BTreeMap::new();
     let mut planned: Vec<(DroneId, nalgebra::Point3<f64>)> = Vec::new();
@@ -443,6 +453,9 @@ pub fn evaluate<W: Write>(
             out.response_ms.push(elapsed * 1e3);
             hit_probability.extend(response.hit_probability);
             if let Some(t) = response.t_end {
+                t_end_at = Some(t_end_at.map_or(t, |r| r.max(t)));
+            }
+            if let Some(t) = response.recover_at.or(response.t_end) {
                 recover_at = Some(recover_at.map_or(t, |r| r.max(t)));
             }
             if let Some(plan) = response.plan {
@@ -498,12 +511,15 @@ pub fn evaluate<W: Write>(
                     matches!(fleet.status()[i], Status::Active) && (fleet.states()[i].p - end).norm() <= 1.0;
             }
         }
-        if let Some(t) = recover_at
-            && now >= t
-            && pending.is_empty()
-            && recovered_at.is_none_or(|r| r < t)
-        {
-            recovered_at = Some(t);
+        let due = |recovered_at: Option<u32>| {
+            [recover_at, t_end_at]
+                .into_iter()
+                .flatten()
+                .any(|t| now >= t && recovered_at.is_none_or(|r| r < t))
+        };
+        if pending.is_empty() && due(recovered_at) {
+            recovered_at = Some(now);
+            first_recovery.get_or_insert(now);
             let incident = Incident {
                 show,
                 grid: &grid,
@@ -539,13 +555,27 @@ pub fn evaluate<W: Write>(
                 let back = rec.assignments.iter().map(|a| a.2).max().unwrap_or(now);
                 plans_until = plans_until.max(back + (2.0 / show.dt()).ceil() as u32);
                 for p in &rec.plan.plans {
+                    // A parked drone the recovery takes before its evacuation plan ends
+                    // (that plan had come to rest) is judged parked now.
+                    if let Some((at, ok)) = parked_at.get_mut(&p.drone)
+                        && *at > now
+                    {
+                        let i = p.drone.0 as usize;
+                        let end = commanded
+                            .get(&p.drone)
+                            .and_then(|(t, _)| t.points().last().copied())
+                            .unwrap_or(fleet.states()[i].p);
+                        *at = now;
+                        *ok = matches!(fleet.status()[i], Status::Active)
+                            && (fleet.states()[i].p - end).norm() <= 1.0;
+                    }
                     let flown = commanded.get(&p.drone).map_or(0.0, |(old, before)| {
                         before + path_length(old, old.start_step(), now)
                     });
                     commanded.insert(p.drone, (p.trajectory.clone(), flown));
                     fleet.set_plan(p.drone, p.trajectory.clone());
                 }
-                recovery = Some(rec);
+                recoveries.push(rec);
             }
         }
         if let Some(tr) = trace.as_deref_mut() {
@@ -553,7 +583,10 @@ pub fn evaluate<W: Write>(
                 .map_err(|e| crate::SimError::Io(format!("trace: {e}")))?;
         }
         // Flying on while an incident, a plan or a recovery that is due is not over.
-        let recovery_due = recover_at.is_some_and(|t| recovered_at.is_none_or(|r| r < t));
+        let recovery_due = [recover_at, t_end_at]
+            .into_iter()
+            .flatten()
+            .any(|t| recovered_at.is_none_or(|r| r < t));
         if fleet.incident_in_progress() || fleet.step_index() < plans_until || recovery_due {
             quiet_since = None;
         } else {
@@ -586,50 +619,68 @@ pub fn evaluate<W: Write>(
     planned.retain(|(d, _)| !scenario.failures.iter().any(|f| f.drone == *d));
     out.planned_drones = planned.len();
     let end_step = fleet.step_index();
-    match &recovery {
-        Some(rec) => {
-            out.vacancies = rec.vacancies.len();
-            out.hidden = rec.hidden;
-            out.refilled = rec
-                .assignments
-                .iter()
-                .filter(|(slot, d, _)| {
-                    let i = d.0 as usize;
-                    matches!(fleet.status()[i], Status::Active)
-                        && (fleet.states()[i].p
-                            - show.drones()[slot.0 as usize].trajectory.at_clamped(end_step))
-                        .norm()
-                            <= 1.5
-                })
-                .count();
-            for (slot, d, at) in &rec.assignments {
+    if !recoveries.is_empty() {
+        // Every recovery of the scenario: the vacancies any of them saw, each filled when
+        // a drone assigned to it (by any recovery) is on it at the end.
+        let mut vacancies: Vec<DroneId> = recoveries
+            .iter()
+            .flat_map(|r| r.vacancies.iter().copied())
+            .collect();
+        vacancies.sort();
+        vacancies.dedup();
+        let on_slot = |slot: DroneId, d: DroneId| {
+            let i = d.0 as usize;
+            matches!(fleet.status()[i], Status::Active)
+                && (fleet.states()[i].p - show.drones()[slot.0 as usize].trajectory.at_clamped(end_step))
+                    .norm()
+                    <= 1.5
+        };
+        let assignments: Vec<(DroneId, DroneId, u32)> = recoveries
+            .iter()
+            .flat_map(|r| r.assignments.iter().copied())
+            .collect();
+        out.vacancies = vacancies.len();
+        out.refilled = vacancies
+            .iter()
+            .filter(|&&v| {
+                assignments
+                    .iter()
+                    .any(|&(slot, d, _)| slot == v && on_slot(slot, d))
+            })
+            .count();
+        // The hidden drones: those of each recovery plus the ones earlier recoveries had
+        // already sent into slots.
+        let mut sent: Vec<DroneId> = Vec::new();
+        out.hidden = 0;
+        for r in &recoveries {
+            out.hidden = out.hidden.max(r.hidden + sent.len());
+            sent.extend(r.assignments.iter().map(|a| a.1));
+            sent.sort();
+            sent.dedup();
+        }
+        for &(slot, d, at) in &assignments {
+            if !on_slot(slot, d) {
                 let i = d.0 as usize;
-                let off = (fleet.states()[i].p
-                    - show.drones()[slot.0 as usize].trajectory.at_clamped(end_step))
-                .norm();
-                if off > 1.5 || !matches!(fleet.status()[i], Status::Active) {
-                    tracing::debug!(strategy = strategy.name(), slot = slot.0, drone = d.0, rendezvous = at, end_step, off_m = off, status = ?fleet.status()[i], "slot not refilled");
-                }
+                tracing::debug!(strategy = strategy.name(), slot = slot.0, drone = d.0, rendezvous = at, end_step, status = ?fleet.status()[i], "slot not refilled");
             }
-            let t_end = recover_at.unwrap_or(end_step);
-            out.recovery_s = rec
-                .assignments
-                .iter()
-                .map(|a| f64::from(a.2.saturating_sub(t_end)) * show.dt())
-                .fold(None, |m: Option<f64>, t| Some(m.map_or(t, |m| m.max(t))));
         }
-        None => {
-            // No recovery: every fallen or moved visible drone leaves a hole.
-            out.vacancies = show
-                .drones()
-                .iter()
-                .filter(|d| {
-                    !d.hidden
-                        && (!matches!(fleet.status()[d.id.0 as usize], Status::Active)
-                            || commanded.contains_key(&d.id))
-                })
-                .count();
-        }
+        let from = first_recovery.unwrap_or(end_step);
+        out.recovery_s = assignments
+            .iter()
+            .filter(|a| on_slot(a.0, a.1))
+            .map(|a| f64::from(a.2.saturating_sub(from)) * show.dt())
+            .fold(None, |m: Option<f64>, t| Some(m.map_or(t, |m| m.max(t))));
+    } else {
+        // No recovery: every fallen or moved visible drone leaves a hole.
+        out.vacancies = show
+            .drones()
+            .iter()
+            .filter(|d| {
+                !d.hidden
+                    && (!matches!(fleet.status()[d.id.0 as usize], Status::Active)
+                        || commanded.contains_key(&d.id))
+            })
+            .count();
     }
     for (d, _) in &planned {
         if !parked_at.get(d).is_some_and(|(_, ok)| *ok) {

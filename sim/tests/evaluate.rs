@@ -127,6 +127,46 @@ fn a_stale_strategy_is_called_again_without_new_detections() {
     }
 }
 
+/// Answers with an early recovery step and a later `t_end`; records its recoveries.
+struct EarlyRecoverer {
+    answered: Option<u32>,
+    recovered: Vec<u32>,
+}
+
+impl Strategy for EarlyRecoverer {
+    fn name(&self) -> &str {
+        "early"
+    }
+
+    fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
+        self.answered = Some(incident.step);
+        Ok(Response {
+            t_end: Some(incident.step + 100),
+            recover_at: Some(incident.step + 20),
+            ..Response::default()
+        })
+    }
+
+    fn recover(
+        &mut self,
+        incident: &Incident<'_>,
+    ) -> Result<Option<showguard_sim::evaluate::Recovery>, StrategyError> {
+        self.recovered.push(incident.step);
+        Ok(None)
+    }
+}
+
+#[test]
+fn a_strategy_recovering_early_is_asked_at_its_step_and_again_at_t_end() {
+    let mut s = EarlyRecoverer {
+        answered: None,
+        recovered: Vec::new(),
+    };
+    drop_onto_with(3.0, &mut s);
+    let t0 = s.answered.unwrap();
+    assert_eq!(s.recovered, vec![t0 + 20, t0 + 100], "answered at {t0}");
+}
+
 #[test]
 fn drop_beside_a_drone_is_no_hit() {
     let o = drop_onto(3.0);

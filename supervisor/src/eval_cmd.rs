@@ -48,6 +48,10 @@ pub enum EvalCmd {
         /// Scenarios (each flown by every strategy).
         #[arg(long, default_value_t = 20)]
         scenarios: usize,
+        /// Index of the first scenario: `--first 142 --scenarios 1` flies scenario 142 of
+        /// the seed alone (the seed and the index determine a scenario).
+        #[arg(long, default_value_t = 0)]
+        first: usize,
         /// Drones of the built-in show (ignored with --show).
         #[arg(long, default_value_t = 500)]
         drones: usize,
@@ -109,6 +113,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
     match cmd {
         EvalCmd::Strategies {
             scenarios,
+            first,
             drones,
             fallen,
             seed,
@@ -142,6 +147,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
             );
             let run = es::RunParams {
                 scenarios,
+                first,
                 fallen: parse_range(&fallen)?,
                 seed,
                 layouts: if cluster { Layouts::Clustered } else { layouts },

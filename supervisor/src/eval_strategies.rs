@@ -61,6 +61,8 @@ pub enum Layouts {
 pub struct RunParams {
     /// Scenarios.
     pub scenarios: usize,
+    /// Index of the first scenario (scenarios `first..first + scenarios` are flown).
+    pub first: usize,
     /// Failing drones per scenario, drawn uniformly in `lo..=hi`.
     pub fallen: (usize, usize),
     /// Seed of everything.
@@ -270,7 +272,7 @@ pub fn run(
             if k >= run.scenarios {
                 return Ok(rows);
             }
-            let (sc, layout) = scenario(&show, run, k)?;
+            let (sc, layout) = scenario(&show, run, run.first + k)?;
             for (i, s) in built.iter_mut().enumerate() {
                 progress.set_message(format!("scenario {k}: {}", s.name()));
                 let outcome = evaluate::<std::io::Sink>(&sc, s.as_mut(), &eval, None)?;
@@ -278,7 +280,7 @@ pub fn run(
                     k,
                     i,
                     Row {
-                        scenario: k,
+                        scenario: run.first + k,
                         seed: sc.seed,
                         layout,
                         fallen: sc.failures.len(),

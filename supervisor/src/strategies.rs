@@ -219,6 +219,43 @@ impl PipelineStrategy {
             .collect()
     }
 
+    /// The fallen drones still in the air, as their rollouts from the newest frame's step
+    /// on, each cut where it touches down or leaves the stage
+    /// ([`showguard_fusion::hazard_len`]): the recovery's obstacles.
+    fn airborne_rollouts(&self, incident: &Incident<'_>) -> Vec<(DroneId, Trajectory)> {
+        let Some(frame) = incident.telemetry.back() else {
+            return Vec::new();
+        };
+        let now = incident.step;
+        let grid = incident.grid;
+        let stage = grid.stage();
+        let ground = stage.min().z + Staleness::default().ground_m;
+        let mut out = Vec::new();
+        for (d, set) in &self.rollouts {
+            let in_air = frame
+                .poses
+                .get(*d as usize)
+                .is_some_and(|pose| stage.contains(&pose.p) && pose.p.z > ground);
+            if !in_air || now < set.start_step {
+                continue;
+            }
+            let skip = (now - set.start_step) as usize;
+            for path in &set.paths {
+                let Some(rest) = path.get(skip..) else { continue };
+                let Some(len) = showguard_fusion::hazard_len(grid, self.params.body.radius, now, rest) else {
+                    continue;
+                };
+                if len == 0 {
+                    continue;
+                }
+                if let Ok(t) = Trajectory::new(now, rest[..len].to_vec()) {
+                    out.push((DroneId(*d), t));
+                }
+            }
+        }
+        out
+    }
+
     /// Rollouts for the newly detected drones.
     fn predict(
         &mut self,
@@ -279,6 +316,16 @@ impl PipelineStrategy {
             }
         }
     }
+}
+
+/// The first step from which `traj` stays where it ends.
+fn at_rest_from(traj: &Trajectory) -> u32 {
+    let pts = traj.points();
+    let Some(last) = pts.last() else {
+        return traj.start_step();
+    };
+    let moving = pts.iter().rposition(|p| (p - last).norm() > 1e-6);
+    traj.start_step() + moving.map_or(0, |i| i as u32 + 1)
 }
 
 /// A drone at `p` with velocity `v` at step `t0` brakes at the acceleration limit; with
@@ -501,10 +548,31 @@ impl Strategy for PipelineStrategy {
             movers,
             plan: plan.clone(),
         });
+        // The recovery may start once every mover has come to rest where it parks (and
+        // never sooner than a mover needs to park), around the fallen drones still in the
+        // air.
+        // A call that moves nobody does not delay it.
+        let m = self.params.rrt.dag.action_steps.max(1);
+        let recover_at = plan
+            .plans
+            .iter()
+            .map(|p| at_rest_from(&p.trajectory))
+            .max()
+            .map_or(t0, |rest| {
+                rest.max(t0 + self.params.rrt.min_actions(incident.show.dt()) * m)
+            });
+        tracing::debug!(
+            strategy = self.name,
+            step = t0,
+            recover_at,
+            plans = plan.plans.len(),
+            "recovery from"
+        );
         Ok(Response {
             plan: Some(plan),
             hit_probability: hit,
             t_end: Some(self.last.as_ref().map_or(t0, |d| d.fusion.t_end)),
+            recover_at: Some(recover_at),
             unplaced,
         })
     }
@@ -541,6 +609,7 @@ impl Strategy for PipelineStrategy {
                 input = input.with_commanded(d, t, self.took_over.get(&d).copied());
             }
         }
+        let input = input.with_obstacles(self.airborne_rollouts(incident));
         let plan = showguard_recovery::plan_recovery(&input, &self.params.recovery)?;
         if let Err(c) = &plan.collision {
             tracing::warn!(

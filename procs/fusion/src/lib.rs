@@ -385,8 +385,9 @@ impl DroneCounts {
 /// it leaves the stage (0 when it starts outside, e.g. a drone flying home beyond the
 /// stage box: it cannot hit anyone inside, and it still counts in `N`) and after the
 /// point where it is down (its centre within `radius` of the stage floor: a drone on the
-/// ground is above nobody). `None` when the steps overflow.
-fn hazard_len(grid: &Grid, radius: f64, start: u32, path: &[Point3<f64>]) -> Option<usize> {
+/// ground is above nobody). `None` when the steps overflow. The recovery's obstacles
+/// (fallen drones still in the air) are cut by the same rule.
+pub fn hazard_len(grid: &Grid, radius: f64, start: u32, path: &[Point3<f64>]) -> Option<usize> {
     let stage = grid.stage();
     let floor = stage.min().z + radius;
     let inside = path.iter().take_while(|p| stage.contains(p)).count();

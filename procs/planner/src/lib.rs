@@ -164,6 +164,10 @@ pub struct PlanOutcome {
     pub movers: Vec<(DroneId, MoveReason)>,
     /// Movers for which no plan was found (they keep flying the show).
     pub unplaced: Vec<DroneId>,
+    /// Movers for which no new plan was found that stay where an earlier plan parked
+    /// them (at rest from the deadline on): still parked at `t_end`, at the risk of that
+    /// spot. Not in `plan`, not unplaced.
+    pub kept: Vec<DroneId>,
     /// Collision check of the whole formation (movers and the drones that keep flying).
     pub collision: Result<(), showguard_shared::plan::PlanConflict>,
     /// `Psafe` of each planned drone's path.

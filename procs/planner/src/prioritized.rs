@@ -18,8 +18,15 @@
 //! grown table. A batch always accepts its first planned drone, so the merge ends, and
 //! the work stays close to one DAG per drone. A drone whose DAG reaches no parking vertex is re-planned with a
 //! doubled vertex budget and moved to the front of the order, at most `max_attempts` times;
-//! then it is reported unplaced (the plan is not valid), keeps flying its show, joins the
-//! table, and any plan accepted earlier that meets its show path is planned again.
+//! then it keeps flying its trajectory as commanded, joins the table, and any plan
+//! accepted earlier that meets that trajectory is planned again. A drone an earlier plan
+//! parked stays parked where it is ([`PlanOutcome::kept`]: the plan stays valid, at that
+//! spot's risk); any other is reported unplaced (the plan is not valid).
+//!
+//! The deadline is `t_end`, but never fewer actions after `t0` than a drone at the speed
+//! limit needs to brake to rest and park ([`RrtDagPlanner::min_actions`]); a refresh just
+//! before the last fallen drone touches down would otherwise leave a fast mover no way to
+//! come to rest.
 
 use crate::reservation::Reservations;
 use crate::risk::RiskField;
@@ -100,16 +107,29 @@ impl RrtDagPlanner {
     }
 
     /// The step until which a parked drone must be free to hover: the incident's deadline
-    /// (at least two actions after `t0`) plus the hold margin. Drones parked by earlier
+    /// (at least [`min_actions`](Self::min_actions) after `t0`) plus the hold margin. Drones parked by earlier
     /// plans are held to it too ([`crate::commanded::Commanded::held_in_the_way`]).
     pub fn hold_until(&self, fusion: &Fusion, dt: f64) -> u32 {
-        self.park_by(fusion) + (self.hold_margin_s.max(0.0) / dt).round() as u32
+        self.park_by(fusion, dt) + (self.hold_margin_s.max(0.0) / dt).round() as u32
     }
 
-    /// The step by which every mover is parked: the incident's deadline, at least two
-    /// actions after `t0`.
-    fn park_by(&self, fusion: &Fusion) -> u32 {
-        fusion.t_end.max(fusion.t0 + 2 * self.dag.action_steps.max(1))
+    /// The step by which every mover is parked: the incident's deadline, and at least
+    /// [`min_actions`](Self::min_actions) actions after `t0`.
+    fn park_by(&self, fusion: &Fusion, dt: f64) -> u32 {
+        fusion
+            .t_end
+            .max(fusion.t0 + self.min_actions(dt) * self.dag.action_steps.max(1))
+    }
+
+    /// The fewest actions a plan may have: enough for a drone at the speed limit to brake
+    /// to rest at the DAG's braking rate (90 % of the acceleration limit), and two more to
+    /// reach a parking cell. With a shorter deadline (a refresh when the last fallen drone
+    /// is nearly down) a fast mover could not come to rest at all.
+    pub fn min_actions(&self, dt: f64) -> u32 {
+        let t = f64::from(self.dag.action_steps.max(1)) * dt;
+        let speed = self.limits.max_speed_xy.hypot(self.limits.max_speed_z);
+        let brake = speed / (0.9 * self.limits.max_accel.max(1e-6) * t);
+        brake.ceil() as u32 + 2
     }
 
     /// Plans every mover of an incident; `seed` fixes the random DAGs.
@@ -139,7 +159,9 @@ impl RrtDagPlanner {
         also: &[DroneId],
         seed: u64,
     ) -> Result<PlanOutcome, PlanError> {
+        let clock = std::time::Instant::now();
         let mut movers = who_moves(show, grid, body, fusion, failed);
+        let t_who = clock.elapsed();
         for &d in also {
             if !failed.contains(&d) && show.drone(d).is_some() && !movers.iter().any(|(m, _)| *m == d) {
                 movers.push((d, crate::MoveReason::Detour));
@@ -147,9 +169,11 @@ impl RrtDagPlanner {
         }
         let widened = fusion.ensure_parking(grid, body, movers.len(), self.limits.parking_spacing);
         let parking = widened.as_ref().unwrap_or(&fusion.parking);
+        let t_parking = clock.elapsed();
         let risk = RiskField::new(grid, body, &fusion.combined);
+        let t_risk = clock.elapsed();
         let m = self.dag.action_steps.max(1);
-        let park_by = self.park_by(fusion);
+        let park_by = self.park_by(fusion, grid.spec().dt);
         let hold_until = self.hold_until(fusion, grid.spec().dt);
         // The drones that keep flying, over the whole planning window and the hold margin
         // after it.
@@ -168,6 +192,7 @@ impl RrtDagPlanner {
             }
         }
         base.seal();
+        let t_base = clock.elapsed();
         // Priority: the risk each mover runs if nothing is done.
         let dt = grid.spec().dt;
         let mut order: Vec<(DroneId, f64)> = movers
@@ -186,8 +211,13 @@ impl RrtDagPlanner {
         let mut fixed = Reservations::for_plans(grid, body);
         fixed.seal();
         let mut accepted: Vec<DronePath> = Vec::new();
+        // Movers left without a new plan (`unplaced`), and of those the ones that stay
+        // parked where an earlier plan put them (`kept`, removed from `unplaced` at the end).
         let mut unplaced = Vec::new();
+        let mut kept = Vec::new();
         let batch = self.batch.max(1);
+        // Time in the parallel DAG rounds, and their number (for the debug log).
+        let (mut t_round, mut rounds) = (std::time::Duration::ZERO, 0usize);
         while !pending.is_empty() {
             // Where the movers still to be planned are during their first action: a
             // drone planned earlier must leave them room to start (each one's own entry
@@ -212,7 +242,10 @@ impl RrtDagPlanner {
                 hold_until,
             };
             let take = batch.min(pending.len());
+            let c1 = std::time::Instant::now();
             let results = self.plan_round(show, &scene, &pending[..take], dt, seed)?;
+            t_round += c1.elapsed();
+            rounds += 1;
             let mut again = Vec::new();
             for ((id, attempt), path) in pending[..take].iter().copied().zip(results) {
                 match path {
@@ -227,12 +260,31 @@ impl RrtDagPlanner {
                                 .iter()
                                 .find_map(|t| t.trajectory_conflicts(id, &w, fusion.t0))
                         });
-                        tracing::warn!(
-                            drone = %id,
-                            attempts = attempt + 1,
-                            blocked_by = ?blocker,
-                            "no parking path found: {why}"
-                        );
+                        // A drone an earlier plan parked (at rest from the deadline on,
+                        // inside the stage) stays where it is: still parked at the
+                        // deadline, only at a higher risk. Any other keeps flying its show.
+                        let parked = show.drone(id).is_some_and(|d| {
+                            let at = d.trajectory.at_clamped(park_by);
+                            grid.stage().contains(&at)
+                                && (park_by..=hold_until)
+                                    .all(|s| (d.trajectory.at_clamped(s) - at).norm() < 1e-6)
+                        });
+                        if parked {
+                            tracing::warn!(
+                                drone = %id,
+                                attempts = attempt + 1,
+                                blocked_by = ?blocker,
+                                "no safer parking path found ({why}): stays parked where it is"
+                            );
+                            kept.push(id);
+                        } else {
+                            tracing::warn!(
+                                drone = %id,
+                                attempts = attempt + 1,
+                                blocked_by = ?blocker,
+                                "no parking path found: {why}"
+                            );
+                        }
                         // It keeps flying its show: the others must avoid it, so the plans
                         // already accepted that meet its show path are taken back and
                         // planned again (each drone ends unplaced at most once, so this
@@ -281,6 +333,7 @@ impl RrtDagPlanner {
             again.extend_from_slice(&pending[take..]);
             pending = again;
         }
+        unplaced.retain(|d| !kept.contains(d));
         let psafe: Vec<(DroneId, f64)> = accepted.iter().map(|p| (p.drone, p.psafe())).collect();
         let score = psafe.iter().map(|(_, p)| self.alpha * p).sum();
         let plan = FormationPlan {
@@ -292,11 +345,25 @@ impl RrtDagPlanner {
                 })
                 .collect(),
         };
+        let t_merge = clock.elapsed();
         let collision = verify(&plan, &base, fusion.t0);
+        tracing::debug!(
+            movers = movers.len(),
+            who_ms = t_who.as_secs_f64() * 1e3,
+            parking_ms = (t_parking - t_who).as_secs_f64() * 1e3,
+            risk_ms = (t_risk - t_parking).as_secs_f64() * 1e3,
+            base_ms = (t_base - t_risk).as_secs_f64() * 1e3,
+            merge_ms = (t_merge - t_base).as_secs_f64() * 1e3,
+            round_ms = t_round.as_secs_f64() * 1e3,
+            rounds,
+            verify_ms = (clock.elapsed() - t_merge).as_secs_f64() * 1e3,
+            "rrt-dag phases"
+        );
         Ok(PlanOutcome {
             plan,
             movers,
             unplaced,
+            kept,
             collision,
             psafe,
             score,

@@ -130,6 +130,7 @@ impl StraightLine {
             plan,
             movers,
             unplaced,
+            kept: Vec::new(),
             collision,
             psafe,
             score,

@@ -399,3 +399,86 @@ proptest::proptest! {
         }
     }
 }
+
+#[test]
+fn a_refresh_just_before_touchdown_still_parks_every_mover() {
+    // The fusion of a refresh when the last fallen drone is about to touch down: its
+    // deadline is 1.2 s away. Movers flying at show speed still need to brake and park.
+    let p = planner();
+    let mut checked = 0;
+    for seed in 1..=4 {
+        let mut inc = incident(150, 6, seed);
+        inc.fusion.t_end = inc.fusion.t0 + 12;
+        let out = p
+            .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, seed)
+            .unwrap();
+        assert!(
+            out.valid(),
+            "seed {seed}: unplaced {:?}, {:?}",
+            out.unplaced,
+            out.collision
+        );
+        full_check(&inc, &out).unwrap();
+        let dt = inc.grid.spec().dt;
+        for plan in &out.plan.plans {
+            let t = &plan.trajectory;
+            let pts = t.points();
+            assert!(
+                (pts[pts.len() - 1] - pts[pts.len() - 2]).norm() < 1e-9,
+                "at rest at the end"
+            );
+            assert!(t.end_step() >= inc.fusion.t0 + p.min_actions(dt) * p.dag.action_steps);
+            // The first step continues the show's motion (a fast mover cannot stop at once).
+            let show = &inc.show.drone(plan.drone).unwrap().trajectory;
+            let v = (t.at(inc.fusion.t0 + 1).unwrap() - t.at(inc.fusion.t0).unwrap()) / dt;
+            assert!((v - show.velocity(inc.fusion.t0, dt)).norm() <= p.limits.max_accel * dt * 1.5 + 1e-6);
+        }
+        checked += out.plan.plans.len();
+    }
+    assert!(checked > 0, "nobody moved");
+}
+
+#[test]
+fn a_parked_drone_that_finds_no_new_plan_stays_parked() {
+    // A refresh finds a drone parked by an earlier plan now in the hit zone, and a DAG too
+    // small to reach anywhere: it stays where it is (still parked: the plan stays valid)
+    // while a mover flying its show with no plan is unplaced.
+    let inc = incident(150, 6, 3);
+    let t0 = inc.fusion.t0;
+    let first = planner()
+        .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, 3)
+        .unwrap();
+    let evacuee = first.movers.first().map(|(d, _)| *d).expect("a mover");
+    // Parked by an earlier plan, since a while, 3 m below a drone that falls now.
+    let at = inc.show.drone(inc.failed[0]).unwrap().trajectory.at_clamped(t0) - Vector3::new(0.0, 0.0, 3.0);
+    let mut commanded = Commanded::new();
+    commanded.record(
+        By::Planner,
+        &FormationPlan {
+            plans: vec![DronePlan {
+                drone: evacuee,
+                trajectory: showguard_shared::Trajectory::hover(t0 - 20, at, 400).unwrap(),
+            }],
+        },
+    );
+    let show = commanded.show(&inc.show).unwrap();
+    let mut tiny = planner();
+    tiny.dag.vertex_budget = 1;
+    tiny.max_attempts = 1;
+    let out = tiny
+        .plan(&show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, 3)
+        .unwrap();
+    assert!(
+        out.movers.iter().any(|(d, _)| *d == evacuee),
+        "the parked drone is in the hit zone"
+    );
+    assert_eq!(out.kept, vec![evacuee]);
+    assert!(!out.unplaced.contains(&evacuee));
+    assert!(out.plan.plans.iter().all(|p| p.drone != evacuee));
+    // Everyone else who had to move and got no plan flies its show: unplaced.
+    assert_eq!(
+        out.unplaced.len() + out.kept.len() + out.plan.plans.len(),
+        out.movers.len()
+    );
+    assert!(!out.unplaced.is_empty());
+}

@@ -125,7 +125,8 @@ pub struct RecoveryInput<'a> {
     pub body: Body,
     /// Speed and acceleration limits of the transits.
     pub limits: MotionLimits,
-    /// End of the incident: every fallen drone is down.
+    /// End of the incident: every fallen drone is down, or every one still in the air is
+    /// in [`obstacles`](Self::obstacles).
     pub t_end: u32,
     /// First step of the recovery plans (`≥ t_end`; later when the plan is made after
     /// `t_end`).
@@ -136,6 +137,11 @@ pub struct RecoveryInput<'a> {
     pub hidden: Vec<HiddenDrone>,
     /// Every other drone still in the air, with what it flies from `start` on.
     pub keep_flying: Vec<DronePlan>,
+    /// Fallen drones still in the air: each of their predicted paths (rollouts, from
+    /// `start` until they touch down or leave the stage). Every assigned drone keeps clear
+    /// of all of them, in transit and on its slot alike; the idle drones are the
+    /// planner's (it parked them clear of the same rollouts).
+    pub obstacles: Vec<(DroneId, Trajectory)>,
 }
 
 impl<'a> RecoveryInput<'a> {
@@ -221,7 +227,30 @@ impl<'a> RecoveryInput<'a> {
             vacancies: vac,
             hidden,
             keep_flying,
+            obstacles: Vec::new(),
         })
+    }
+
+    /// The fallen drones still in the air, as their predicted paths (see
+    /// [`obstacles`](Self::obstacles)).
+    pub fn with_obstacles(mut self, obstacles: Vec<(DroneId, Trajectory)>) -> Self {
+        self.obstacles = obstacles;
+        self
+    }
+
+    /// The last step of an obstacle (`None` without obstacles).
+    fn obstacles_end(&self) -> Option<u32> {
+        self.obstacles.iter().map(|(_, t)| t.end_step()).max()
+    }
+
+    /// The obstacles' table, from `start` to their end.
+    fn obstacle_table(&self) -> Reservations {
+        let mut t = Reservations::for_plans(self.grid, &self.body);
+        for (d, traj) in &self.obstacles {
+            reserve(&mut t, *d, traj, self.start, traj.end_step());
+        }
+        t.seal();
+        t
     }
 }
 
@@ -479,9 +508,9 @@ pub fn lit_from(plan: &Trajectory, slot: &Trajectory, tol: f64) -> Option<u32> {
 /// acceleration limit for the few metres of a shared cell).
 const INHERITED_STEPS: u32 = 10;
 
-/// The merge's tables are `[idle, fixed, pending, keep]`; the first two hold non-show
-/// motion.
-const SLOT_TABLES: usize = 2;
+/// The merge's tables are `[idle, fixed, obstacles, pending, keep]`; the first three
+/// hold non-show motion (asked along the slot after the rendezvous too).
+const SLOT_TABLES: usize = 3;
 
 /// A pair under consideration: vacancy row, hidden column, the transit and where it
 /// arrives.
@@ -612,6 +641,8 @@ struct Prepared<'a> {
     idles: Vec<Trajectory>,
     idle_conflict: Vec<Option<PlanConflict>>,
     table: CostTable,
+    /// The obstacles' table ([`RecoveryInput::obstacles`]).
+    obstacles: Reservations,
 }
 
 /// Checks the input and builds what both assigners share.
@@ -651,7 +682,32 @@ fn prepare<'a>(input: &RecoveryInput<'a>, params: &RecoveryParams) -> Result<Pre
         ms = clock.elapsed().as_secs_f64() * 1e3,
         "idle plans of the parked drones"
     );
-    let table = cost_table(input, &legs, start.saturating_add(max_transit));
+    // A slot that a fallen drone still in the air may cross is joined only after that.
+    let obstacles = input.obstacle_table();
+    let nobody = DroneId(u32::MAX);
+    let not_before: Vec<u32> = slots
+        .iter()
+        .map(|slot| {
+            let end = input.obstacles_end().unwrap_or(start).min(slot.end_step());
+            (start..=end)
+                .rev()
+                .find(|&s| {
+                    slot.at(s).is_some_and(|a| {
+                        let b = slot.at(s + 1).unwrap_or(a);
+                        obstacles.conflicts(nobody, s, &a, &b).is_some()
+                    })
+                })
+                .map_or(start, |s| s + 1)
+        })
+        .collect();
+    tracing::debug!(
+        obstacles = input.obstacles.len(),
+        obstacles_end = ?input.obstacles_end(),
+        crossed = not_before.iter().filter(|&&s| s > start).count(),
+        latest_clear = ?not_before.iter().max(),
+        "slots crossed by fallen drones still in the air"
+    );
+    let table = cost_table(input, &legs, &not_before, max_transit);
     tracing::debug!(ms = clock.elapsed().as_secs_f64() * 1e3, "cost table");
     Ok(Prepared {
         slots,
@@ -659,6 +715,7 @@ fn prepare<'a>(input: &RecoveryInput<'a>, params: &RecoveryParams) -> Result<Pre
         idles,
         idle_conflict,
         table,
+        obstacles,
     })
 }
 
@@ -678,6 +735,7 @@ fn merge_with(
         idles,
         idle_conflict,
         table,
+        obstacles,
     } = prep;
     let mut table = table.clone();
     let clock = std::time::Instant::now();
@@ -693,6 +751,8 @@ fn merge_with(
     let mut first_assignment: Option<(usize, Option<u32>)> = None;
     let mut rounds = 0u32;
     let mut keep_table: Option<(u32, Reservations)> = None;
+    // An assigned drone is checked against the obstacles until the last one is down.
+    let obstacles_end = input.obstacles_end().map_or(start, |e| e.saturating_add(1));
     while rounds < params.max_rounds.max(1) {
         rounds += 1;
         // The vacancies and drones still free.
@@ -746,7 +806,8 @@ fn merge_with(
             .max()
             .unwrap_or(start)
             .max(latest.saturating_add(retime))
-            .saturating_add(1);
+            .saturating_add(1)
+            .max(obstacles_end);
         if keep_table.as_ref().is_none_or(|(end, _)| *end < window_end) {
             let mut k = Reservations::for_plans(input.grid, &input.body);
             for p in &input.keep_flying {
@@ -796,7 +857,7 @@ fn merge_with(
                 return Ok(None);
             }
             let me = input.hidden[c].id;
-            let tables = [&idle, &fixed, &pending, keep];
+            let tables = [&idle, &fixed, obstacles, &pending, keep];
             let found = merge_one(
                 input,
                 &legs[r][c],
@@ -839,7 +900,7 @@ fn merge_with(
     // Final check; an assignment still in conflict (with a drone that fell back to idle)
     // is dropped and its drone goes idle, until none is left in conflict.
     let keep = keep_table;
-    let mut collision = verify(input, idles, &accepted, keep.as_ref());
+    let mut collision = verify(input, idles, &accepted, keep.as_ref(), obstacles);
     while let Err((conflict, culprit)) = &collision {
         let Some(i) = culprit.and_then(|d| accepted.iter().position(|a| input.hidden[a.col].id == d)) else {
             tracing::warn!("recovery formation not collision-free: {conflict}");
@@ -847,7 +908,7 @@ fn merge_with(
         };
         let a = accepted.remove(i);
         tracing::debug!(slot = %input.vacancies[a.row], "assignment dropped in the final check: {conflict}");
-        collision = verify(input, idles, &accepted, keep.as_ref());
+        collision = verify(input, idles, &accepted, keep.as_ref(), obstacles);
     }
     let taken: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
     let inherited = collision.clone().unwrap_or_default();
@@ -924,14 +985,22 @@ fn check_input(input: &RecoveryInput<'_>) -> Result<(), RecoveryError> {
 }
 
 /// The cost of every (vacancy, hidden) pair, on both cores.
-fn cost_table(input: &RecoveryInput<'_>, legs: &[Vec<Leg<'_>>], last: u32) -> CostTable {
+/// A rendezvous comes at most `max_transit` steps after the start, or after the slot's
+/// `not_before` step.
+fn cost_table(
+    input: &RecoveryInput<'_>,
+    legs: &[Vec<Leg<'_>>],
+    not_before: &[u32],
+    max_transit: u32,
+) -> CostTable {
     let dt = input.show.dt();
     let (rows, cols) = (legs.len(), input.hidden.len());
     let row_costs = |r: usize| -> Vec<Option<Cost>> {
+        let last = not_before[r].max(input.start).saturating_add(max_transit);
         legs[r]
             .iter()
             .map(|leg| {
-                leg.earliest(last, dt, &input.limits, input.grid)
+                leg.earliest(not_before[r], last, dt, &input.limits, input.grid)
                     .map(|(step, travel)| Cost { step, travel })
             })
             .collect()
@@ -974,7 +1043,14 @@ fn merge_one(
     // tables of non-show motion (`tables[..SLOT_TABLES]`: idle hidden drones and fixed
     // transits) are asked there. The final check asks every table anyway.
     let start = input.start;
+    let stage = input.grid.stage();
     let conflict = |traj: &Trajectory, r: u32| {
+        // The transit's samples must stay in the stage: the Hermite pieces are checked at
+        // a few points only, and one that comes down onto a slot near the ground can dip a
+        // millimetre below it between them (reported as the drone meeting itself).
+        if let Some(s) = (start..r).find(|&s| traj.at(s).is_some_and(|p| !stage.contains(&p))) {
+            return Some((s, me));
+        }
         first_new_conflict(tables, me, traj, (start, r.saturating_sub(1)), start).or_else(|| {
             first_new_conflict(
                 &tables[..SLOT_TABLES.min(tables.len())],
@@ -1183,6 +1259,7 @@ fn verify(
     idles: &[Trajectory],
     accepted: &[Candidate],
     keep: Option<&(u32, Reservations)>,
+    obstacles: &Reservations,
 ) -> Result<Vec<PlanConflict>, (PlanConflict, Option<DroneId>)> {
     let start = input.start;
     let window_end = accepted
@@ -1190,7 +1267,8 @@ fn verify(
         .map(|a| a.rendezvous)
         .max()
         .unwrap_or(start)
-        .saturating_add(1);
+        .saturating_add(1)
+        .max(input.obstacles_end().map_or(start, |e| e.saturating_add(1)));
     let built;
     let keep = match keep {
         Some((end, k)) if *end >= window_end => k,
@@ -1246,33 +1324,43 @@ fn verify(
     // From `show_from` on a trajectory is a show trajectory (a slot, or an idle spare's
     // own): it keeps apart from the other show trajectories of `keep` by construction, so
     // only `rest` (recovery and idle motion) is asked there.
-    let mut check = |me: DroneId, traj: &Trajectory, show_from: u32| -> Option<(u32, DroneId)> {
-        let mut from = start;
-        let mut at_start: Vec<DroneId> = Vec::new();
-        loop {
-            let before_show = if from < show_from {
-                first_conflict(&[keep, &rest], me, traj, from, show_from - 1)
-            } else {
-                None
-            };
-            let found =
-                before_show.or_else(|| first_conflict(&[&rest], me, traj, from.max(show_from), window_end));
-            match found {
-                Some((step, other)) if step == start => {
-                    inherited.push(collision(me, other, traj, step));
-                    at_start.push(other);
-                    from = step + 1;
+    // Assigned drones are asked about the obstacles too, all the way.
+    let mut check =
+        |me: DroneId, traj: &Trajectory, show_from: u32, assigned: bool| -> Option<(u32, DroneId)> {
+            let mut from = start;
+            let mut at_start: Vec<DroneId> = Vec::new();
+            let n = if assigned { 2 } else { 1 };
+            loop {
+                let before_show = if from < show_from {
+                    first_conflict(&[keep, &rest, obstacles][..n + 1], me, traj, from, show_from - 1)
+                } else {
+                    None
+                };
+                let found = before_show.or_else(|| {
+                    first_conflict(
+                        &[&rest, obstacles][..n],
+                        me,
+                        traj,
+                        from.max(show_from),
+                        window_end,
+                    )
+                });
+                match found {
+                    Some((step, other)) if step == start => {
+                        inherited.push(collision(me, other, traj, step));
+                        at_start.push(other);
+                        from = step + 1;
+                    }
+                    Some((step, other)) if step <= start + INHERITED_STEPS && at_start.contains(&other) => {
+                        from = step + 1;
+                    }
+                    found => return found,
                 }
-                Some((step, other)) if step <= start + INHERITED_STEPS && at_start.contains(&other) => {
-                    from = step + 1;
-                }
-                found => return found,
             }
-        }
-    };
+        };
     for a in accepted {
         let me = input.hidden[a.col].id;
-        if let Some((step, other)) = check(me, &a.trajectory, a.rendezvous) {
+        if let Some((step, other)) = check(me, &a.trajectory, a.rendezvous, true) {
             return Err((collision(me, other, &a.trajectory, step), Some(me)));
         }
     }
@@ -1282,7 +1370,7 @@ fn verify(
         }
         let flies_show = h.own_slot.is_none() && idles[c] == h.idle;
         let show_from = if flies_show { start } else { window_end + 1 };
-        if let Some((step, other)) = check(h.id, &idles[c], show_from) {
+        if let Some((step, other)) = check(h.id, &idles[c], show_from, false) {
             return Err((
                 collision(h.id, other, &idles[c], step),
                 is_assigned(other).then_some(other),
@@ -1456,6 +1544,88 @@ mod tests {
                 .iter()
                 .all(|b| plan.assignments.iter().all(|a| a.hidden != b.hidden))
         );
+    }
+
+    #[test]
+    fn assigned_drones_keep_clear_of_the_fallen_drones_still_in_the_air() {
+        let show = generate(&GenerateParams {
+            drones: 60,
+            spares: Some(6),
+            seed: 2,
+            ..GenerateParams::default()
+        })
+        .unwrap();
+        let grid = Grid::new(*show.stage(), GridSpec::default()).unwrap();
+        let body = Body::default();
+        let start = (show.n_steps() / 2) as u32;
+        let fallen = [DroneId(3), DroneId(10)];
+        let input = RecoveryInput::from_incident(
+            &show,
+            &grid,
+            body,
+            MotionLimits::default(),
+            start,
+            start,
+            &fallen,
+            &[],
+        )
+        .unwrap();
+        let free = plan_recovery(&input, &RecoveryParams::default()).unwrap();
+        let slot3 = &show.drone(DroneId(3)).unwrap().trajectory;
+        let at = |p: &RecoveryPlan| {
+            p.assignments
+                .iter()
+                .find(|a| a.slot == DroneId(3))
+                .unwrap()
+                .rendezvous_step
+        };
+        let blocked_until = start + 150;
+        assert!(
+            at(&free) < blocked_until,
+            "precondition: slot 3 is joined at {}",
+            at(&free)
+        );
+        // Drone 3 did not come down: it drifts along its own slot for 15 s; and another
+        // path sweeps straight through the middle of the formation at the same time.
+        let drift = slot3.window(start, blocked_until).unwrap();
+        let c = Point3::from(
+            show.drones()
+                .iter()
+                .map(|d| d.trajectory.at_clamped(start).coords)
+                .sum::<Vector3<f64>>()
+                / show.drones().len() as f64,
+        );
+        let sweep = Trajectory::new(
+            start,
+            (0..=100)
+                .map(|k| c + Vector3::new(-20.0 + 0.4 * f64::from(k), 0.0, 0.0))
+                .collect(),
+        )
+        .unwrap();
+        let obstacles = vec![(DroneId(3), drift), (DroneId(10), sweep)];
+        let blocked = input.with_obstacles(obstacles.clone());
+        let plan = plan_recovery(&blocked, &RecoveryParams::default()).unwrap();
+        assert!(plan.complete(), "{:?} {:?}", plan.unfilled, plan.collision);
+        assert!(
+            at(&plan) >= blocked_until,
+            "slot 3 joined at {} while its drone still flies there",
+            at(&plan)
+        );
+        // No assigned drone comes within a contact of an obstacle, sample by sample.
+        for a in &plan.assignments {
+            for (d, o) in &obstacles {
+                for s in o.start_step()..=o.end_step() {
+                    if let (Some(p), Some(q)) = (a.trajectory.at(s), o.at(s)) {
+                        assert!(
+                            (p - q).norm() >= 2.0 * body.radius,
+                            "{} meets fallen {d} at step {s}: {:.2} m",
+                            a.hidden,
+                            (p - q).norm()
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]

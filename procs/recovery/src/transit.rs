@@ -252,7 +252,17 @@ impl Leg<'_> {
     /// feasible one: feasibility grows with the time available except where the slot
     /// turns sharply, so a window shorter than the stride can be missed (the step found
     /// is always feasible).
-    pub fn earliest(&self, last: u32, dt: f64, lim: &MotionLimits, grid: &Grid) -> Option<(u32, f64)> {
+    /// No rendezvous comes before `not_before` (a slot that a fallen drone still in the
+    /// air may cross until then).
+    pub fn earliest(
+        &self,
+        not_before: u32,
+        last: u32,
+        dt: f64,
+        lim: &MotionLimits,
+        grid: &Grid,
+    ) -> Option<(u32, f64)> {
+        let first = not_before.max(self.start + 1);
         let last = last.min(self.slot.end_step());
         let feasible = |s: u32| -> Option<f64> {
             let t = f64::from(s - self.start) * dt;
@@ -269,10 +279,10 @@ impl Leg<'_> {
             };
             h.within(lim, grid).then(|| (q - self.p).norm())
         };
-        let mut s = self.start + 1;
+        let mut s = first;
         while s <= last {
             if let Some(d) = feasible(s) {
-                let back = s.saturating_sub(SCAN_STRIDE - 1).max(self.start + 1);
+                let back = s.saturating_sub(SCAN_STRIDE - 1).max(first);
                 return (back..s)
                     .find_map(|e| feasible(e).map(|d| (e, d)))
                     .or(Some((s, d)));
@@ -377,13 +387,13 @@ mod tests {
             start: 0,
         };
         let lim = MotionLimits::default();
-        let (s, d) = leg.earliest(399, 0.1, &lim, &g).unwrap();
+        let (s, d) = leg.earliest(0, 399, 0.1, &lim, &g).unwrap();
         assert!((d - 20.0).abs() < 1e-9);
         // 20 m at ≤ 8 m/s takes ≥ 2.5 s; a Hermite curve peaks at 1.5× its average speed.
         let t = f64::from(s) * 0.1;
         assert!(t >= 20.0 * 1.5 / (0.95 * 8.0) - 0.1, "{t}");
         assert!(leg.direct(s - 1, 0.1, &lim, &g).is_none());
         // Out of reach before the slot ends.
-        assert!(leg.earliest(20, 0.1, &lim, &g).is_none());
+        assert!(leg.earliest(0, 20, 0.1, &lim, &g).is_none());
     }
 }
