@@ -17,7 +17,7 @@
 //! |---|---|---|---|
 //! | `<ns>/fleet` | [`FleetHeader`] | [`DroneSample`] | telemetry → everyone |
 //! | `<ns>/incident` | [`IncidentHeader`] | [`WindowSample`] | telemetry → predictor |
-//! | `<ns>/rollouts` | [`RolloutHeader`] | [`RolloutPoint`] | predictor → fusion |
+//! | `<ns>/rollouts` | [`RolloutHeader`] | [`RolloutPoint`] | predictor → fusion, recovery |
 //! | `<ns>/occupancy` | [`OccupancyHeader`] | [`OccupancyItem`] | fusion → planner |
 //! | `<ns>/plan` | [`PlanHeader`] | [`PlanPoint`] | planner → recovery, telemetry |
 //! | `<ns>/recovery` | [`PlanHeader`] | [`PlanPoint`] | recovery → telemetry |

@@ -79,6 +79,16 @@ impl Trajectory {
         false
     }
 
+    /// The first step from which the trajectory stays where it ends (its end step when
+    /// it still moves there).
+    pub fn at_rest_from(&self) -> u32 {
+        let Some(last) = self.points.last() else {
+            return self.start_step;
+        };
+        let moving = self.points.iter().rposition(|p| (p - last).norm() > 1e-6);
+        self.start_step + moving.map_or(0, |i| i as u32 + 1)
+    }
+
     /// The samples.
     pub fn points(&self) -> &[Point3<f64>] {
         &self.points

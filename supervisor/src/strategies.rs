@@ -226,34 +226,28 @@ impl PipelineStrategy {
         let Some(frame) = incident.telemetry.back() else {
             return Vec::new();
         };
-        let now = incident.step;
         let grid = incident.grid;
         let stage = grid.stage();
         let ground = stage.min().z + Staleness::default().ground_m;
-        let mut out = Vec::new();
-        for (d, set) in &self.rollouts {
-            let in_air = frame
-                .poses
-                .get(*d as usize)
-                .is_some_and(|pose| stage.contains(&pose.p) && pose.p.z > ground);
-            if !in_air || now < set.start_step {
-                continue;
-            }
-            let skip = (now - set.start_step) as usize;
-            for path in &set.paths {
-                let Some(rest) = path.get(skip..) else { continue };
-                let Some(len) = showguard_fusion::hazard_len(grid, self.params.body.radius, now, rest) else {
-                    continue;
-                };
-                if len == 0 {
-                    continue;
-                }
-                if let Ok(t) = Trajectory::new(now, rest[..len].to_vec()) {
-                    out.push((DroneId(*d), t));
-                }
-            }
-        }
-        out
+        self.rollouts
+            .iter()
+            .filter(|(d, _)| {
+                frame
+                    .poses
+                    .get(**d as usize)
+                    .is_some_and(|pose| stage.contains(&pose.p) && pose.p.z > ground)
+            })
+            .flat_map(|(d, set)| {
+                showguard_recovery::rollout_obstacles(
+                    grid,
+                    self.params.body.radius,
+                    DroneId(*d),
+                    set.start_step,
+                    &set.paths,
+                    incident.step,
+                )
+            })
+            .collect()
     }
 
     /// Rollouts for the newly detected drones.
@@ -316,16 +310,6 @@ impl PipelineStrategy {
             }
         }
     }
-}
-
-/// The first step from which `traj` stays where it ends.
-fn at_rest_from(traj: &Trajectory) -> u32 {
-    let pts = traj.points();
-    let Some(last) = pts.last() else {
-        return traj.start_step();
-    };
-    let moving = pts.iter().rposition(|p| (p - last).norm() > 1e-6);
-    traj.start_step() + moving.map_or(0, |i| i as u32 + 1)
 }
 
 /// A drone at `p` with velocity `v` at step `t0` brakes at the acceleration limit; with
@@ -552,15 +536,10 @@ impl Strategy for PipelineStrategy {
         // never sooner than a mover needs to park), around the fallen drones still in the
         // air.
         // A call that moves nobody does not delay it.
-        let m = self.params.rrt.dag.action_steps.max(1);
-        let recover_at = plan
-            .plans
-            .iter()
-            .map(|p| at_rest_from(&p.trajectory))
-            .max()
-            .map_or(t0, |rest| {
-                rest.max(t0 + self.params.rrt.min_actions(incident.show.dt()) * m)
-            });
+        let min_steps =
+            self.params.rrt.min_actions(incident.show.dt()) * self.params.rrt.dag.action_steps.max(1);
+        let recover_at =
+            showguard_recovery::earliest_start(plan.plans.iter().map(|p| &p.trajectory), t0, min_steps);
         tracing::debug!(
             strategy = self.name,
             step = t0,

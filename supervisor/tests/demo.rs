@@ -84,7 +84,7 @@ fn shortened_demo_runs_the_supervised_pipeline_and_reports_consistently() {
     );
     assert!(n("/formation/refilled") >= 1.0, "{text}");
     assert!(
-        n("/formation/missing_after") < n("/formation/missing_at_t_end"),
+        n("/formation/missing_after") < n("/formation/missing_at_recovery"),
         "{text}"
     );
 

@@ -1,5 +1,7 @@
-//! Recovery end to end, under the supervisor: after a simulated incident the recovery plan
-//! arrives after `t_end`, and the simulated show's picture comes back.
+//! Recovery end to end, under the supervisor: after a simulated incident a recovery plan
+//! may come early (every moved drone parked, planned around the fallen drones still in the
+//! air: it starts before `t_end`), and one comes after `t_end`; then the simulated show's
+//! picture comes back.
 //!
 //! The picture is measured by the telemetry stage (counters in `showguard status`, see
 //! `procs/telemetry/src/stage.rs`): every visible slot is shown by its own drone while it
@@ -59,7 +61,7 @@ fn counters(rt: &Path, ns: &str) -> BTreeMap<String, u64> {
 }
 
 #[test]
-fn after_an_incident_the_recovery_plan_comes_after_t_end_and_the_picture_comes_back() {
+fn after_an_incident_recovery_plans_come_once_parked_and_at_t_end_and_the_picture_comes_back() {
     let dir = tempfile::tempdir().unwrap();
     let rt = dir.path().join("rt");
     let ns = format!("sg-recovery-{}", std::process::id());
@@ -95,58 +97,85 @@ fn after_an_incident_the_recovery_plan_comes_after_t_end_and_the_picture_comes_b
             .collect::<Vec<_>>()
             .join("\n")
     };
-    // The first recovery plan, and the fleet's step when it arrived.
+    // The recovery plans up to the one made at t_end, and the fleet's step when each
+    // arrived.
     let mut fleet_step = 0u32;
     let deadline = Instant::now() + Duration::from_secs(90);
-    let (h, items, before) = loop {
+    let mut plans: Vec<(PlanHeader, Vec<PlanPoint>, u32)> = Vec::new();
+    let mut before = None;
+    loop {
         for (fh, _) in fleet.take_all().unwrap() {
             fleet_step = fleet_step.max(fh.step);
         }
-        if let Some((h, items)) = recoveries.take_all().unwrap().pop() {
+        let got = recoveries.take_all().unwrap();
+        if !got.is_empty() {
             for (fh, _) in fleet.take_all().unwrap() {
                 fleet_step = fleet_step.max(fh.step);
             }
-            break (h, items, counters(&rt, &ns));
+            before.get_or_insert_with(|| counters(&rt, &ns));
+        }
+        for (h, items) in got {
+            eprintln!(
+                "recovery plan: incident {}, t_end {}, start {}, fleet at {fleet_step}, {} drones, {} unfilled, collision-free {}",
+                h.incident_id, h.t_end_step, h.t0_step, h.n_drones, h.n_unplaced, h.collision_free
+            );
+            plans.push((h, items, fleet_step));
+        }
+        if plans.last().is_some_and(|(h, _, _)| h.t0_step >= h.t_end_step) {
+            break;
         }
         assert!(
             Instant::now() < deadline,
-            "no recovery plan within 90 s:\n{}",
+            "no recovery plan at t_end within 90 s ({} early):\n{}",
+            plans.len(),
             logs()
         );
         std::thread::sleep(Duration::from_millis(20));
-    };
-    eprintln!(
-        "recovery plan: incident {}, t_end {}, start {}, fleet at {fleet_step}, {} drones, {} unfilled, collision-free {}; at arrival {before:?}",
-        h.incident_id, h.t_end_step, h.t0_step, h.n_drones, h.n_unplaced, h.collision_free
-    );
-    // It comes after t_end: the fleet has reached t_end, and the plan starts after it and
-    // (within 1/3 s of slack for a loaded machine) after its own arrival.
+    }
+    let before = before.unwrap_or_default();
+    eprintln!("at the first plan's arrival: {before:?}");
+    let (h, _, at) = plans.last().unwrap();
+    // The last comes after t_end: the fleet has reached t_end, and the plan starts after
+    // it and (within 1/3 s of slack for a loaded machine) after its own arrival. Those
+    // before it start before t_end (around the fallen drones still in the air).
     assert!(
-        fleet_step >= h.t_end_step,
-        "plan arrived at fleet step {fleet_step} before t_end {}",
+        *at >= h.t_end_step,
+        "plan arrived at fleet step {at} before t_end {}",
         h.t_end_step
     );
     assert!(
-        h.t0_step >= h.t_end_step && h.t0_step + 10 >= fleet_step,
-        "plan starts at {} (fleet at {fleet_step}):\n{}",
+        h.t0_step >= h.t_end_step && h.t0_step + 10 >= *at,
+        "plan starts at {} (fleet at {at}):\n{}",
         h.t0_step,
         logs()
     );
-    assert_eq!(
-        h.collision_free,
-        1,
-        "recovery formation not collision-free:\n{}",
-        logs()
-    );
-    assert!(h.n_drones >= 1, "nobody recovers anything:\n{}", logs());
-    // At t_end the picture has holes: the fallen drones' slots are missing.
+    for (e, _, at) in &plans[..plans.len() - 1] {
+        assert!(
+            e.t0_step < e.t_end_step && e.t0_step + 10 >= *at,
+            "early plan starts at {}",
+            e.t0_step
+        );
+    }
+    for (p, _, _) in &plans {
+        assert_eq!(
+            p.collision_free,
+            1,
+            "recovery formation not collision-free:\n{}",
+            logs()
+        );
+    }
+    let n_drones: u32 = plans.iter().map(|(p, _, _)| p.n_drones).sum();
+    assert!(n_drones >= 1, "nobody recovers anything:\n{}", logs());
+    // At the first plan the picture has holes: the fallen drones' slots are missing.
     assert!(
         before.get("formation_missing").copied().unwrap_or(0) >= 1,
-        "no hole in the picture at t_end: {before:?}"
+        "no hole in the picture at the first recovery: {before:?}"
     );
+    let h = *h;
     // When every recovery drone has joined its slot (its plan coincides with the show from
     // there on; the latest such step, plus 2 s of show time) …
-    let plans = plans_of(&items);
+    let plans: Vec<(u32, showguard_shared::Trajectory)> =
+        plans.iter().flat_map(|(_, items, _)| plans_of(items)).collect();
     let joined = plans
         .iter()
         .filter_map(|(_, t)| {

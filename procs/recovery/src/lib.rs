@@ -471,6 +471,45 @@ impl RecoveryPlan {
     }
 }
 
+/// The step from which a recovery may start for an incident planned at `t0`: every
+/// moved drone at rest where its plan parks it, and at least `min_steps` after `t0` (the
+/// time a mover needs to brake and park: `RrtDagPlanner::min_actions` actions); `t0`
+/// when nobody moved.
+pub fn earliest_start<'t>(plans: impl IntoIterator<Item = &'t Trajectory>, t0: u32, min_steps: u32) -> u32 {
+    plans
+        .into_iter()
+        .map(Trajectory::at_rest_from)
+        .max()
+        .map_or(t0, |rest| rest.max(t0.saturating_add(min_steps)))
+}
+
+/// A fallen drone still in the air, as recovery obstacles: each of its rollouts (the first
+/// point at `start_step`) from `start` on, cut where it touches down or leaves the stage
+/// ([`showguard_fusion::hazard_len`], the fusion's rule).
+pub fn rollout_obstacles(
+    grid: &Grid,
+    radius: f64,
+    drone: DroneId,
+    start_step: u32,
+    paths: &[Vec<Point3<f64>>],
+    start: u32,
+) -> Vec<(DroneId, Trajectory)> {
+    let Some(skip) = start.checked_sub(start_step) else {
+        return Vec::new();
+    };
+    paths
+        .iter()
+        .filter_map(|path| {
+            let rest = path.get(skip as usize..)?;
+            let len = showguard_fusion::hazard_len(grid, radius, start, rest)?;
+            (len > 0)
+                .then(|| Trajectory::new(start, rest[..len].to_vec()).ok())
+                .flatten()
+                .map(|t| (drone, t))
+        })
+        .collect()
+}
+
 /// The vacant slots: fallen drones and drones still parked, in id order, that are visible
 /// in the show (a hidden spare's slot is dark anyway).
 pub fn vacancies(show: &Show, fallen: &[DroneId], parked: &[DroneId]) -> Vec<DroneId> {

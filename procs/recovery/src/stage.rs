@@ -1,8 +1,14 @@
-//! The recovery stage process: formation plan in, recovery plan out, **after `t_end`**.
+//! The recovery stage process: formation plan in, recovery plan out, **once every moved
+//! drone is parked, and again at `t_end`**.
 //!
-//! A formation plan is held until the fleet (topic `fleet`) reaches its `t_end`; then the
-//! recovery plan is made from the fleet as it is (drones reported failed or down since
-//! are vacancies too and no longer hidden) and starts `recovery.lead_s` wall-clock seconds
+//! A formation plan is held until the fleet (topic `fleet`) reaches the step at which every
+//! drone it moves is at rest where it parks ([`crate::earliest_start`]); then a recovery
+//! plan is made around the fallen drones still in the air (status `FAILED`): their newest
+//! rollouts (topic `rollouts`) are the plan's obstacles ([`crate::rollout_obstacles`]). When
+//! the fleet reaches the plan's `t_end` (every fallen drone down) the recovery is planned
+//! once more for the slots still vacant. Each recovery plan is made from the fleet as it
+//! is (drones reported failed or down since are vacancies too and no longer hidden) and
+//! starts `recovery.lead_s` wall-clock seconds
 //! (or twice the last planning time, if longer) after that snapshot, from the hidden drones' references (spares on their
 //! show trajectory, parked drones hovering where their plan ends), so a transit continues
 //! what the drone flies without a jump. Without fleet snapshots for 2 s the plan is made
@@ -14,13 +20,14 @@
 //! `collision_free` the merged formation's check, `valid` both.
 
 use crate::{Assigner, RecoveryInput, RecoveryParams, plan_recovery};
+use nalgebra::Point3;
 use showguard_planner::MotionLimits;
 use showguard_shared::Trajectory;
 use showguard_shared::config::Config;
 use showguard_shared::grid::Grid;
 use showguard_shared::ipc::{
-    DroneSample, FleetHeader, MAX_FALLEN, PlanHeader, PlanPoint, monotonic_ns, plan_point_count, plans_of,
-    status, topic, write_plan_points,
+    DroneSample, FleetHeader, MAX_FALLEN, PlanHeader, PlanPoint, RolloutHeader, RolloutPoint, monotonic_ns,
+    plan_point_count, plans_of, status, topic, write_plan_points,
 };
 use showguard_shared::runtime::{Runtime, StageError, Wake};
 use showguard_shared::show::{DroneId, Show};
@@ -28,10 +35,15 @@ use showguard_shared::showfile::pipeline_show;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-/// A formation plan waiting for its `t_end`.
+/// A formation plan waiting for its recoveries.
 struct Pending {
     first: u64,
     header: PlanHeader,
+    /// Every drone it moves is at rest from this step on.
+    parked_from: u32,
+    /// Whether the recovery before `t_end` (around the fallen drones still in the air) is
+    /// done.
+    early_done: bool,
     received: Instant,
     /// Transport time up to this stage's receipt of the plan, ns (the wait for `t_end`
     /// that follows is not transport).
@@ -121,6 +133,10 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
     let params = params_of(cfg);
     let plans_in = rt.bus().subscriber::<PlanHeader, PlanPoint>(topic::PLAN)?;
     let fleet_in = rt.bus().subscriber::<FleetHeader, DroneSample>(topic::FLEET)?;
+    let rollouts_in = rt
+        .bus()
+        .subscriber::<RolloutHeader, RolloutPoint>(topic::ROLLOUTS)?;
+    let planner = showguard_planner::prioritized::RrtDagPlanner::from_config(cfg);
     let cap = &cfg.pipeline.capacity;
     let output = rt
         .bus()
@@ -133,8 +149,10 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut pending: Option<Pending> = None;
     let mut fleet = FleetView::default();
     let mut flying = Flying::default();
+    // The newest rollouts of each fallen drone: (first step, paths).
+    let mut rollouts: BTreeMap<DroneId, (u32, Vec<Vec<Point3<f64>>>)> = BTreeMap::new();
     rt.run(
-        &[plans_in.listener(), fleet_in.listener()],
+        &[plans_in.listener(), fleet_in.listener(), rollouts_in.listener()],
         Duration::from_millis(100),
         |rt, wake| {
             if let Wake::Tick = wake {
@@ -155,17 +173,50 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     fleet.seen = Some(Instant::now());
                 }
             }
+            if matches!(wake, Wake::Input(2) | Wake::Tick) {
+                for (h, items) in rollouts_in.take_all()? {
+                    let (nf, nr, ns) = (
+                        (h.n_fallen as usize).min(MAX_FALLEN),
+                        h.n_rollouts as usize,
+                        h.n_steps as usize,
+                    );
+                    if items.len() != nf * nr * ns {
+                        tracing::warn!(
+                            incident = h.incident_id,
+                            "rollouts ignored: {} points, expected {nf}×{nr}×{ns}",
+                            items.len()
+                        );
+                        continue;
+                    }
+                    for f in 0..nf {
+                        let paths = (0..nr)
+                            .map(|r| {
+                                items[(f * nr + r) * ns..(f * nr + r + 1) * ns]
+                                    .iter()
+                                    .map(|q| Point3::from(q.p.map(f64::from)))
+                                    .collect()
+                            })
+                            .collect();
+                        rollouts.insert(DroneId(h.fallen[f]), (h.start_steps[f], paths));
+                    }
+                }
+            }
             // Answer only the newest pending incident; it covers the older ones.
             if let Some((first, h, items)) =
                 rt.take_newest(&plans_in, |h| (h.incident_id, h.first_incident_id))?
             {
-                for (d, t) in plans_of(&items) {
+                let plans = plans_of(&items);
+                let min_steps = planner.min_actions(dt) * planner.dag.action_steps.max(1);
+                let parked_from = crate::earliest_start(plans.iter().map(|(_, t)| t), h.t0_step, min_steps);
+                for (d, t) in plans {
                     flying.parked.insert(DroneId(d), t);
                 }
                 let first = pending.as_ref().map_or(first, |p| p.first.min(first));
                 pending = Some(Pending {
                     first,
                     header: h,
+                    parked_from,
+                    early_done: false,
                     received: Instant::now(),
                     transit_ns: h.transit_ns + monotonic_ns().saturating_sub(h.stamp_ns),
                 });
@@ -174,10 +225,15 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 return Ok(());
             };
             let h = p.header;
+            // Early: every mover parked, some fallen drone maybe still in the air.
+            let mut early = false;
             let now_step = match fleet.step {
                 Some(s) if fleet.seen.is_some_and(|t| t.elapsed() < Duration::from_secs(2)) => {
                     if s < h.t_end_step {
-                        return Ok(());
+                        if p.early_done || s < p.parked_from {
+                            return Ok(());
+                        }
+                        early = true;
                     }
                     let lead_s = cfg.recovery.lead_s.max(2.0 * last_plan_s);
                     s + (lead_s * speed / dt).ceil() as u32 + 1
@@ -193,12 +249,37 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 }
             };
             let (first, transit_ns) = (p.first, p.transit_ns);
-            pending = None;
+            if early {
+                if let Some(p) = pending.as_mut() {
+                    p.early_done = true;
+                }
+            } else {
+                pending = None;
+            }
             let nf = (h.n_fallen as usize).min(MAX_FALLEN);
             let fallen: Vec<DroneId> = h.fallen[..nf].iter().map(|&d| DroneId(d)).collect();
-            let start = now_step.max(h.t_end_step);
-            let input = input_of(&show, &grid, cfg, h.t_end_step, start, &fallen, &fleet, &flying)
-                .map_err(|e| rt.fail(e))?;
+            let (t_end, start) = if early {
+                (now_step, now_step)
+            } else {
+                (h.t_end_step, now_step.max(h.t_end_step))
+            };
+            // The fallen drones the fleet still reports in the air, as their rollouts.
+            let airborne = |d: DroneId| {
+                fleet
+                    .status
+                    .get(d.0 as usize)
+                    .is_some_and(|&s| s == status::FAILED)
+            };
+            let obstacles = rollouts
+                .iter()
+                .filter(|(d, _)| airborne(**d))
+                .flat_map(|(d, (first_step, paths))| {
+                    crate::rollout_obstacles(&grid, cfg.drone.radius, *d, *first_step, paths, start)
+                })
+                .collect();
+            let input = input_of(&show, &grid, cfg, t_end, start, &fallen, &fleet, &flying)
+                .map_err(|e| rt.fail(e))?
+                .with_obstacles(obstacles);
             let clock = Instant::now();
             let plan = plan_recovery(&input, &params).map_err(|e| rt.fail(e))?;
             let plan_ms = clock.elapsed().as_secs_f64() * 1e3;
@@ -234,7 +315,10 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 out.stamp_ns = monotonic_ns();
                 out
             })?;
-            rt.mark_answered(h.incident_id);
+            // The incident is answered by its recovery at t_end.
+            if !early {
+                rt.mark_answered(h.incident_id);
+            }
             rt.count_out(out.stamp_ns.saturating_sub(h.stamp_ns));
             rt.set_counters([
                 ("vacancies", plan.metrics.vacancies as u64),
@@ -247,6 +331,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             tracing::info!(
                 incident = h.incident_id,
                 t_end = h.t_end_step,
+                early,
+                obstacles = input.obstacles.len(),
                 start,
                 vacancies = plan.metrics.vacancies,
                 filled = plan.metrics.filled,

@@ -12,7 +12,7 @@
 //! `plans_valid`, `unplaced`, `t_end_s`, `latency_ms` (`onset_to_detect`,
 //! `detect_to_rollouts`, `detect_to_occupancy`, `detect_to_plan`, `detect_to_recovery`,
 //! `detect_to_plan_p50`, `detect_to_plan_max`), `formation` (`slots`, `missing_before`,
-//! `missing_at_t_end`, `missing_after`, `refilled`, `recovery_s`, `rms_mm_after`,
+//! `missing_at_t_end`, `missing_at_recovery`, `missing_after`, `refilled`, `recovery_s`, `rms_mm_after`,
 //! `max_mm_after`), `stages` (`name`, `state`, `restarts`), `figures`.
 
 use super::{DemoArgs, Run, Source, Truth};
@@ -59,7 +59,8 @@ pub struct Latency {
     pub detect_to_occupancy: Option<f64>,
     /// To its formation plan.
     pub detect_to_plan: Option<f64>,
-    /// To its recovery plan (which waits for `t_end`).
+    /// To its first recovery plan (once every moved drone is parked, at `t_end` at the
+    /// latest).
     pub detect_to_recovery: Option<f64>,
     /// Median over every plan answering its own incident.
     pub detect_to_plan_p50: Option<f64>,
@@ -76,11 +77,14 @@ pub struct Formation {
     pub missing_before: u64,
     /// At `t_end`.
     pub missing_at_t_end: u64,
+    /// When the first recovery plan starts (at `t_end`, or earlier: every moved drone
+    /// parked, planned around the fallen drones still in the air).
+    pub missing_at_recovery: u64,
     /// At the end of the flight.
     pub missing_after: u64,
-    /// Slots missing at `t_end` shown again at the end.
+    /// Slots missing when the recovery starts shown again at the end.
     pub refilled: u64,
-    /// From `t_end` until the fewest slots were missing, s.
+    /// From the recovery's start until the fewest slots were missing, s.
     pub recovery_s: Option<f64>,
     /// RMS distance of the showing drones to their picture points at the end, mm.
     pub rms_mm_after: f64,
@@ -311,18 +315,32 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
         .and_then(|t0| rec.frames.iter().zip(&series).rfind(|(f, _)| f.step + 10 <= t0))
         .or_else(|| rec.frames.first().zip(series.first()));
     let at_end = t_end_step.and_then(|te| rec.frames.iter().zip(&series).find(|(f, _)| f.step >= te));
+    // The recovery starts at t_end, or earlier (every mover parked, the fallen drones still
+    // in the air avoided): the picture is measured against the holes it starts from.
+    let recovery_step = rec
+        .recoveries
+        .iter()
+        .map(|r| r.header.t0_step)
+        .min()
+        .into_iter()
+        .chain(t_end_step)
+        .min();
+    let at_recovery = recovery_step.and_then(|rs| rec.frames.iter().zip(&series).find(|(f, _)| f.step >= rs));
     let after = rec.frames.last().zip(series.last());
     let mut formation = Formation {
         slots: series.last().map_or(0, |e| e.slots),
         missing_before: before.map_or(0, |(_, e)| e.missing),
         missing_at_t_end: at_end.map_or(0, |(_, e)| e.missing),
+        missing_at_recovery: at_recovery.map_or(0, |(_, e)| e.missing),
         missing_after: after.map_or(0, |(_, e)| e.missing),
         rms_mm_after: after.map_or(0.0, |(_, e)| (e.rms_m * 1e4).round() / 10.0),
         max_mm_after: after.map_or(0.0, |(_, e)| (e.max_m * 1e4).round() / 10.0),
         ..Formation::default()
     };
-    formation.refilled = formation.missing_at_t_end.saturating_sub(formation.missing_after);
-    if let (Some(te), Some((_, e_after))) = (t_end_step, after) {
+    formation.refilled = formation
+        .missing_at_recovery
+        .saturating_sub(formation.missing_after);
+    if let (Some(te), Some((_, e_after))) = (recovery_step, after) {
         formation.recovery_s = rec
             .frames
             .iter()
@@ -621,7 +639,7 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
     let mut panels = Vec::new();
     for (name, pick) in [
         ("before the incident", before),
-        ("at t_end", at_end),
+        ("when the recovery starts", at_recovery),
         ("after recovery", after),
     ] {
         let Some((f, e)) = pick else { continue };
@@ -905,19 +923,17 @@ fn timeline(run: &Run, lat: &Latency, t_end_step: Option<u32>, series: &[Formati
     if let (Some(te), Some(p)) = (t_end_step, rec.plans.first())
         && let Some(t) = frame_time(te)
     {
+        // The first recovery comes once every mover is parked (around the fallen drones
+        // still in the air), or at t_end.
+        let first = rec.recoveries.first();
+        let parked = first.map_or(t, |r| at(r.recv_ns).min(t));
         spans.push(Span {
-            name: "park (until t_end)".into(),
+            name: "park (until the recovery)".into(),
             start: at(p.recv_ns),
-            end: t,
+            end: parked.max(at(p.recv_ns)),
             note: format!("t_end at show time {:.1} s", f64::from(te) * run.show.dt()),
         });
-        if let Some(r) = rec.recoveries.last() {
-            spans.push(Span {
-                name: "recovery plan".into(),
-                start: t,
-                end: at(r.recv_ns).max(t),
-                note: format!("{:.0} ms after t_end", (at(r.recv_ns) - t).max(0.0) * 1e3),
-            });
+        if let (Some(r0), Some(r)) = (first, rec.recoveries.last()) {
             let done = rec
                 .frames
                 .iter()
@@ -928,9 +944,13 @@ fn timeline(run: &Run, lat: &Latency, t_end_step: Option<u32>, series: &[Formati
             if let Some((end, missing)) = done {
                 spans.push(Span {
                     name: "recover (spares fly in)".into(),
-                    start: at(r.recv_ns),
-                    end,
-                    note: format!("{missing} slots still missing"),
+                    start: at(r0.recv_ns),
+                    end: end.max(at(r0.recv_ns)),
+                    note: format!(
+                        "{} recovery plans, the first at show time {:.1} s; {missing} slots still missing",
+                        rec.recoveries.len(),
+                        f64::from(r0.header.t0_step) * run.show.dt()
+                    ),
                 });
             }
         }
@@ -997,7 +1017,7 @@ pub fn html(s: &Summary, out: &Path) -> Result<String> {
         cell("do_nothing.cascades")
     ));
     h.push_str(&format!(
-        "<p>First detection to first plan: {} ms (all plans: p50 {} ms, max {} ms). {} incidents, {} plans, {} recovery plans; {} drones moved. Slots missing at t_end: {}, after recovery: {} (refilled {}). Complete: {}.</p>\n",
+        "<p>First detection to first plan: {} ms (all plans: p50 {} ms, max {} ms). {} incidents, {} plans, {} recovery plans; {} drones moved. Slots missing at t_end: {}, when the recovery starts: {}, after recovery: {} (refilled {}). Complete: {}.</p>\n",
         cell("latency_ms.detect_to_plan"),
         cell("latency_ms.detect_to_plan_p50"),
         cell("latency_ms.detect_to_plan_max"),
@@ -1006,6 +1026,7 @@ pub fn html(s: &Summary, out: &Path) -> Result<String> {
         cell("recoveries"),
         cell("moved_drones"),
         cell("formation.missing_at_t_end"),
+        cell("formation.missing_at_recovery"),
         cell("formation.missing_after"),
         cell("formation.refilled"),
         cell("complete")
@@ -1090,9 +1111,10 @@ pub fn table(s: &Summary, out: &Path) -> String {
         opt(s.latency_ms.onset_to_detect)
     ));
     t.push_str(&format!(
-        "  slots missing: before {}, at t_end {}, after {} (refilled {}, in {} s); rms {:.0} mm after\n",
+        "  slots missing: before {}, at t_end {}, when the recovery starts {}, after {} (refilled {}, in {} s); rms {:.0} mm after\n",
         s.formation.missing_before,
         s.formation.missing_at_t_end,
+        s.formation.missing_at_recovery,
         s.formation.missing_after,
         s.formation.refilled,
         opt(s.formation.recovery_s),
