@@ -50,6 +50,9 @@ struct Pending {
     transit_ns: u64,
 }
 
+/// The newest rollouts of a fallen drone: the step of their first point, the paths.
+type Rollouts = (u32, Vec<Vec<Point3<f64>>>);
+
 /// What the stage knows of the fleet.
 #[derive(Default)]
 struct FleetView {
@@ -149,8 +152,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut pending: Option<Pending> = None;
     let mut fleet = FleetView::default();
     let mut flying = Flying::default();
-    // The newest rollouts of each fallen drone: (first step, paths).
-    let mut rollouts: BTreeMap<DroneId, (u32, Vec<Vec<Point3<f64>>>)> = BTreeMap::new();
+    let mut rollouts: BTreeMap<DroneId, Rollouts> = BTreeMap::new();
     rt.run(
         &[plans_in.listener(), fleet_in.listener(), rollouts_in.listener()],
         Duration::from_millis(100),
