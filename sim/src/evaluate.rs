@@ -511,8 +511,11 @@ pub fn evaluate<W: Write>(
                     matches!(fleet.status()[i], Status::Active) && (fleet.states()[i].p - end).norm() <= 1.0;
             }
         }
+        // Never while a mover is still on its way (a drone that has not come to rest would
+        // be planned as if it hovered where it is).
+        let targets = [recover_at, t_end_at.map(|t| recover_at.map_or(t, |r| t.max(r)))];
         let due = |recovered_at: Option<u32>| {
-            [recover_at, t_end_at]
+            targets
                 .into_iter()
                 .flatten()
                 .any(|t| now >= t && recovered_at.is_none_or(|r| r < t))
@@ -583,7 +586,7 @@ pub fn evaluate<W: Write>(
                 .map_err(|e| crate::SimError::Io(format!("trace: {e}")))?;
         }
         // Flying on while an incident, a plan or a recovery that is due is not over.
-        let recovery_due = [recover_at, t_end_at]
+        let recovery_due = targets
             .into_iter()
             .flatten()
             .any(|t| recovered_at.is_none_or(|r| r < t));

@@ -1215,6 +1215,28 @@ fn choose_idles(
         .chain(input.vacancies.iter().zip(slots).map(|(id, t)| (*id, *t)));
     let index = sweep::SweepIndex::new(input.grid, &input.body, shows, start, end);
     let mut others = sweep::SweepIndex::new(input.grid, &input.body, std::iter::empty(), start, end);
+    // The parked drones not decided yet hover where they are: a move of one decided
+    // earlier must not meet them (a drone landing onto one parked below it).
+    let hovers = sweep::SweepIndex::new(
+        input.grid,
+        &input.body,
+        parked
+            .iter()
+            .map(|&c| (input.hidden[c].id, &input.hidden[c].idle)),
+        start,
+        end,
+    );
+    let mut decided: HashSet<DroneId> = HashSet::new();
+    let undecided_hover = |me: DroneId, ahead: &Trajectory, decided: &HashSet<DroneId>| {
+        let mut from = ahead.start_step();
+        loop {
+            let rest = ahead.window(from, ahead.end_step())?;
+            match hovers.first_conflict(me, &rest) {
+                Some((step, other)) if decided.contains(&other) => from = step + 1,
+                found => return found,
+            }
+        }
+    };
     let dt = input.show.dt();
     let (lo, hi) = (input.grid.stage().min(), input.grid.stage().max());
     let margin = input.body.radius + 0.5;
@@ -1244,7 +1266,8 @@ fn choose_idles(
                 };
                 let hit = index
                     .first_conflict(h.id, &ahead)
-                    .or_else(|| others.first_conflict(h.id, &ahead));
+                    .or_else(|| others.first_conflict(h.id, &ahead))
+                    .or_else(|| undecided_hover(h.id, &ahead, &decided));
                 match hit {
                     Some((step, other)) if step == start => at_start.push(other),
                     Some((step, other)) if step <= start + INHERITED_STEPS && at_start.contains(&other) => {}
@@ -1283,6 +1306,7 @@ fn choose_idles(
             }
         }
         others.push(h.id, std::borrow::Cow::Owned(idles[c].clone()));
+        decided.insert(h.id);
     }
     Ok((idles, unresolved))
 }

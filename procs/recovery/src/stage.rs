@@ -231,8 +231,12 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             let mut early = false;
             let now_step = match fleet.step {
                 Some(s) if fleet.seen.is_some_and(|t| t.elapsed() < Duration::from_secs(2)) => {
+                    // Never while a moved drone is still on its way.
+                    if s < p.parked_from {
+                        return Ok(());
+                    }
                     if s < h.t_end_step {
-                        if p.early_done || s < p.parked_from {
+                        if p.early_done {
                             return Ok(());
                         }
                         early = true;
