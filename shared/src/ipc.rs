@@ -410,8 +410,12 @@ pub struct PlanHeader {
     pub collision_free: u8,
     /// 1 when collision-free and every mover has a plan.
     pub valid: u8,
+    /// 1 on a recovery plan made before `t_end` (every mover parked, around the fallen
+    /// drones still in the air): it does not answer the incident; the plan at `t_end`
+    /// does. 0 on every other plan.
+    pub early: u8,
     /// Padding.
-    pub _pad: [u8; 2],
+    pub _pad: u8,
     /// Movers without a plan (left on the show trajectory) / vacancies left unfilled.
     pub n_unplaced: u32,
     /// Number of fallen drones.
@@ -443,7 +447,8 @@ impl Default for PlanHeader {
             n_points: 0,
             collision_free: 0,
             valid: 0,
-            _pad: [0; 2],
+            early: 0,
+            _pad: 0,
             n_unplaced: 0,
             n_fallen: 0,
             _pad2: 0,

@@ -42,6 +42,9 @@ fn incidents_flow_through_all_five_stages() {
     let show = pipeline_show(&config).unwrap();
     let grid = Grid::new(*show.stage(), config.grid).unwrap();
     let mut plan_items: BTreeMap<u64, Vec<PlanPoint>> = BTreeMap::new();
+    // Per drone, the recovery plans heard (publication time, trajectory), in order: the
+    // planner plans around the drones the recoveries sent.
+    let mut recovered: BTreeMap<u32, Vec<(u64, showguard_shared::Trajectory)>> = BTreeMap::new();
     // Listen before the stages start, so nothing is missed.
     let bus = Bus::with_namespace("e2e-observer", &ns).unwrap();
     let incidents = bus
@@ -86,10 +89,24 @@ fn incidents_flow_through_all_five_stages() {
             }
             any = true;
         }
-        for (h, _) in recoveries.take_all().unwrap() {
+        for (h, items) in recoveries.take_all().unwrap() {
             assert!(
                 seen.contains_key(&h.incident_id),
                 "a recovery plan answers a published incident"
+            );
+            for (d, t) in plans_of(&items) {
+                recovered.entry(d).or_default().push((h.stamp_ns, t));
+            }
+            // An early recovery (before t_end, around the fallen drones still in the
+            // air) does not answer its incident; the one at t_end does.
+            if h.early == 1 {
+                assert!(h.t0_step < h.t_end_step, "an early recovery starts before t_end");
+                any = true;
+                continue;
+            }
+            assert!(
+                h.t0_step >= h.t_end_step,
+                "the answering recovery starts after t_end"
             );
             for (_, v) in seen.range_mut(h.first_incident_id..=h.incident_id) {
                 v.2.push(h);
@@ -188,7 +205,23 @@ fn incidents_flow_through_all_five_stages() {
                 continue;
             }
             let e = end.min(d.trajectory.end_step());
-            if let Some(w) = d.trajectory.window(plan.t0_step.min(e), e) {
+            // Flown at each step: the newest recovery plan started by then (a recovery
+            // plan is checked against the formation as commanded when it is made), else
+            // the show.
+            if let Some(recs) = recovered.get(&d.id.0) {
+                let pts = (plan.t0_step..=end)
+                    .map(|s| {
+                        recs.iter()
+                            .rev()
+                            .find(|(_, r)| r.start_step() <= s)
+                            .map_or_else(|| d.trajectory.at_clamped(s), |(_, r)| r.at_clamped(s))
+                    })
+                    .collect();
+                all.push(DronePlan {
+                    drone: d.id,
+                    trajectory: showguard_shared::Trajectory::new(plan.t0_step, pts).unwrap(),
+                });
+            } else if let Some(w) = d.trajectory.window(plan.t0_step.min(e), e) {
                 all.push(DronePlan {
                     drone: d.id,
                     trajectory: w,

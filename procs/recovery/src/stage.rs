@@ -1,12 +1,13 @@
-//! The recovery stage process: formation plan in, recovery plan out, **once every moved
-//! drone is parked, and again at `t_end`**.
+//! The recovery stage process: formation plan in, recovery plan out, **after `t_end`**.
 //!
-//! A formation plan is held until the fleet (topic `fleet`) reaches the step at which every
+//! A formation plan is held until the fleet (topic `fleet`) reaches its `t_end` and every
 //! drone it moves is at rest where it parks ([`crate::earliest_start`]); then a recovery
-//! plan is made around the fallen drones still in the air (status `FAILED`): their newest
-//! rollouts (topic `rollouts`) are the plan's obstacles ([`crate::rollout_obstacles`]). When
-//! the fleet reaches the plan's `t_end` (every fallen drone down) the recovery is planned
-//! once more for the slots still vacant. Each recovery plan is made from the fleet as it
+//! plan is made around any fallen drone still in the air (status `FAILED`): its newest
+//! rollouts (topic `rollouts`) are the plan's obstacles ([`crate::rollout_obstacles`]).
+//! The stage can also plan a first recovery before `t_end`, once every mover is parked
+//! (`PlanHeader::early` = 1), as the closed-loop evaluation does; that pass is switched off
+//! here ([`EARLY`]) until the planner copes with recovery drones flying in during a
+//! cascade. Each recovery plan is made from the fleet as it
 //! is (drones reported failed or down since are vacancies too and no longer hidden) and
 //! starts `recovery.lead_s` wall-clock seconds
 //! (or twice the last planning time, if longer) after that snapshot, from the hidden drones' references (spares on their
@@ -49,6 +50,11 @@ struct Pending {
     /// that follows is not transport).
     transit_ns: u64,
 }
+
+/// Whether the stage makes the early recovery (before `t_end`). Off: in the pipeline test a
+/// cascade that continued while early recovery drones flew in left a mover with no
+/// feasible first action; the closed-loop evaluation recovers early (see the README).
+pub const EARLY: bool = false;
 
 /// The newest rollouts of a fallen drone: the step of their first point, the paths.
 type Rollouts = (u32, Vec<Vec<Point3<f64>>>);
@@ -235,14 +241,17 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     if s < p.parked_from {
                         return Ok(());
                     }
+                    let lead_s = cfg.recovery.lead_s.max(2.0 * last_plan_s);
+                    let start = s + (lead_s * speed / dt).ceil() as u32 + 1;
                     if s < h.t_end_step {
-                        if p.early_done {
+                        // Early only when it would start before t_end (and when enabled);
+                        // otherwise the plan at t_end comes soon enough.
+                        if !EARLY || p.early_done || start >= h.t_end_step {
                             return Ok(());
                         }
                         early = true;
                     }
-                    let lead_s = cfg.recovery.lead_s.max(2.0 * last_plan_s);
-                    s + (lead_s * speed / dt).ceil() as u32 + 1
+                    start
                 }
                 // No fleet: plan from t_end once the fleet should be there.
                 _ => {
@@ -309,6 +318,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 n_points: n_points as u32,
                 collision_free,
                 valid: collision_free & u8::from(plan.unfilled.is_empty()),
+                early: u8::from(early),
                 n_unplaced: plan.unfilled.len() as u32,
                 n_fallen: h.n_fallen,
                 fallen: h.fallen,
