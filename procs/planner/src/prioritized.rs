@@ -186,8 +186,7 @@ impl RrtDagPlanner {
             // A drone that hovers from the deadline on (parked by an earlier plan, or a
             // show drone holding still) gets the parking spacing like the new parkers: a
             // drone parked just outside its tiles would be a contact away from it.
-            let at = d.trajectory.at_clamped(park_by);
-            if (park_by..=hold_until).all(|s| (d.trajectory.at_clamped(s) - at).norm() < 1e-6) {
+            if let Some(at) = hovers(&d.trajectory, park_by, hold_until) {
                 base.park(d.id, at);
             }
         }
@@ -263,27 +262,19 @@ impl RrtDagPlanner {
                         // A drone an earlier plan parked (at rest from the deadline on,
                         // inside the stage) stays where it is: still parked at the
                         // deadline, only at a higher risk. Any other keeps flying its show.
-                        let parked = show.drone(id).is_some_and(|d| {
-                            let at = d.trajectory.at_clamped(park_by);
-                            grid.stage().contains(&at)
-                                && (park_by..=hold_until)
-                                    .all(|s| (d.trajectory.at_clamped(s) - at).norm() < 1e-6)
-                        });
+                        let parked = show
+                            .drone(id)
+                            .and_then(|d| hovers(&d.trajectory, park_by, hold_until))
+                            .is_some_and(|at| grid.stage().contains(&at));
+                        tracing::warn!(
+                            drone = %id,
+                            attempts = attempt + 1,
+                            blocked_by = ?blocker,
+                            stays_parked = parked,
+                            "no parking path found: {why}"
+                        );
                         if parked {
-                            tracing::warn!(
-                                drone = %id,
-                                attempts = attempt + 1,
-                                blocked_by = ?blocker,
-                                "no safer parking path found ({why}): stays parked where it is"
-                            );
                             kept.push(id);
-                        } else {
-                            tracing::warn!(
-                                drone = %id,
-                                attempts = attempt + 1,
-                                blocked_by = ?blocker,
-                                "no parking path found: {why}"
-                            );
                         }
                         // It keeps flying its show: the others must avoid it, so the plans
                         // already accepted that meet its show path are taken back and
@@ -426,6 +417,14 @@ impl RrtDagPlanner {
         }
         Ok(results)
     }
+}
+
+/// Where `traj` hovers over `from..=to` (the same point at every step), if it does.
+fn hovers(traj: &showguard_shared::Trajectory, from: u32, to: u32) -> Option<nalgebra::Point3<f64>> {
+    let at = traj.at_clamped(from);
+    (from..=to)
+        .all(|s| (traj.at_clamped(s) - at).norm() < 1e-6)
+        .then_some(at)
 }
 
 /// Checks a merged plan with the reservation table: every mover against the drones that

@@ -1529,8 +1529,8 @@ mod tests {
     use showguard_shared::grid::GridSpec;
     use showguard_shared::showgen::{GenerateParams, generate};
 
-    #[test]
-    fn spares_fill_the_vacancies_join_their_slots_and_light_up() {
+    /// A generated show of 60 visible drones and 6 spares, and its grid.
+    fn sixty() -> (Show, Grid) {
         let show = generate(&GenerateParams {
             drones: 60,
             spares: Some(6),
@@ -1539,6 +1539,12 @@ mod tests {
         })
         .unwrap();
         let grid = Grid::new(*show.stage(), GridSpec::default()).unwrap();
+        (show, grid)
+    }
+
+    #[test]
+    fn spares_fill_the_vacancies_join_their_slots_and_light_up() {
+        let (show, grid) = sixty();
         let t_end = (show.n_steps() / 2) as u32;
         let fallen = [DroneId(3), DroneId(10)];
         let input = RecoveryInput::from_incident(
@@ -1611,14 +1617,7 @@ mod tests {
 
     #[test]
     fn assigned_drones_keep_clear_of_the_fallen_drones_still_in_the_air() {
-        let show = generate(&GenerateParams {
-            drones: 60,
-            spares: Some(6),
-            seed: 2,
-            ..GenerateParams::default()
-        })
-        .unwrap();
-        let grid = Grid::new(*show.stage(), GridSpec::default()).unwrap();
+        let (show, grid) = sixty();
         let body = Body::default();
         let start = (show.n_steps() / 2) as u32;
         let fallen = [DroneId(3), DroneId(10)];
