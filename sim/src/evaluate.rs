@@ -547,12 +547,51 @@ pub fn evaluate<W: Write>(
                 let check = with_formation(&rec.plan, &fleet, &commanded, &detected)
                     .check_collision_free_for(&grid, &cfg.body, &movers);
                 if let Err(c) = &check {
+                    // What each drone of the conflict flies: this recovery's plan (to a
+                    // slot or idle), an earlier command, or its show.
+                    let role = |d: DroneId| {
+                        let slot = rec.assignments.iter().find(|a| a.1 == d).map(|a| a.0);
+                        match (
+                            rec.plan.plans.iter().find(|p| p.drone == d),
+                            slot,
+                            commanded.get(&d),
+                        ) {
+                            (Some(p), Some(s), _) => format!(
+                                "to slot {s} ({}..{})",
+                                p.trajectory.start_step(),
+                                p.trajectory.end_step()
+                            ),
+                            (Some(p), None, _) => {
+                                format!(
+                                    "idle ({}..{})",
+                                    p.trajectory.start_step(),
+                                    p.trajectory.end_step()
+                                )
+                            }
+                            (None, _, Some((t, _))) => {
+                                format!("commanded ({}..{})", t.start_step(), t.end_step())
+                            }
+                            (None, _, None) => "show".to_string(),
+                        }
+                    };
+                    let (a_on, b_on) = match c {
+                        showguard_shared::plan::PlanConflict::Collision { a, b, .. } => (role(*a), role(*b)),
+                        _ => (String::new(), String::new()),
+                    };
                     tracing::warn!(
                         strategy = strategy.name(),
                         step = now,
+                        a_on,
+                        b_on,
                         "recovery is not collision-free: {c}"
                     );
                 }
+                tracing::debug!(
+                    strategy = strategy.name(),
+                    step = now,
+                    assignments = ?rec.assignments.iter().map(|a| (a.0 .0, a.1 .0, a.2)).collect::<Vec<_>>(),
+                    "recovery (slot, drone, rendezvous)"
+                );
                 out.recovery_collision_free =
                     Some(out.recovery_collision_free.unwrap_or(true) && check.is_ok());
                 let back = rec.assignments.iter().map(|a| a.2).max().unwrap_or(now);

@@ -142,6 +142,12 @@ pub struct RecoveryInput<'a> {
     /// of all of them, in transit and on its slot alike; the idle drones are the
     /// planner's (it parked them clear of the same rollouts).
     pub obstacles: Vec<(DroneId, Trajectory)>,
+    /// Drones of [`keep_flying`](Self::keep_flying) whose plan is not show motion yet (a
+    /// transit an earlier recovery sent, until it joins its slot; an idle move): that part
+    /// of their plan, from `start` on. Every assigned and idle drone keeps clear of it, in
+    /// transit and on its slot alike (show trajectories keep apart by construction; these
+    /// do not).
+    pub commanded_transits: Vec<(DroneId, Trajectory)>,
 }
 
 impl<'a> RecoveryInput<'a> {
@@ -154,10 +160,27 @@ impl<'a> RecoveryInput<'a> {
         }
         self.hidden.retain(|h| h.id != drone);
         self.keep_flying.retain(|p| p.drone != drone);
-        if let Some(w) = plan.window(self.start.min(plan.end_step()), plan.end_step()) {
+        self.commanded_transits.retain(|(d, _)| *d != drone);
+        let from = self.start.min(plan.end_step());
+        if let Some(w) = plan.window(from, plan.end_step()) {
             self.keep_flying.push(DronePlan { drone, trajectory: w });
         }
+        // Off the show until it is on its slot (or, without a slot, to its end).
+        let on_show = slot
+            .and_then(|s| self.show.drone(s))
+            .and_then(|d| lit_from(plan, &d.trajectory, 1e-3));
+        let off_until = on_show.map_or(plan.end_step(), |s| s.saturating_sub(1));
+        if off_until >= self.start
+            && let Some(w) = plan.window(from, off_until)
+        {
+            self.commanded_transits.push((drone, w));
+        }
         self
+    }
+
+    /// The last step of a commanded transit (`None` without one).
+    fn commanded_end(&self) -> Option<u32> {
+        self.commanded_transits.iter().map(|(_, t)| t.end_step()).max()
     }
 
     /// The input of an incident flown as planned: vacancies from `fallen` and `parked`,
@@ -228,6 +251,7 @@ impl<'a> RecoveryInput<'a> {
             hidden,
             keep_flying,
             obstacles: Vec::new(),
+            commanded_transits: Vec::new(),
         })
     }
 
@@ -792,6 +816,8 @@ fn merge_with(
     let mut keep_table: Option<(u32, Reservations)> = None;
     // An assigned drone is checked against the obstacles until the last one is down.
     let obstacles_end = input.obstacles_end().map_or(start, |e| e.saturating_add(1));
+    // ... and against the transits earlier recoveries sent until they are on their slots.
+    let obstacles_end = obstacles_end.max(input.commanded_end().map_or(start, |e| e.saturating_add(1)));
     while rounds < params.max_rounds.max(1) {
         rounds += 1;
         // The vacancies and drones still free.
@@ -866,6 +892,9 @@ fn merge_with(
         }
         idle.seal();
         let mut fixed = keep.empty_like();
+        for (d, traj) in &input.commanded_transits {
+            reserve(&mut fixed, *d, traj, start, window_end);
+        }
         for a in &accepted {
             reserve(
                 &mut fixed,
@@ -1175,6 +1204,13 @@ const REST_SPEED: f64 = 0.05;
 /// someone.
 const DEPARTURE_WAITS: [u32; 3] = [5, 10, 20];
 
+/// The stand-in owner of vacancy `r`'s slot in [`choose_idles`]' index: a parked drone's
+/// own slot bears its own id, yet it must keep clear of it too (another drone may take
+/// the slot over).
+fn slot_owner(r: usize) -> DroneId {
+    DroneId(u32::MAX - r as u32)
+}
+
 /// The idle plan of every hidden drone: its own, except for a parked drone whose
 /// hovering would meet a show trajectory (of the drones that keep flying, the idle spares
 /// or any vacant slot) before the show ends; it lands straight down instead, if that is
@@ -1212,14 +1248,30 @@ fn choose_idles(
                 .filter(|h| h.own_slot.is_none())
                 .map(|h| (h.id, &h.idle)),
         )
-        .chain(input.vacancies.iter().zip(slots).map(|(id, t)| (*id, *t)));
-    let index = sweep::SweepIndex::new(input.grid, &input.body, shows, start, end);
-    let mut others = sweep::SweepIndex::new(input.grid, &input.body, std::iter::empty(), start, end);
+        .chain(
+            (0..input.vacancies.len())
+                .zip(slots)
+                .map(|(r, t)| (slot_owner(r), *t)),
+        );
+    // Bodies as large as the merge's tables have them (planning radius), so that a move
+    // chosen here passes the final check.
+    let body = Body::of_radius(input.body.planning_radius() + showguard_planner::reservation::WIRE_MARGIN);
+    let index = sweep::SweepIndex::new(input.grid, &body, shows, start, end);
+    // The drone a stand-in id of `slot_owner` names in a report: the slot.
+    let named = |d: DroneId| {
+        let r = (u32::MAX - d.0) as usize;
+        if r < input.vacancies.len() {
+            input.vacancies[r]
+        } else {
+            d
+        }
+    };
+    let mut others = sweep::SweepIndex::new(input.grid, &body, std::iter::empty(), start, end);
     // The parked drones not decided yet hover where they are: a move of one decided
     // earlier must not meet them (a drone landing onto one parked below it).
     let hovers = sweep::SweepIndex::new(
         input.grid,
-        &input.body,
+        &body,
         parked
             .iter()
             .map(|&c| (input.hidden[c].id, &input.hidden[c].idle)),
@@ -1289,6 +1341,7 @@ fn choose_idles(
             Some(t) => idles[c] = t,
             None => {
                 if let Some((step, other)) = first_hit {
+                    let other = named(other);
                     let at = h.idle.at_clamped(step);
                     unresolved[c] = Some(match input.grid.cell_of(&at) {
                         Ok(cell) => PlanConflict::Collision {
@@ -1331,7 +1384,8 @@ fn verify(
         .max()
         .unwrap_or(start)
         .saturating_add(1)
-        .max(input.obstacles_end().map_or(start, |e| e.saturating_add(1)));
+        .max(input.obstacles_end().map_or(start, |e| e.saturating_add(1)))
+        .max(input.commanded_end().map_or(start, |e| e.saturating_add(1)));
     let built;
     let keep = match keep {
         Some((end, k)) if *end >= window_end => k,
@@ -1347,6 +1401,9 @@ fn verify(
     };
     let assigned: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
     let mut rest = keep.empty_like();
+    for (d, traj) in &input.commanded_transits {
+        reserve(&mut rest, *d, traj, start, window_end);
+    }
     for (c, h) in input.hidden.iter().enumerate() {
         if !assigned.contains(&c) {
             reserve(&mut rest, h.id, &idles[c], start, window_end);
@@ -1685,6 +1742,120 @@ mod tests {
                             (p - q).norm()
                         );
                     }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn assigned_drones_keep_clear_of_the_transits_an_earlier_recovery_sent() {
+        let (show, grid) = sixty();
+        let body = Body::default();
+        let start = (show.n_steps() / 2) as u32;
+        let input = RecoveryInput::from_incident(
+            &show,
+            &grid,
+            body,
+            MotionLimits::default(),
+            start,
+            start,
+            &[DroneId(3), DroneId(10)],
+            &[],
+        )
+        .unwrap();
+        let joined = |p: &RecoveryPlan| {
+            p.assignments
+                .iter()
+                .find(|a| a.slot == DroneId(3))
+                .unwrap()
+                .rendezvous_step
+        };
+        let free = plan_recovery(&input, &RecoveryParams::default()).unwrap();
+        let busy_until = start + 150;
+        assert!(
+            joined(&free) < busy_until,
+            "precondition: slot 3 joined at {}",
+            joined(&free)
+        );
+        // A spare an earlier recovery sent flies along slot 3 for 15 s (not a show
+        // trajectory of its own: it is off the show all that time).
+        let spare = show.drones().iter().find(|d| d.hidden).unwrap().id;
+        let slot3 = &show.drone(DroneId(3)).unwrap().trajectory;
+        let transit = slot3.window(start, busy_until).unwrap();
+        let again = input.with_commanded(spare, &transit, None);
+        assert_eq!(again.commanded_transits.len(), 1);
+        let plan = plan_recovery(&again, &RecoveryParams::default()).unwrap();
+        assert!(plan.collision.is_ok(), "{:?}", plan.collision);
+        assert!(plan.assignments.iter().all(|a| a.hidden != spare));
+        for a in &plan.assignments {
+            for s in start..=busy_until {
+                if let (Some(p), Some(q)) = (a.trajectory.at(s), transit.at(s)) {
+                    assert!(
+                        (p - q).norm() >= 2.0 * body.radius,
+                        "{} meets the earlier transit at step {s}: {:.2} m",
+                        a.hidden,
+                        (p - q).norm()
+                    );
+                }
+            }
+        }
+        assert!(
+            plan.assignments.iter().all(|a| a.slot != DroneId(3)) || joined(&plan) >= busy_until,
+            "slot 3 joined at {} while the earlier transit still flies there",
+            joined(&plan)
+        );
+    }
+
+    #[test]
+    fn a_parked_drone_does_not_hover_where_its_own_slot_flies_later() {
+        let (show, grid) = sixty();
+        let start = (show.n_steps() / 2) as u32;
+        // Parked where its own slot will pass later and no other drone ever does.
+        let clear_of_others = |me: DroneId, p: &Point3<f64>| {
+            show.drones().iter().filter(|d| d.id != me).all(|d| {
+                (start..=d.trajectory.end_step()).all(|s| (d.trajectory.at_clamped(s) - p).norm() > 2.0)
+            })
+        };
+        let (me, at) = (0..show.drones().len() as u32)
+            .map(DroneId)
+            .filter(|d| !show.drone(*d).unwrap().hidden)
+            .find_map(|d| {
+                let slot = &show.drone(d).unwrap().trajectory;
+                (50..400)
+                    .step_by(25)
+                    .filter_map(|k| slot.at(start + k))
+                    .find(|p| (slot.at_clamped(start) - p).norm() > 4.0 && clear_of_others(d, p))
+                    .map(|p| (d, p))
+            })
+            .expect("precondition: a point only its own slot passes");
+        let slot = &show.drone(me).unwrap().trajectory;
+        let input = RecoveryInput::from_incident(
+            &show,
+            &grid,
+            Body::default(),
+            MotionLimits::default(),
+            start,
+            start,
+            &[],
+            &[(me, at)],
+        )
+        .unwrap();
+        assert_eq!(input.vacancies, vec![me]);
+        let c = input.hidden.iter().position(|h| h.id == me).unwrap();
+        let slots: Vec<&Trajectory> = vec![slot];
+        let (idles, unresolved) = choose_idles(&input, &slots).unwrap();
+        // Whoever takes the slot over would meet it: it moves away, or says it cannot.
+        assert!(
+            idles[c] != input.hidden[c].idle || unresolved[c].is_some(),
+            "it hovers on its own slot's path"
+        );
+        if idles[c] != input.hidden[c].idle {
+            for s in start..=slot.end_step() {
+                if let (Some(p), Some(q)) = (idles[c].at(s), slot.at(s)) {
+                    assert!(
+                        (p - q).norm() > 2.0 * Body::default().radius,
+                        "meets its slot at step {s}"
+                    );
                 }
             }
         }
