@@ -266,8 +266,14 @@ impl RrtDagPlanner {
                             .drone(id)
                             .and_then(|d| hovers(&d.trajectory, park_by, hold_until))
                             .is_some_and(|at| grid.stage().contains(&at));
+                        let reason = movers.iter().find(|(m, _)| *m == id).map(|(_, r)| *r);
+                        let speed = show
+                            .drone(id)
+                            .map(|d| d.trajectory.velocity(fusion.t0, dt).norm());
                         tracing::warn!(
                             drone = %id,
+                            ?reason,
+                            ?speed,
                             attempts = attempt + 1,
                             blocked_by = ?blocker,
                             stays_parked = parked,

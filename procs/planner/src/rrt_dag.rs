@@ -12,7 +12,11 @@
 //! the drone), take the nearest vertex, and extend it with a bounded acceleration towards
 //! the sample, sometimes coming to rest; a vertex near a parking cell also tries a
 //! one-action move to rest on that cell. Each new vertex is then joined by extra edges from
-//! the nearby vertices of the layer before, which makes the tree a random DAG.
+//! the nearby vertices of the layer before, which makes the tree a random DAG. Before the
+//! random growth the DAG gets a few chains: braking towards the nearest parking cells and,
+//! for a drone moving with its formation (which cannot stop where it is: the drone behind
+//! flies on into that spot), sidesteps out of the picture at the formation's velocity with
+//! a hard brake after each.
 //!
 //! An edge weighs `W = −log Psafe` of the tiles its body sweeps ([`RiskField`]; a tile
 //! with `Pr = 1` weighs [`CERTAIN_TILE`], so a plan enters one only when every path the
@@ -461,6 +465,41 @@ pub fn plan_drone(
             }
         }
     }
+    // Escape chains: a drone moving with its formation cannot stop where it is (the
+    // drones behind it fly on into that spot), so it first keeps the formation's velocity
+    // while it sidesteps out of the picture (back, front, up, down), braking hard after
+    // each action (the brakes are vertices the random growth extends).
+    if v0.norm() > 0.9 * lim.max_accel * t {
+        for off in [
+            Vector3::new(0.0, 1.0, 0.0),
+            Vector3::new(0.0, -1.0, 0.0),
+            Vector3::new(0.0, 0.0, 1.0),
+            Vector3::new(0.0, 0.0, -1.0),
+        ] {
+            let mut at = 0usize;
+            for k in 1..=4u32.min(layers) {
+                if dag.vs.len() >= budget {
+                    break;
+                }
+                let (p, v) = (dag.vs[at].p, dag.vs[at].v);
+                let x = p0 + v0 * (f64::from(k + 1) * t) + off * (3.0 * f64::from(k + 1));
+                let nv = steer(&p, &v, &x, 1.0, t, lim);
+                let Some(id) = dag.try_add(&ctx, at, p + (v + nv) * (t / 2.0), nv) else {
+                    break;
+                };
+                at = id;
+                let (p, v) = (dag.vs[at].p, dag.vs[at].v);
+                let speed = v.norm();
+                let cap = 0.9 * lim.max_accel * t;
+                let vb = if speed <= cap {
+                    Vector3::zeros()
+                } else {
+                    v * (1.0 - cap / speed)
+                };
+                dag.try_add(&ctx, at, p + (v + vb) * (t / 2.0), vb);
+            }
+        }
+    }
     let (stage_lo, stage_hi) = (scene.grid.stage().min(), scene.grid.stage().max());
     let reach = params.search_radius;
     let mut attempts = 0usize;
@@ -604,6 +643,66 @@ mod tests {
         let (b, vb) = hermite(&p0, &v0, &p1, &v1, 0.5, 1.0);
         assert!((a - p0).norm() < 1e-12 && (b - p1).norm() < 1e-12);
         assert!((va - v0).norm() < 1e-12 && (vb - v1).norm() < 1e-12);
+    }
+
+    /// A vertical picture (x–z plane) of drones 2 m apart flying along x at 3.3 m/s, the
+    /// one in its middle left out: where that one may stop, the drone behind it flies on.
+    fn formation_scene_stops(seed: u64) -> Option<DronePath> {
+        use showguard_shared::grid::{GridSpec, Stage};
+        use showguard_shared::occupancy::{Occupancy, Space};
+        let grid = Grid::new(
+            Stage::new([0.0; 3], [120.0, 40.0, 60.0]).unwrap(),
+            GridSpec::default(),
+        )
+        .unwrap();
+        let body = Body::default();
+        let lim = MotionLimits::default();
+        let steps = 300u32;
+        let v = Vector3::new(3.3, 0.0, 0.0);
+        let p0 = Point3::new(30.0, 20.0, 30.0);
+        let mut base = Reservations::for_plans(&grid, &body);
+        let mut id = 1;
+        for i in -6..=6 {
+            for k in -6..=6 {
+                if (i, k) == (0, 0) {
+                    continue;
+                }
+                let at = p0 + Vector3::new(2.0 * f64::from(i), 0.0, 2.0 * f64::from(k));
+                let pts = (0..=steps).map(|s| at + v * (f64::from(s) * 0.1)).collect();
+                base.reserve(DroneId(id), &Trajectory::new(0, pts).unwrap(), 0, steps);
+                id += 1;
+            }
+        }
+        base.seal();
+        let risk = RiskField::new(&grid, &body, &Occupancy::new());
+        let parking = ParkingSpace::new(0, grid.dims()[2] - 1, Space::new());
+        let tables = [&base];
+        let scene = Scene {
+            grid: &grid,
+            body: &body,
+            risk: &risk,
+            parking: &parking,
+            limits: &lim,
+            reserved: &tables,
+            t0: 0,
+            park_by: 100,
+            hold_until: 150,
+        };
+        let path = plan_drone(&scene, DroneId(0), p0, v, &RrtDagParams::default(), 250, seed).ok()?;
+        // At rest by the deadline and clear of the formation all the way.
+        let traj = &path.trajectory;
+        assert!(path.parked_at < 100);
+        assert!((traj.at_clamped(traj.end_step()) - path.goal).norm() < 1e-6);
+        assert!(base.trajectory_conflicts(DroneId(0), traj, 0).is_none());
+        Some(path)
+    }
+
+    #[test]
+    fn a_drone_flying_with_its_formation_finds_a_place_to_stop() {
+        let parked = (1..=8)
+            .filter(|&seed| formation_scene_stops(seed).is_some())
+            .count();
+        assert_eq!(parked, 8, "parked on {parked} of 8 seeds");
     }
 
     #[test]

@@ -1213,8 +1213,9 @@ fn slot_owner(r: usize) -> DroneId {
 
 /// The idle plan of every hidden drone: its own, except for a parked drone whose
 /// hovering would meet a show trajectory (of the drones that keep flying, the idle spares
-/// or any vacant slot) before the show ends; it lands straight down instead, if that is
-/// clear. Returns the plans and the first conflict no choice avoids.
+/// or any vacant slot, its own included) before the show ends; it moves out of the way
+/// instead (straight down, up, to the rear or a side edge: the first clear one). Returns
+/// the plans and the first conflict no choice avoids.
 #[allow(clippy::type_complexity)]
 fn choose_idles(
     input: &RecoveryInput<'_>,
@@ -1294,12 +1295,17 @@ fn choose_idles(
     let margin = input.body.radius + 0.5;
     for &c in &parked {
         let h = &input.hidden[c];
-        // Hover, land straight down, climb to the ceiling, back off to the stage's rear edge.
+        // Hover, land straight down, climb to the ceiling, back off to the stage's rear
+        // edge (at its height or down at the floor), or to a side edge.
         let mut options = vec![h.idle.clone()];
+        let rear = (hi.y - margin).max(h.p.y);
         for to in [
             Point3::new(h.p.x, h.p.y, (lo.z + margin).min(h.p.z)),
             Point3::new(h.p.x, h.p.y, (hi.z - margin).max(h.p.z)),
-            Point3::new(h.p.x, (hi.y - margin).max(h.p.y), h.p.z),
+            Point3::new(h.p.x, rear, h.p.z),
+            Point3::new(h.p.x, rear, (lo.z + margin).min(h.p.z)),
+            Point3::new((lo.x + margin).min(h.p.x), h.p.y, h.p.z),
+            Point3::new((hi.x - margin).max(h.p.x), h.p.y, h.p.z),
         ] {
             let m = showguard_planner::straight_move(h.id, h.p, to, start, end, dt, &input.limits)
                 .map_err(|e| RecoveryError::Setup(e.to_string()))?;
