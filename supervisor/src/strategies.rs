@@ -467,9 +467,27 @@ impl Strategy for PipelineStrategy {
                         t0,
                         self.params.rrt.hold_until(&fusion, grid.spec().dt),
                     );
-                    self.params
+                    let out = self
+                        .params
                         .rrt
-                        .plan_with(&show, grid, body, &fusion, failed, &held, seed)?
+                        .plan_with(&show, grid, body, &fusion, failed, &held, seed)?;
+                    // Who moves again: parked drones in the way of the show, and drones a
+                    // recovery had sent (into a slot, or out of the way).
+                    let by = |b: By| {
+                        out.movers
+                            .iter()
+                            .filter(|(d, _)| self.commanded.iter().any(|(c, cb, _)| c == *d && cb == b))
+                            .count()
+                    };
+                    tracing::debug!(
+                        strategy = self.name,
+                        t0,
+                        held = held.len(),
+                        planner_moved = by(By::Planner),
+                        recovery_moved = by(By::Recovery),
+                        "movers already commanded"
+                    );
+                    out
                 } else {
                     self.params.straight.plan(&show, grid, body, &fusion, failed)?
                 };
