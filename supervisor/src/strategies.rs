@@ -476,7 +476,7 @@ impl Strategy for PipelineStrategy {
                     let by = |b: By| {
                         out.movers
                             .iter()
-                            .filter(|(d, _)| self.commanded.iter().any(|(c, cb, _)| c == *d && cb == b))
+                            .filter(|(d, _)| self.commanded.get(*d).is_some_and(|(cb, _)| cb == b))
                             .count()
                     };
                     tracing::debug!(

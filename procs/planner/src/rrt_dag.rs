@@ -346,6 +346,17 @@ impl Dag {
     }
 }
 
+/// The velocity after one action braking as hard as `cap` (the speed one action may
+/// shed) allows: at rest when `v` is slower than that.
+fn hard_brake(v: &Vector3<f64>, cap: f64) -> Vector3<f64> {
+    let speed = v.norm();
+    if speed <= cap {
+        Vector3::zeros()
+    } else {
+        v * (1.0 - cap / speed)
+    }
+}
+
 /// The velocity after one action of bounded acceleration from `(p, v)` towards `x`, at a
 /// share `eagerness ∈ (0, 1]` of the speed that still allows braking to rest at `x`.
 fn steer(
@@ -489,13 +500,7 @@ pub fn plan_drone(
                 };
                 at = id;
                 let (p, v) = (dag.vs[at].p, dag.vs[at].v);
-                let speed = v.norm();
-                let cap = 0.9 * lim.max_accel * t;
-                let vb = if speed <= cap {
-                    Vector3::zeros()
-                } else {
-                    v * (1.0 - cap / speed)
-                };
+                let vb = hard_brake(&v, 0.9 * lim.max_accel * t);
                 dag.try_add(&ctx, at, p + (v + vb) * (t / 2.0), vb);
             }
         }
@@ -543,13 +548,7 @@ pub fn plan_drone(
         // Parking needs states at rest: a slow vertex also tries to stop where it is
         // heading, a fast one to brake as hard as the limit allows.
         if !stop {
-            let speed = v.norm();
-            let cap = 0.9 * lim.max_accel * t;
-            let v_brake = if speed <= cap {
-                Vector3::zeros()
-            } else {
-                v * (1.0 - cap / speed)
-            };
+            let v_brake = hard_brake(&v, 0.9 * lim.max_accel * t);
             dag.try_add(&ctx, near, p + (v + v_brake) * (t / 2.0), v_brake);
         }
         // Near a parking cell: also try to come to rest exactly on it.

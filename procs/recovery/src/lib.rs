@@ -178,9 +178,14 @@ impl<'a> RecoveryInput<'a> {
         self
     }
 
-    /// The last step of a commanded transit (`None` without one).
-    fn commanded_end(&self) -> Option<u32> {
-        self.commanded_transits.iter().map(|(_, t)| t.end_step()).max()
+    /// The last step of non-show motion every assigned drone is checked against, along
+    /// its slot too: the obstacles and the commanded transits (`None` without either).
+    fn hazards_end(&self) -> Option<u32> {
+        self.obstacles
+            .iter()
+            .chain(&self.commanded_transits)
+            .map(|(_, t)| t.end_step())
+            .max()
     }
 
     /// The input of an incident flown as planned: vacancies from `fallen` and `parked`,
@@ -814,10 +819,9 @@ fn merge_with(
     let mut first_assignment: Option<(usize, Option<u32>)> = None;
     let mut rounds = 0u32;
     let mut keep_table: Option<(u32, Reservations)> = None;
-    // An assigned drone is checked against the obstacles until the last one is down.
-    let obstacles_end = input.obstacles_end().map_or(start, |e| e.saturating_add(1));
-    // ... and against the transits earlier recoveries sent until they are on their slots.
-    let obstacles_end = obstacles_end.max(input.commanded_end().map_or(start, |e| e.saturating_add(1)));
+    // An assigned drone is checked against the obstacles until the last one is down, and
+    // against the transits earlier recoveries sent until they are on their slots.
+    let hazards_end = input.hazards_end().map_or(start, |e| e.saturating_add(1));
     while rounds < params.max_rounds.max(1) {
         rounds += 1;
         // The vacancies and drones still free.
@@ -872,7 +876,7 @@ fn merge_with(
             .unwrap_or(start)
             .max(latest.saturating_add(retime))
             .saturating_add(1)
-            .max(obstacles_end);
+            .max(hazards_end);
         if keep_table.as_ref().is_none_or(|(end, _)| *end < window_end) {
             let mut k = Reservations::for_plans(input.grid, &input.body);
             for p in &input.keep_flying {
@@ -1390,8 +1394,7 @@ fn verify(
         .max()
         .unwrap_or(start)
         .saturating_add(1)
-        .max(input.obstacles_end().map_or(start, |e| e.saturating_add(1)))
-        .max(input.commanded_end().map_or(start, |e| e.saturating_add(1)));
+        .max(input.hazards_end().map_or(start, |e| e.saturating_add(1)));
     let built;
     let keep = match keep {
         Some((end, k)) if *end >= window_end => k,
