@@ -270,10 +270,15 @@ impl RrtDagPlanner {
                         let speed = show
                             .drone(id)
                             .map(|d| d.trajectory.velocity(fusion.t0, dt).norm());
+                        let at = show.drone(id).map(|d| {
+                            let p = d.trajectory.at_clamped(fusion.t0);
+                            [p.x, p.y, p.z].map(|c| (c * 10.0).round() / 10.0)
+                        });
                         tracing::warn!(
                             drone = %id,
                             ?reason,
                             ?speed,
+                            ?at,
                             attempts = attempt + 1,
                             blocked_by = ?blocker,
                             stays_parked = parked,
