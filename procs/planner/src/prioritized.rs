@@ -399,6 +399,7 @@ impl RrtDagPlanner {
                     v0,
                     &self.dag,
                     budget,
+                    attempt > 0,
                     drone_seed(seed, id, attempt),
                 )
             });

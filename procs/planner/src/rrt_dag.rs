@@ -14,9 +14,9 @@
 //! one-action move to rest on that cell. Each new vertex is then joined by extra edges from
 //! the nearby vertices of the layer before, which makes the tree a random DAG. Before the
 //! random growth the DAG gets a few chains: braking towards the nearest parking cells and,
-//! for a drone moving with its formation (which cannot stop where it is: the drone behind
-//! flies on into that spot), sidesteps out of the picture at the formation's velocity with
-//! a hard brake after each.
+//! when re-planning a drone moving with its formation (which cannot stop where it is: the
+//! drone behind flies on into that spot), sidesteps out of the picture at the formation's
+//! velocity with a hard brake after each.
 //!
 //! An edge weighs `W = −log Psafe` of the tiles its body sweeps ([`RiskField`]; a tile
 //! with `Pr = 1` weighs [`CERTAIN_TILE`], so a plan enters one only when every path the
@@ -413,7 +413,8 @@ pub enum Unreached {
 }
 
 /// Grows the DAG for `drone` from its show state (`p0`, `v0`) at `scene.t0` and returns
-/// its safest parking path, or `None` when no parking vertex was reached.
+/// its safest parking path, or `None` when no parking vertex was reached; `escape` adds
+/// the escape chains (for a re-plan).
 pub fn plan_drone(
     scene: &Scene<'_>,
     drone: DroneId,
@@ -421,6 +422,7 @@ pub fn plan_drone(
     v0: Vector3<f64>,
     params: &RrtDagParams,
     budget: usize,
+    escape: bool,
     seed: u64,
 ) -> Result<DronePath, Unreached> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -479,8 +481,10 @@ pub fn plan_drone(
     // Escape chains: a drone moving with its formation cannot stop where it is (the
     // drones behind it fly on into that spot), so it first keeps the formation's velocity
     // while it sidesteps out of the picture (back, front, up, down), braking hard after
-    // each action (the brakes are vertices the random growth extends).
-    if v0.norm() > 0.9 * lim.max_accel * t {
+    // each action (the brakes are vertices the random growth extends). Only when asked
+    // (a re-plan): as a first try they draw every fast mover out of the picture, and the
+    // parked drones they leave there box in the slow ones.
+    if escape && v0.norm() > 0.9 * lim.max_accel * t {
         for off in [
             Vector3::new(0.0, 1.0, 0.0),
             Vector3::new(0.0, -1.0, 0.0),
@@ -687,7 +691,17 @@ mod tests {
             park_by: 100,
             hold_until: 150,
         };
-        let path = plan_drone(&scene, DroneId(0), p0, v, &RrtDagParams::default(), 250, seed).ok()?;
+        let path = plan_drone(
+            &scene,
+            DroneId(0),
+            p0,
+            v,
+            &RrtDagParams::default(),
+            250,
+            true,
+            seed,
+        )
+        .ok()?;
         // At rest by the deadline and clear of the formation all the way.
         let traj = &path.trajectory;
         assert!(path.parked_at < 100);
