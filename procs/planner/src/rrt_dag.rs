@@ -415,6 +415,7 @@ pub enum Unreached {
 /// Grows the DAG for `drone` from its show state (`p0`, `v0`) at `scene.t0` and returns
 /// its safest parking path, or `None` when no parking vertex was reached; `escape` adds
 /// the escape chains (for a re-plan).
+#[allow(clippy::too_many_arguments)]
 pub fn plan_drone(
     scene: &Scene<'_>,
     drone: DroneId,
