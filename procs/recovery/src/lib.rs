@@ -1608,6 +1608,48 @@ mod tests {
         (show, grid)
     }
 
+    /// Mid-show, drones 3 and 10 of [`sixty`] fallen: the step and the input.
+    fn two_fallen<'a>(show: &'a Show, grid: &'a Grid) -> (u32, RecoveryInput<'a>) {
+        let start = (show.n_steps() / 2) as u32;
+        let input = RecoveryInput::from_incident(
+            show,
+            grid,
+            Body::default(),
+            MotionLimits::default(),
+            start,
+            start,
+            &[DroneId(3), DroneId(10)],
+            &[],
+        )
+        .unwrap();
+        (start, input)
+    }
+
+    /// The rendezvous step on slot 3, if someone is assigned to it.
+    fn slot3_joined(p: &RecoveryPlan) -> Option<u32> {
+        p.assignments
+            .iter()
+            .find(|a| a.slot == DroneId(3))
+            .map(|a| a.rendezvous_step)
+    }
+
+    /// No assigned drone of `plan` comes within a contact of `other`, sample by sample.
+    fn keeps_clear_of(plan: &RecoveryPlan, other: &Trajectory, what: &str) {
+        let contact = 2.0 * Body::default().radius;
+        for a in &plan.assignments {
+            for s in other.start_step()..=other.end_step() {
+                if let (Some(p), Some(q)) = (a.trajectory.at(s), other.at(s)) {
+                    assert!(
+                        (p - q).norm() >= contact,
+                        "{} meets {what} at step {s}: {:.2} m",
+                        a.hidden,
+                        (p - q).norm()
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn spares_fill_the_vacancies_join_their_slots_and_light_up() {
         let (show, grid) = sixty();
@@ -1684,29 +1726,10 @@ mod tests {
     #[test]
     fn assigned_drones_keep_clear_of_the_fallen_drones_still_in_the_air() {
         let (show, grid) = sixty();
-        let body = Body::default();
-        let start = (show.n_steps() / 2) as u32;
-        let fallen = [DroneId(3), DroneId(10)];
-        let input = RecoveryInput::from_incident(
-            &show,
-            &grid,
-            body,
-            MotionLimits::default(),
-            start,
-            start,
-            &fallen,
-            &[],
-        )
-        .unwrap();
+        let (start, input) = two_fallen(&show, &grid);
         let free = plan_recovery(&input, &RecoveryParams::default()).unwrap();
         let slot3 = &show.drone(DroneId(3)).unwrap().trajectory;
-        let at = |p: &RecoveryPlan| {
-            p.assignments
-                .iter()
-                .find(|a| a.slot == DroneId(3))
-                .unwrap()
-                .rendezvous_step
-        };
+        let at = |p: &RecoveryPlan| slot3_joined(p).unwrap();
         let blocked_until = start + 150;
         assert!(
             at(&free) < blocked_until,
@@ -1739,79 +1762,43 @@ mod tests {
             "slot 3 joined at {} while its drone still flies there",
             at(&plan)
         );
-        // No assigned drone comes within a contact of an obstacle, sample by sample.
-        for a in &plan.assignments {
-            for (d, o) in &obstacles {
-                for s in o.start_step()..=o.end_step() {
-                    if let (Some(p), Some(q)) = (a.trajectory.at(s), o.at(s)) {
-                        assert!(
-                            (p - q).norm() >= 2.0 * body.radius,
-                            "{} meets fallen {d} at step {s}: {:.2} m",
-                            a.hidden,
-                            (p - q).norm()
-                        );
-                    }
-                }
-            }
+        for (d, o) in &obstacles {
+            keeps_clear_of(&plan, o, &format!("fallen {d}"));
         }
     }
 
     #[test]
     fn assigned_drones_keep_clear_of_the_transits_an_earlier_recovery_sent() {
         let (show, grid) = sixty();
-        let body = Body::default();
-        let start = (show.n_steps() / 2) as u32;
-        let input = RecoveryInput::from_incident(
-            &show,
-            &grid,
-            body,
-            MotionLimits::default(),
+        let (start, input) = two_fallen(&show, &grid);
+        let free = plan_recovery(&input, &RecoveryParams::default()).unwrap();
+        let joined = slot3_joined(&free).unwrap();
+        // A spare an earlier recovery sent waits where it is, then flies along slot 3 for
+        // 11 s, from 4 s after slot 3 would be joined: off the show all that time, and
+        // after the new plan's transits are over (a stand-in for a transit: only where
+        // it is matters here).
+        let (busy_from, busy_until) = (joined + 40, joined + 150);
+        let spare = show.drones().iter().find(|d| d.hidden).unwrap();
+        let slot3 = &show.drone(DroneId(3)).unwrap().trajectory;
+        let wait = spare.trajectory.at_clamped(start);
+        let transit = Trajectory::new(
             start,
-            start,
-            &[DroneId(3), DroneId(10)],
-            &[],
+            (start..=busy_until)
+                .map(|s| if s < busy_from { wait } else { slot3.at_clamped(s) })
+                .collect(),
         )
         .unwrap();
-        let joined = |p: &RecoveryPlan| {
-            p.assignments
-                .iter()
-                .find(|a| a.slot == DroneId(3))
-                .unwrap()
-                .rendezvous_step
-        };
-        let free = plan_recovery(&input, &RecoveryParams::default()).unwrap();
-        let busy_until = start + 150;
-        assert!(
-            joined(&free) < busy_until,
-            "precondition: slot 3 joined at {}",
-            joined(&free)
-        );
-        // A spare an earlier recovery sent flies along slot 3 for 15 s (not a show
-        // trajectory of its own: it is off the show all that time).
-        let spare = show.drones().iter().find(|d| d.hidden).unwrap().id;
-        let slot3 = &show.drone(DroneId(3)).unwrap().trajectory;
-        let transit = slot3.window(start, busy_until).unwrap();
+        let spare = spare.id;
         let again = input.with_commanded(spare, &transit, None);
         assert_eq!(again.commanded_transits.len(), 1);
         let plan = plan_recovery(&again, &RecoveryParams::default()).unwrap();
         assert!(plan.collision.is_ok(), "{:?}", plan.collision);
         assert!(plan.assignments.iter().all(|a| a.hidden != spare));
-        for a in &plan.assignments {
-            for s in start..=busy_until {
-                if let (Some(p), Some(q)) = (a.trajectory.at(s), transit.at(s)) {
-                    assert!(
-                        (p - q).norm() >= 2.0 * body.radius,
-                        "{} meets the earlier transit at step {s}: {:.2} m",
-                        a.hidden,
-                        (p - q).norm()
-                    );
-                }
-            }
-        }
+        keeps_clear_of(&plan, &transit, "the earlier transit");
         assert!(
-            plan.assignments.iter().all(|a| a.slot != DroneId(3)) || joined(&plan) >= busy_until,
-            "slot 3 joined at {} while the earlier transit still flies there",
-            joined(&plan)
+            slot3_joined(&plan).is_none_or(|s| s >= busy_until),
+            "slot 3 joined at {:?} while the earlier transit still flies there",
+            slot3_joined(&plan)
         );
     }
 
