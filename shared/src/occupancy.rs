@@ -313,7 +313,7 @@ impl Zone {
 
     /// The cells the zone touches at any step (its projection onto space).
     pub fn cells(&self, grid: &Grid) -> Space {
-        Space::from_iter(self.tiles.iter().map(|&t| grid.split_tile_key(t).0))
+        Space::from_unsorted(self.tiles.iter().map(|&t| grid.split_tile_key(t).0.0).collect())
     }
 
     /// The cells of the zone at one step.
@@ -356,6 +356,34 @@ impl Space {
     /// An empty space.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// The set of `cells` (keys with repeats, in any order): through a bitset over the
+    /// keys' range when it is small enough (no sort), else a sort.
+    pub fn from_unsorted(cells: Vec<u32>) -> Self {
+        let (Some(&lo), Some(&hi)) = (cells.iter().min(), cells.iter().max()) else {
+            return Space::new();
+        };
+        let span = (hi - lo) as usize + 1;
+        if span > 1 << 28 {
+            return Space::from_iter(cells.into_iter().map(CellKey));
+        }
+        let mut bits = vec![0u64; span.div_ceil(64)];
+        for &c in &cells {
+            let x = (c - lo) as usize;
+            bits[x / 64] |= 1 << (x % 64);
+        }
+        let mut out = Vec::new();
+        for (w, &word) in bits.iter().enumerate() {
+            let mut m = word;
+            while m != 0 {
+                let b = m.trailing_zeros() as usize;
+                out.push(CellKey(lo + (w * 64 + b) as u32));
+                m &= m - 1;
+            }
+        }
+        // Increasing by construction.
+        Space { cells: out }
     }
 
     /// Adds a cell; true if it was new.

@@ -761,7 +761,7 @@ pub fn fuse_with(
     let hit_zone = combined.zone_above(th);
     let t_end = combined.last_step(grid).unwrap_or(t0).max(t0);
     let (k_lo, k_hi) = parking_band(grid, params);
-    let blocked = cell_set(hit_cells);
+    let blocked = Space::from_unsorted(hit_cells);
     Ok(Fusion {
         t0,
         t_end,
@@ -799,34 +799,6 @@ fn parking_band(grid: &Grid, params: &FusionParams) -> (u32, u32) {
     let layer = |z: f64| (((z - z0) / e).floor().max(0.0) as u32).min(nz - 1);
     let k_lo = (((params.parking_band[0] - z0) / e).ceil().max(0.0) as u32).min(nz - 1);
     (k_lo, layer(params.parking_band[1] - e))
-}
-
-/// The set of `cells` (with repeats, in any order).
-fn cell_set(cells: Vec<u32>) -> Space {
-    let (Some(&lo), Some(&hi)) = (cells.iter().min(), cells.iter().max()) else {
-        return Space::new();
-    };
-    // A bitset over the key range when it is small enough, else a sort.
-    let span = (hi - lo) as usize + 1;
-    if span <= 1 << 28 {
-        let mut bits = vec![0u64; span.div_ceil(64)];
-        for &c in &cells {
-            let x = (c - lo) as usize;
-            bits[x / 64] |= 1 << (x % 64);
-        }
-        let mut out = Vec::new();
-        for (w, &word) in bits.iter().enumerate() {
-            let mut m = word;
-            while m != 0 {
-                let b = m.trailing_zeros() as usize;
-                out.push(CellKey(lo + (w * 64 + b) as u32));
-                m &= m - 1;
-            }
-        }
-        Space::from_iter(out)
-    } else {
-        Space::from_iter(cells.into_iter().map(CellKey))
-    }
 }
 
 #[cfg(test)]

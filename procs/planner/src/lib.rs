@@ -54,7 +54,27 @@ pub fn who_moves(
     fusion: &Fusion,
     failed: &[DroneId],
 ) -> Vec<(DroneId, MoveReason)> {
-    let hit = risk::TileBlocks::of_zone(grid, &fusion.hit_zone);
+    who_moves_in(
+        show,
+        grid,
+        body,
+        fusion,
+        failed,
+        &risk::TileBlocks::of_zone(grid, &fusion.hit_zone),
+    )
+}
+
+/// [`who_moves`] with the hit zone's tiles already in blocks (any value above 0 is in the
+/// zone): a caller that holds the combined occupancy's blocks and whose hit zone is every
+/// tile with `Pr > 0` passes those instead of building the zone's.
+pub fn who_moves_in(
+    show: &Show,
+    grid: &Grid,
+    body: &Body,
+    fusion: &Fusion,
+    failed: &[DroneId],
+    hit: &risk::TileBlocks,
+) -> Vec<(DroneId, MoveReason)> {
     let mut out = Vec::new();
     let stage = grid.stage();
     for d in show.drones() {

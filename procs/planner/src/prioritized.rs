@@ -31,7 +31,7 @@
 use crate::reservation::Reservations;
 use crate::risk::RiskField;
 use crate::rrt_dag::{DronePath, RrtDagParams, Scene, Unreached, plan_drone};
-use crate::{MotionLimits, PlanError, PlanOutcome, who_moves};
+use crate::{MotionLimits, PlanError, PlanOutcome, who_moves, who_moves_in};
 use showguard_fusion::Fusion;
 use showguard_shared::footprint::Body;
 use showguard_shared::grid::Grid;
@@ -160,7 +160,22 @@ impl RrtDagPlanner {
         seed: u64,
     ) -> Result<PlanOutcome, PlanError> {
         let clock = std::time::Instant::now();
-        let mut movers = who_moves(show, grid, body, fusion, failed);
+        let risk = RiskField::new(grid, body, &fusion.combined);
+        let t_risk = clock.elapsed();
+        // The hit zone is usually every tile with Pr > 0: then the risk field's blocks
+        // are the zone's.
+        let every_risky_tile = fusion.hit_zone.as_slice().len() == fusion.combined.as_slice().len()
+            && fusion
+                .hit_zone
+                .as_slice()
+                .iter()
+                .zip(fusion.combined.as_slice())
+                .all(|(z, (t, _))| z == t);
+        let mut movers = if every_risky_tile {
+            who_moves_in(show, grid, body, fusion, failed, risk.blocks())
+        } else {
+            who_moves(show, grid, body, fusion, failed)
+        };
         let t_who = clock.elapsed();
         for &d in also {
             if !failed.contains(&d) && show.drone(d).is_some() && !movers.iter().any(|(m, _)| *m == d) {
@@ -170,8 +185,6 @@ impl RrtDagPlanner {
         let widened = fusion.ensure_parking(grid, body, movers.len(), self.limits.parking_spacing);
         let parking = widened.as_ref().unwrap_or(&fusion.parking);
         let t_parking = clock.elapsed();
-        let risk = RiskField::new(grid, body, &fusion.combined);
-        let t_risk = clock.elapsed();
         let m = self.dag.action_steps.max(1);
         let park_by = self.park_by(fusion, grid.spec().dt);
         let hold_until = self.hold_until(fusion, grid.spec().dt);
@@ -351,10 +364,10 @@ impl RrtDagPlanner {
         let collision = verify(&plan, &base, fusion.t0);
         tracing::debug!(
             movers = movers.len(),
-            who_ms = t_who.as_secs_f64() * 1e3,
+            risk_ms = t_risk.as_secs_f64() * 1e3,
+            who_ms = (t_who - t_risk).as_secs_f64() * 1e3,
             parking_ms = (t_parking - t_who).as_secs_f64() * 1e3,
-            risk_ms = (t_risk - t_parking).as_secs_f64() * 1e3,
-            base_ms = (t_base - t_risk).as_secs_f64() * 1e3,
+            base_ms = (t_base - t_parking).as_secs_f64() * 1e3,
             merge_ms = (t_merge - t_base).as_secs_f64() * 1e3,
             round_ms = t_round.as_secs_f64() * 1e3,
             rounds,

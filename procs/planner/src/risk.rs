@@ -44,24 +44,48 @@ const BY: u32 = 4;
 const BZ: u32 = 2;
 const BLOCK: usize = (BX * BY * BZ) as usize;
 
-/// Sorted tiles with values, stored block-sparse: per step, dense blocks of 4×4×2 cells in
-/// a hash map keyed by (step, block), plus each step's bounding box of cells. A lookup is
-/// one hash probe per block (usually cached) and an array read; building it reads the
-/// sorted tiles once, without a division per tile, and a step that repeats the step
-/// before (fallen drones at rest) shares its blocks.
+/// Sorted tiles with values, stored block-sparse: per step, dense blocks of 4×4×2 cells
+/// found through a dense index over the blocks of that step's bounding box of cells. A
+/// lookup is an index read and an array read (no hashing); building it reads the sorted
+/// tiles twice (box, then values), without a division per tile, and a step that repeats
+/// the step before (fallen drones at rest) shares its blocks.
 #[derive(Debug, Clone)]
 pub struct TileBlocks {
     grid: Grid,
-    nb: [u32; 3],
-    /// (step, block) → index of the block in `values`.
-    map: KeyMap<u64, u32>,
     /// `BLOCK` values per block, 0 where no tile is stored.
     values: Vec<f64>,
     first_step: u32,
-    /// Per step from `first_step`: the step whose blocks it uses.
+    /// Per step from `first_step`: the step (from `first_step`) whose blocks it uses.
     rep: Vec<u32>,
     /// Per step from `first_step`: the cells' box, `None` when the step holds nothing.
     boxes: Vec<Option<([u32; 3], [u32; 3])>>,
+    /// Per step from `first_step`: where its block index starts in `index`, its first
+    /// block and its extent in blocks.
+    index_at: Vec<(usize, [u32; 3], [u32; 3])>,
+    /// Block indices into `values`; `u32::MAX` where no tile of the block is stored.
+    index: Vec<u32>,
+}
+
+/// The (i, j, k) of each cell of one step's sorted keys, without a division per key.
+fn step_cells<T>(
+    items: &[T],
+    key: &impl Fn(&T) -> u64,
+    base: u64,
+    nx: u32,
+    ny: u32,
+    mut f: impl FnMut(&T, u32, u32, u32),
+) {
+    let mut row = u32::MAX;
+    let (mut rj, mut rk) = (0u32, 0u32);
+    for it in items {
+        let c = (key(it) - base) as u32;
+        if row == u32::MAX || c < row || c - row >= nx {
+            rj = (c / nx) % ny;
+            rk = c / (nx * ny);
+            row = c - c % nx;
+        }
+        f(it, c - row, rj, rk);
+    }
 }
 
 impl TileBlocks {
@@ -77,16 +101,15 @@ impl TileBlocks {
 
     fn build<T>(grid: &Grid, items: &[T], key: impl Fn(&T) -> u64, val: impl Fn(&T) -> f64) -> Self {
         let [nx, ny, _] = grid.dims();
-        let nb = [0, 1, 2].map(|a| grid.dims()[a].div_ceil([BX, BY, BZ][a]));
         let n_cells = grid.n_cells();
         let mut out = Self {
             grid: *grid,
-            nb,
-            map: KeyMap::default(),
             values: Vec::new(),
             first_step: 0,
             rep: Vec::new(),
             boxes: Vec::new(),
+            index_at: Vec::new(),
+            index: Vec::new(),
         };
         // Step runs: (step, start, end) of `items`, keys strictly increasing.
         let mut runs: Vec<(u32, usize, usize)> = Vec::new();
@@ -112,8 +135,9 @@ impl TileBlocks {
         };
         out.first_step = first;
         let span = (runs[runs.len() - 1].0 - first) as usize + 1;
-        out.rep = (first..first + span as u32).collect();
+        out.rep = (0..span as u32).collect();
         out.boxes = vec![None; span];
+        out.index_at = vec![(0, [0; 3], [0; 3]); span];
         let mut prev: Option<(u32, usize, usize)> = None;
         for &(step, a, b) in &runs {
             let si = (step - first) as usize;
@@ -126,30 +150,20 @@ impl TileBlocks {
                     .zip(&items[a..b])
                     .all(|(x, y)| key(x) + n_cells == key(y) && val(x).to_bits() == val(y).to_bits())
             {
-                let psi = si - 1;
-                out.rep[si] = out.rep[psi];
-                out.boxes[si] = out.boxes[psi];
+                out.rep[si] = out.rep[si - 1];
+                out.boxes[si] = out.boxes[si - 1];
                 prev = Some((step, a, b));
                 continue;
             }
             prev = Some((step, a, b));
             let base = n_cells * u64::from(step);
-            let mut row = u32::MAX;
-            let (mut rj, mut rk) = (0u32, 0u32);
-            let mut last_block = (u64::MAX, 0u32);
+            let run = &items[a..b];
+            // First pass: the box of the step's stored cells.
             let mut bbox: Option<([u32; 3], [u32; 3])> = None;
-            for it in &items[a..b] {
-                let v = val(it);
-                if v == 0.0 {
-                    continue;
+            step_cells(run, &key, base, nx, ny, |it, i, j, k| {
+                if val(it) == 0.0 {
+                    return;
                 }
-                let c = (key(it) - base) as u32;
-                if row == u32::MAX || c < row || c - row >= nx {
-                    rj = (c / nx) % ny;
-                    rk = c / (nx * ny);
-                    row = c - c % nx;
-                }
-                let (i, j, k) = (c - row, rj, rk);
                 match &mut bbox {
                     Some((lo, hi)) => {
                         for (ax, x) in [i, j, k].into_iter().enumerate() {
@@ -159,37 +173,60 @@ impl TileBlocks {
                     }
                     None => bbox = Some(([i, j, k], [i, j, k])),
                 }
-                let bkey = out.block_key_raw(step, i, j, k);
-                let idx = if last_block.0 == bkey {
-                    last_block.1
-                } else {
-                    let next = (out.values.len() / BLOCK) as u32;
-                    let idx = *out.map.entry(bkey).or_insert(next);
-                    if idx == next {
-                        out.values.resize(out.values.len() + BLOCK, 0.0);
-                    }
-                    last_block = (bkey, idx);
-                    idx
-                };
-                out.values[idx as usize * BLOCK + Self::offset(i, j, k)] = v;
-            }
+            });
             out.boxes[si] = bbox;
+            let Some((lo, hi)) = bbox else { continue };
+            // Second pass: the values, in blocks of a dense index over the box.
+            let b_lo = [lo[0] / BX, lo[1] / BY, lo[2] / BZ];
+            let ext = [
+                hi[0] / BX - b_lo[0] + 1,
+                hi[1] / BY - b_lo[1] + 1,
+                hi[2] / BZ - b_lo[2] + 1,
+            ];
+            let off = out.index.len();
+            out.index.resize(
+                off + (ext[0] as usize) * (ext[1] as usize) * (ext[2] as usize),
+                u32::MAX,
+            );
+            out.index_at[si] = (off, b_lo, ext);
+            let (index, values) = (&mut out.index, &mut out.values);
+            step_cells(run, &key, base, nx, ny, |it, i, j, k| {
+                let v = val(it);
+                if v == 0.0 {
+                    return;
+                }
+                let slot = off + Self::local_block(b_lo, ext, i, j, k);
+                let mut idx = index[slot];
+                if idx == u32::MAX {
+                    idx = (values.len() / BLOCK) as u32;
+                    index[slot] = idx;
+                    values.resize(values.len() + BLOCK, 0.0);
+                }
+                values[idx as usize * BLOCK + Self::offset(i, j, k)] = v;
+            });
         }
         out
     }
 
-    fn block_key(&self, step: u32, i: u32, j: u32, k: u32) -> u64 {
-        let rep = step
-            .checked_sub(self.first_step)
-            .and_then(|s| self.rep.get(s as usize).copied())
-            .unwrap_or(step);
-        self.block_key_raw(rep, i, j, k)
+    /// The position of cell `(i, j, k)`'s block in a step's index (the cell inside its box).
+    fn local_block(b_lo: [u32; 3], ext: [u32; 3], i: u32, j: u32, k: u32) -> usize {
+        let (x, y, z) = (i / BX - b_lo[0], j / BY - b_lo[1], k / BZ - b_lo[2]);
+        x as usize + ext[0] as usize * (y as usize + ext[1] as usize * z as usize)
     }
 
-    fn block_key_raw(&self, step: u32, i: u32, j: u32, k: u32) -> u64 {
-        let [bx, by, bz] = self.nb;
-        let b = u64::from(i / BX) + u64::from(bx) * (u64::from(j / BY) + u64::from(by) * u64::from(k / BZ));
-        b + u64::from(step) * u64::from(bx) * u64::from(by) * u64::from(bz)
+    /// Index of the block holding cell `(i, j, k)` at `step` in `values`, if stored.
+    fn block_of(&self, step: u32, i: u32, j: u32, k: u32) -> Option<u32> {
+        let si = step.checked_sub(self.first_step)? as usize;
+        let rs = *self.rep.get(si)? as usize;
+        self.boxes[rs]?;
+        // Checked by block, not by cell: a block cached for one cell serves all of its cells.
+        let (off, b_lo, ext) = self.index_at[rs];
+        let b = [i / BX, j / BY, k / BZ];
+        if (0..3).any(|ax| b[ax] < b_lo[ax] || b[ax] - b_lo[ax] >= ext[ax]) {
+            return None;
+        }
+        let idx = self.index[off + Self::local_block(b_lo, ext, i, j, k)];
+        (idx != u32::MAX).then_some(idx)
     }
 
     fn offset(i: u32, j: u32, k: u32) -> usize {
@@ -205,10 +242,13 @@ impl TileBlocks {
     /// The value of cell `(i, j, k)` at `step` (0 when absent); `cache` holds the last
     /// block looked up (start with [`BlockCache::default`]).
     pub fn get(&self, step: u32, i: u32, j: u32, k: u32, cache: &mut BlockCache) -> f64 {
-        let key = self.block_key(step, i, j, k);
+        let key = (u64::from(step) << 40)
+            | (u64::from(i / BX) << 26)
+            | (u64::from(j / BY) << 12)
+            | u64::from(k / BZ);
         if cache.key != key {
             cache.key = key;
-            cache.idx = self.map.get(&key).copied();
+            cache.idx = self.block_of(step, i, j, k);
         }
         cache
             .idx
@@ -268,6 +308,11 @@ impl RiskField {
             radius: body.radius,
             pr: TileBlocks::of_occupancy(grid, combined),
         }
+    }
+
+    /// The field's `Pr` per tile, in blocks.
+    pub fn blocks(&self) -> &TileBlocks {
+        &self.pr
     }
 
     fn weight(p: f64) -> f64 {
@@ -366,5 +411,51 @@ mod tests {
         occ.set(fp.tiles()[0], 1.0).unwrap();
         let field = RiskField::new(&grid, &body, &occ);
         assert!(field.segment_cost(7, &a, &b, &mut buf).is_infinite());
+    }
+
+    proptest::proptest! {
+        /// Every cell of every step reads back what the occupancy holds, whatever the
+        /// order of the lookups through one shared cache (steps that repeat the step before
+        /// share blocks; blocks straddle the boxes' edges).
+        #[test]
+        fn blocks_read_back_the_occupancy(
+            tiles in proptest::collection::vec((0u32..9, 0u32..10, 0u32..6, 0u32..4, 1u32..=4), 0..80),
+            repeat in 0u32..3,
+            order in proptest::collection::vec(0usize..10_000, 200),
+        ) {
+            let grid = Grid::new(
+                Stage::new([0.0, 0.0, 0.0], [9.0, 10.0, 6.0]).unwrap(),
+                GridSpec::default(),
+            )
+            .unwrap();
+            let mut occ = Occupancy::new();
+            for &(i, j, k, step, q) in &tiles {
+                let cell = grid.cell_key(showguard_shared::grid::Cell { i, j, k }).unwrap();
+                let p = f64::from(q) / 4.0;
+                occ.set(grid.tile_key_of(cell, step), p).unwrap();
+                // The same cell at later steps with the same value: a repeated step.
+                for r in 1..=repeat {
+                    occ.set(grid.tile_key_of(cell, 4 + r), p).unwrap();
+                }
+            }
+            let blocks = TileBlocks::of_occupancy(&grid, &occ);
+            let [nx, ny, nz] = grid.dims();
+            let all: Vec<(u32, u32, u32, u32)> = (0..8)
+                .flat_map(|s| (0..nz).flat_map(move |k| (0..ny).flat_map(move |j| (0..nx).map(move |i| (s, i, j, k)))))
+                .collect();
+            let mut cache = BlockCache::default();
+            let check = |(s, i, j, k): (u32, u32, u32, u32), cache: &mut BlockCache| {
+                let t = grid.tile_key_of(grid.cell_key(showguard_shared::grid::Cell { i, j, k }).unwrap(), s);
+                (blocks.get(s, i, j, k, cache), occ.get(t))
+            };
+            for &(s, i, j, k) in &all {
+                let (got, want) = check((s, i, j, k), &mut cache);
+                proptest::prop_assert_eq!(got, want, "step {} cell ({}, {}, {})", s, i, j, k);
+            }
+            for &x in &order {
+                let (got, want) = check(all[x % all.len()], &mut cache);
+                proptest::prop_assert_eq!(got, want);
+            }
+        }
     }
 }
