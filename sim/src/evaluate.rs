@@ -165,7 +165,7 @@ impl Default for EvalConfig {
 /// What happened in one scenario.
 ///
 /// JSON keys (stable): `strategy`, `drones`, `scheduled_failures`, `detected`,
-/// `secondary_hits`, `hits_undetected`, `hits_on_planned`, `hits_within_reaction`, `cascade_failures`,
+/// `secondary_hits`, `hits_undetected`, `hits_on_planned`, `hits_within_reaction`, `hits_plan_late`, `cascade_failures`,
 /// `active_conflicts`, `down`, `planned_drones`, `parked`, `plan_collision_free`, `plan_valid`, `compute_time_s`, `t_first_onset_s`,
 /// `t_last_down_s`, `t_end_s`, `responses`, `response_ms`, `expected_hits`, `path_m`,
 /// `vacancies`, `refilled`, `hidden`, `recovery_collision_free`, `recovery_s`, `hits`.
@@ -193,6 +193,11 @@ pub struct Outcome {
     /// away).
     #[serde(default)]
     pub hits_within_reaction: usize,
+    /// Of the hits on planned drones, those that came sooner than
+    /// [`EvalConfig::reaction_s`] after the drone's first plan began: the plan came too
+    /// late to move it away.
+    #[serde(default)]
+    pub hits_plan_late: usize,
     /// Active drones knocked out by such contacts.
     pub cascade_failures: usize,
     /// Contacts between two active drones.
@@ -318,6 +323,7 @@ pub fn evaluate<W: Write>(
         hits_undetected: 0,
         hits_on_planned: 0,
         hits_within_reaction: 0,
+        hits_plan_late: 0,
         cascade_failures: 0,
         active_conflicts: 0,
         down: 0,
@@ -354,6 +360,8 @@ pub fn evaluate<W: Write>(
     let mut commanded: std::collections::BTreeMap<DroneId, (showguard_shared::Trajectory, f64)> =
         std::collections::BTreeMap::new();
     let mut hit_probability: std::collections::BTreeMap<DroneId, f64> = std::collections::BTreeMap::new();
+    // When each planned drone's first plan began, s.
+    let mut first_plan_at: std::collections::BTreeMap<DroneId, f64> = std::collections::BTreeMap::new();
     let mut detected: Vec<DroneId> = Vec::new();
     // When each failed drone was detected, s (for the reaction-time count and the log).
     let mut detected_at: std::collections::BTreeMap<DroneId, f64> = std::collections::BTreeMap::new();
@@ -401,6 +409,12 @@ pub fn evaluate<W: Write>(
                 out.hits_undetected += 1;
             } else if commanded.contains_key(&h.b) {
                 out.hits_on_planned += 1;
+                if first_plan_at
+                    .get(&h.b)
+                    .is_some_and(|t| fleet.time() - t < cfg.reaction_s)
+                {
+                    out.hits_plan_late += 1;
+                }
             }
             tracing::debug!(
                 strategy = strategy.name(),
@@ -495,6 +509,9 @@ pub fn evaluate<W: Write>(
                     let flown = commanded.get(&p.drone).map_or(0.0, |(old, before)| {
                         before + path_length(old, old.start_step(), start)
                     });
+                    first_plan_at
+                        .entry(p.drone)
+                        .or_insert(f64::from(start) * show.dt());
                     commanded.insert(p.drone, (p.trajectory.clone(), flown));
                     fleet.set_plan(p.drone, p.trajectory);
                 }

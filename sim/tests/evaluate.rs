@@ -32,8 +32,13 @@ fn drop_onto(offset: f64) -> showguard_sim::evaluate::Outcome {
 }
 
 fn drop_onto_with(offset: f64, strategy: &mut dyn Strategy) -> showguard_sim::evaluate::Outcome {
+    drop_from(2.0, offset, strategy)
+}
+
+/// Drone A hovers `height` m above drone B (offset sideways by `offset`), then drops.
+fn drop_from(height: f64, offset: f64, strategy: &mut dyn Strategy) -> showguard_sim::evaluate::Outcome {
     let stage = Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 100.0]).unwrap();
-    let a = hover("A", Point3::new(0.0, 0.0, 52.0));
+    let a = hover("A", Point3::new(0.0, 0.0, 50.0 + height));
     let b = hover("B", Point3::new(offset, 0.0, 50.0));
     let c = hover("C", Point3::new(20.0, 0.0, 30.0));
     let show = Arc::new(Show::new("scripted", 0.1, stage, vec![a, b, c]).unwrap());
@@ -81,6 +86,42 @@ fn drop_directly_onto_a_drone_below_is_one_hit_and_one_cascade() {
     // Both end on the ground; C keeps flying.
     assert_eq!(o.down, 2);
     assert_eq!(o.active_conflicts, 0);
+}
+
+/// At its first call plans drone B to hover where it is (under the falling drone).
+struct HoldB;
+
+impl Strategy for HoldB {
+    fn name(&self) -> &str {
+        "hold-b"
+    }
+
+    fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
+        let at = incident.show.drones()[1].trajectory.at_clamped(incident.step);
+        let trajectory = Trajectory::new(incident.step, vec![at; 100]).unwrap();
+        Ok(Response {
+            plan: Some(showguard_shared::plan::FormationPlan {
+                plans: vec![showguard_shared::plan::DronePlan {
+                    drone: DroneId(1),
+                    trajectory,
+                }],
+            }),
+            ..Response::default()
+        })
+    }
+}
+
+#[test]
+fn a_hit_sooner_than_the_reaction_time_after_the_first_plan_is_a_plan_too_late() {
+    // 2 m: the hit comes 0.03–0.33 s after the detection, and so after B's plan.
+    let o = drop_from(2.0, 0.0, &mut HoldB);
+    assert_eq!((o.secondary_hits, o.hits_on_planned), (1, 1), "{o:?}");
+    assert_eq!(o.hits_plan_late, 1);
+    // 10 m: the fall takes about 1.3 s, so B's plan had begun about 1 s before the hit.
+    let o = drop_from(10.0, 0.0, &mut HoldB);
+    assert_eq!((o.secondary_hits, o.hits_on_planned), (1, 1), "{o:?}");
+    assert_eq!(o.hits_plan_late, 0);
+    assert_eq!(o.hits_within_reaction, 0);
 }
 
 /// Does nothing, records when it is called, and says its picture is stale as told.

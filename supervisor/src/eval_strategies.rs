@@ -79,7 +79,7 @@ pub struct RunParams {
 }
 
 /// Per strategy, summed over the scenarios. JSON keys (stable): `strategy`, `scenarios`,
-/// `secondary_hits`, `hits_undetected`, `hits_on_planned`, `hits_within_reaction`, `cascades`, `hits_vs_do_nothing`, `expected_hits`, `valid_rate`,
+/// `secondary_hits`, `hits_undetected`, `hits_on_planned`, `hits_within_reaction`, `hits_plan_late`, `cascades`, `hits_vs_do_nothing`, `expected_hits`, `valid_rate`,
 /// `collision_free_rate`, `parked_rate`, `conflicts`, `mean_path_m`, `plan_ms_p50`, `plan_ms_p99`,
 /// `responses`, `vacancies_refilled_rate`, `vacancies_refilled_rate_qualifying`,
 /// `qualifying_scenarios`, `recovery_collision_free_rate`, `recovery_s_p50`,
@@ -101,6 +101,9 @@ pub struct StrategySummary {
     /// (`showguard_sim::evaluate::reaction_time`: out of any strategy's reach unless the
     /// drone hit was already moving away).
     pub hits_within_reaction: usize,
+    /// Of the hits on planned drones, those sooner than the reaction time after the
+    /// drone's first plan began (the plan came too late to move it away).
+    pub hits_plan_late: usize,
     /// Active drones knocked out by secondary hits.
     pub cascades: usize,
     /// Secondary hits over do-nothing's (`None` without a do-nothing run or hits).
@@ -347,6 +350,7 @@ fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {
                 hits_undetected: mine.iter().map(|o| o.hits_undetected).sum(),
                 hits_on_planned: mine.iter().map(|o| o.hits_on_planned).sum(),
                 hits_within_reaction: mine.iter().map(|o| o.hits_within_reaction).sum(),
+                hits_plan_late: mine.iter().map(|o| o.hits_plan_late).sum(),
                 cascades: mine.iter().map(|o| o.cascade_failures).sum(),
                 hits_vs_do_nothing: None,
                 expected_hits: (!expected.is_empty()).then(|| expected.iter().sum()),
@@ -429,13 +433,13 @@ impl Report {
             self.scenarios, self.drones, self.fallen[0], self.fallen[1], self.layouts, self.seed
         );
         s.push_str(
-            "| strategy | secondary hits | vs do-nothing | by undetected drones | on planned drones | within reaction time | cascades | expected hits | valid | parked | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max |\n\
-             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+            "| strategy | secondary hits | vs do-nothing | by undetected drones | on planned drones | within reaction time | plan too late | cascades | expected hits | valid | parked | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for r in &self.strategies {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} |",
                 r.strategy,
                 r.secondary_hits,
                 r.hits_vs_do_nothing
@@ -443,6 +447,7 @@ impl Report {
                 r.hits_undetected,
                 r.hits_on_planned,
                 r.hits_within_reaction,
+                r.hits_plan_late,
                 r.cascades,
                 opt(r.expected_hits, 1),
                 opt(r.valid_rate, 3),
@@ -482,7 +487,7 @@ impl Report {
     /// `results.csv`: one row per scenario and strategy.
     pub fn csv(&self) -> String {
         let mut s = String::from(
-            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,hits_undetected,hits_on_planned,hits_within_reaction,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m,vacancies,refilled,hidden,recovery_collision_free,recovery_s\n",
+            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,hits_undetected,hits_on_planned,hits_within_reaction,hits_plan_late,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m,vacancies,refilled,hidden,recovery_collision_free,recovery_s\n",
         );
         let b = |v: Option<bool>| v.map_or(String::new(), |x| x.to_string());
         for r in &self.rows {
@@ -491,7 +496,7 @@ impl Report {
             let path = (!o.path_m.is_empty()).then(|| o.path_m.iter().sum::<f64>() / o.path_m.len() as f64);
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
                 r.scenario,
                 r.seed,
                 match r.layout {
@@ -505,6 +510,7 @@ impl Report {
                 o.hits_undetected,
                 o.hits_on_planned,
                 o.hits_within_reaction,
+                o.hits_plan_late,
                 o.cascade_failures,
                 o.active_conflicts,
                 o.down,

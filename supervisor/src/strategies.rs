@@ -408,7 +408,34 @@ impl Strategy for PipelineStrategy {
             .copied()
             .filter(|d| !self.occupancy.contains_key(&d.0))
             .collect();
-        new.extend(self.stale_drones(incident));
+        let stale = self.stale_drones(incident);
+        if !stale.is_empty() {
+            // Why each is predicted again: where it is against its rollouts.
+            let frame = incident.telemetry.back();
+            let why: Vec<String> = stale
+                .iter()
+                .filter_map(|d| {
+                    let set = self.rollouts.get(&d.0)?;
+                    let p = frame?.poses.get(d.0 as usize)?.p;
+                    let k = incident.step.saturating_sub(set.start_step) as usize;
+                    let len = set.paths.iter().map(Vec::len).max().unwrap_or(0);
+                    let near = set
+                        .paths
+                        .iter()
+                        .filter_map(|path| path.get(k.min(path.len().saturating_sub(1))))
+                        .map(|q| (q - p).norm())
+                        .fold(f64::INFINITY, f64::min);
+                    Some(format!("#{} z {:.1} step {k}/{len} off {near:.1} m", d.0, p.z))
+                })
+                .collect();
+            tracing::debug!(
+                strategy = self.name,
+                step = incident.step,
+                ?why,
+                "fallen drones off their rollouts"
+            );
+        }
+        new.extend(stale);
         new.sort();
         new.dedup();
         let grid = incident.grid;

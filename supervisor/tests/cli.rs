@@ -332,7 +332,8 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
         let n = |k: &str| r[k].as_u64().unwrap();
         assert!(
             n("hits_undetected") + n("hits_on_planned") <= n("secondary_hits")
-                && n("hits_undetected") + n("hits_within_reaction") <= n("secondary_hits"),
+                && n("hits_undetected") + n("hits_within_reaction") <= n("secondary_hits")
+                && n("hits_plan_late") <= n("hits_on_planned"),
             "the hit split exceeds the hits: {r}"
         );
     }
@@ -377,12 +378,17 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
         }
     }
     let timing_free = |csv: &str| -> Vec<String> {
-        // Drop plan_ms_max (column 18), the only column that depends on the machine.
+        // Drop plan_ms_max, the only column that depends on the machine.
+        let col = csv
+            .lines()
+            .next()
+            .and_then(|h| h.split(',').position(|c| c == "plan_ms_max"))
+            .expect("results.csv has plan_ms_max");
         csv.lines()
             .map(|l| {
                 l.split(',')
                     .enumerate()
-                    .filter(|(i, _)| *i != 18)
+                    .filter(|(i, _)| *i != col)
                     .map(|(_, c)| c)
                     .collect::<Vec<_>>()
                     .join(",")
