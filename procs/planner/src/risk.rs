@@ -45,10 +45,11 @@ const BZ: u32 = 2;
 const BLOCK: usize = (BX * BY * BZ) as usize;
 
 /// Sorted tiles with values, stored block-sparse: per step, dense blocks of 4×4×2 cells
-/// found through a dense index over the blocks of that step's bounding box of cells. A
-/// lookup is an index read and an array read (no hashing); building it reads the sorted
-/// tiles twice (box, then values), without a division per tile, and a step that repeats
-/// the step before (fallen drones at rest) shares its blocks.
+/// found through an index of block rows over that step's bounding box of cells (per row of
+/// blocks along x, the span of its stored blocks). A lookup is a few array reads (no
+/// hashing); building it reads the sorted tiles three times (box, row spans, values),
+/// without a division per tile, and a step that repeats the step before (fallen drones at
+/// rest) shares its blocks.
 #[derive(Debug, Clone)]
 pub struct TileBlocks {
     grid: Grid,
@@ -59,9 +60,12 @@ pub struct TileBlocks {
     rep: Vec<u32>,
     /// Per step from `first_step`: the cells' box, `None` when the step holds nothing.
     boxes: Vec<Option<([u32; 3], [u32; 3])>>,
-    /// Per step from `first_step`: where its block index starts in `index`, its first
-    /// block and its extent in blocks.
-    index_at: Vec<(usize, [u32; 3], [u32; 3])>,
+    /// Per step from `first_step`: where its block rows start in `rows`, its box's first
+    /// block and the box's extent in blocks along y and z.
+    index_at: Vec<(usize, [u32; 3], [u32; 2])>,
+    /// Per step, one row per (y, z) block of its box: the first x block of the row's
+    /// stored span, the span's length and where its entries start in `index`.
+    rows: Vec<(u32, u32, u32)>,
     /// Block indices into `values`; `u32::MAX` where no tile of the block is stored.
     index: Vec<u32>,
 }
@@ -109,6 +113,7 @@ impl TileBlocks {
             rep: Vec::new(),
             boxes: Vec::new(),
             index_at: Vec::new(),
+            rows: Vec::new(),
             index: Vec::new(),
         };
         // Step runs: (step, start, end) of `items`, keys strictly increasing.
@@ -137,7 +142,7 @@ impl TileBlocks {
         let span = (runs[runs.len() - 1].0 - first) as usize + 1;
         out.rep = (0..span as u32).collect();
         out.boxes = vec![None; span];
-        out.index_at = vec![(0, [0; 3], [0; 3]); span];
+        out.index_at = vec![(0, [0; 3], [0; 2]); span];
         let mut prev: Option<(u32, usize, usize)> = None;
         for &(step, a, b) in &runs {
             let si = (step - first) as usize;
@@ -176,26 +181,44 @@ impl TileBlocks {
             });
             out.boxes[si] = bbox;
             let Some((lo, hi)) = bbox else { continue };
-            // Second pass: the values, in blocks of a dense index over the box.
+            // Second pass: each block row's span of x blocks; third pass: the values.
             let b_lo = [lo[0] / BX, lo[1] / BY, lo[2] / BZ];
-            let ext = [
-                hi[0] / BX - b_lo[0] + 1,
-                hi[1] / BY - b_lo[1] + 1,
-                hi[2] / BZ - b_lo[2] + 1,
-            ];
-            let off = out.index.len();
-            out.index.resize(
-                off + (ext[0] as usize) * (ext[1] as usize) * (ext[2] as usize),
-                u32::MAX,
-            );
-            out.index_at[si] = (off, b_lo, ext);
+            let ext = [hi[1] / BY - b_lo[1] + 1, hi[2] / BZ - b_lo[2] + 1];
+            let row_of =
+                |j: u32, k: u32| (j / BY - b_lo[1]) as usize + ext[0] as usize * (k / BZ - b_lo[2]) as usize;
+            let first_row = out.rows.len();
+            out.rows
+                .resize(first_row + ext[0] as usize * ext[1] as usize, (u32::MAX, 0, 0));
+            let rows = &mut out.rows[first_row..];
+            step_cells(run, &key, base, nx, ny, |it, i, j, k| {
+                if val(it) == 0.0 {
+                    return;
+                }
+                let r = &mut rows[row_of(j, k)];
+                let x = i / BX;
+                if r.0 == u32::MAX {
+                    *r = (x, 1, 0);
+                } else {
+                    let end = (r.0 + r.1).max(x + 1);
+                    r.0 = r.0.min(x);
+                    r.1 = end - r.0;
+                }
+            });
+            for r in rows.iter_mut() {
+                if r.0 != u32::MAX {
+                    r.2 = out.index.len() as u32;
+                    out.index.resize(out.index.len() + r.1 as usize, u32::MAX);
+                }
+            }
+            out.index_at[si] = (first_row, b_lo, ext);
             let (index, values) = (&mut out.index, &mut out.values);
             step_cells(run, &key, base, nx, ny, |it, i, j, k| {
                 let v = val(it);
                 if v == 0.0 {
                     return;
                 }
-                let slot = off + Self::local_block(b_lo, ext, i, j, k);
+                let r = rows[row_of(j, k)];
+                let slot = (r.2 + (i / BX - r.0)) as usize;
                 let mut idx = index[slot];
                 if idx == u32::MAX {
                     idx = (values.len() / BLOCK) as u32;
@@ -208,24 +231,23 @@ impl TileBlocks {
         out
     }
 
-    /// The position of cell `(i, j, k)`'s block in a step's index (the cell inside its box).
-    fn local_block(b_lo: [u32; 3], ext: [u32; 3], i: u32, j: u32, k: u32) -> usize {
-        let (x, y, z) = (i / BX - b_lo[0], j / BY - b_lo[1], k / BZ - b_lo[2]);
-        x as usize + ext[0] as usize * (y as usize + ext[1] as usize * z as usize)
-    }
-
     /// Index of the block holding cell `(i, j, k)` at `step` in `values`, if stored.
     fn block_of(&self, step: u32, i: u32, j: u32, k: u32) -> Option<u32> {
         let si = step.checked_sub(self.first_step)? as usize;
         let rs = *self.rep.get(si)? as usize;
         self.boxes[rs]?;
         // Checked by block, not by cell: a block cached for one cell serves all of its cells.
-        let (off, b_lo, ext) = self.index_at[rs];
-        let b = [i / BX, j / BY, k / BZ];
-        if (0..3).any(|ax| b[ax] < b_lo[ax] || b[ax] - b_lo[ax] >= ext[ax]) {
+        let (first_row, b_lo, ext) = self.index_at[rs];
+        let (y, z) = ((j / BY).checked_sub(b_lo[1])?, (k / BZ).checked_sub(b_lo[2])?);
+        if y >= ext[0] || z >= ext[1] {
             return None;
         }
-        let idx = self.index[off + Self::local_block(b_lo, ext, i, j, k)];
+        let (x0, len, off) = self.rows[first_row + y as usize + ext[0] as usize * z as usize];
+        let x = (i / BX).checked_sub(x0)?;
+        if x0 == u32::MAX || x >= len {
+            return None;
+        }
+        let idx = self.index[(off + x) as usize];
         (idx != u32::MAX).then_some(idx)
     }
 
