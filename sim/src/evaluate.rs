@@ -560,8 +560,16 @@ pub fn evaluate<W: Write>(
                     .collect();
             }
             if let Some(rec) = rec {
-                let movers = rec.plan.plans.iter().map(|p| p.drone).collect();
-                let check = with_formation(&rec.plan, &fleet, &commanded, &detected)
+                // Checked until the show ends, for the recovery's drones and every drone an
+                // earlier plan or recovery commanded: a parked drone the recovery leaves
+                // where it is hovers on while the show flies past.
+                let mut movers: std::collections::HashSet<DroneId> =
+                    rec.plan.plans.iter().map(|p| p.drone).collect();
+                movers.extend(commanded.keys().copied().filter(|d| {
+                    matches!(fleet.status()[d.0 as usize], Status::Active)
+                        && detected.binary_search(d).is_err()
+                }));
+                let check = with_formation_until(&rec.plan, &fleet, &commanded, &detected, Some(last_step))
                     .check_collision_free_for(&grid, &cfg.body, &movers);
                 if let Err(c) = &check {
                     // What each drone of the conflict flies: this recovery's plan (to a
@@ -773,6 +781,18 @@ fn with_formation(
     commanded: &std::collections::BTreeMap<DroneId, (showguard_shared::Trajectory, f64)>,
     detected: &[DroneId],
 ) -> FormationPlan {
+    with_formation_until(plan, fleet, commanded, detected, None)
+}
+
+/// [`with_formation`] to step `until` at least (when given), each plan held at its last
+/// point after its end as the fleet holds it.
+fn with_formation_until(
+    plan: &FormationPlan,
+    fleet: &Fleet,
+    commanded: &std::collections::BTreeMap<DroneId, (showguard_shared::Trajectory, f64)>,
+    detected: &[DroneId],
+    until: Option<u32>,
+) -> FormationPlan {
     let Some(from) = plan.plans.iter().map(|p| p.trajectory.start_step()).min() else {
         return plan.clone();
     };
@@ -781,8 +801,20 @@ fn with_formation(
         .iter()
         .map(|p| p.trajectory.end_step())
         .max()
-        .unwrap_or(from);
+        .unwrap_or(from)
+        .max(until.unwrap_or(0));
     let mut all = plan.clone();
+    if until.is_some() {
+        for p in &mut all.plans {
+            let t = &p.trajectory;
+            if t.end_step() < to {
+                let pts = (t.start_step()..=to).map(|s| t.at_clamped(s)).collect();
+                if let Ok(held) = showguard_shared::Trajectory::new(t.start_step(), pts) {
+                    p.trajectory = held;
+                }
+            }
+        }
+    }
     let show = fleet.show();
     for (i, st) in fleet.status().iter().enumerate() {
         let id = DroneId(i as u32);

@@ -124,6 +124,93 @@ fn a_hit_sooner_than_the_reaction_time_after_the_first_plan_is_a_plan_too_late()
     assert_eq!(o.hits_within_reaction, 0);
 }
 
+/// Parks drone B where it is at its call and recovers 2 s later by moving C (hovering) only.
+struct ParkB;
+
+impl Strategy for ParkB {
+    fn name(&self) -> &str {
+        "park-b"
+    }
+
+    fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
+        let at = incident.show.drones()[1].trajectory.at_clamped(incident.step);
+        Ok(Response {
+            plan: Some(showguard_shared::plan::FormationPlan {
+                plans: vec![showguard_shared::plan::DronePlan {
+                    drone: DroneId(1),
+                    trajectory: Trajectory::new(incident.step, vec![at; 10]).unwrap(),
+                }],
+            }),
+            recover_at: Some(incident.step + 20),
+            ..Response::default()
+        })
+    }
+
+    fn recover(
+        &mut self,
+        incident: &Incident<'_>,
+    ) -> Result<Option<showguard_sim::evaluate::Recovery>, StrategyError> {
+        let at = incident.show.drones()[2].trajectory.at_clamped(incident.step);
+        Ok(Some(showguard_sim::evaluate::Recovery {
+            plan: showguard_shared::plan::FormationPlan {
+                plans: vec![showguard_shared::plan::DronePlan {
+                    drone: DroneId(2),
+                    trajectory: Trajectory::new(incident.step, vec![at; 10]).unwrap(),
+                }],
+            },
+            vacancies: vec![DroneId(1)],
+            assignments: vec![],
+            hidden: 1,
+        }))
+    }
+}
+
+/// A drops beside B; D flies along y = `d_y` through x = 3 (where B hovers) 30 s after the
+/// onset, long after the recovery's plan has ended.
+fn park_b_and_fly_past(d_y: f64) -> showguard_sim::evaluate::Outcome {
+    let stage = Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 100.0]).unwrap();
+    let a = hover("A", Point3::new(0.0, 0.0, 52.0));
+    let b = hover("B", Point3::new(3.0, 0.0, 50.0));
+    let c = hover("C", Point3::new(20.0, 0.0, 30.0));
+    // D waits at x = -20 until 40 s, then flies +x at 2 m/s.
+    let pts = (0..600)
+        .map(|s| {
+            let t = f64::from(s) * 0.1;
+            Point3::new(-20.0 + 2.0 * (t - 40.0).max(0.0), d_y, 50.0)
+        })
+        .collect();
+    let d = Drone {
+        trajectory: Trajectory::new(0, pts).unwrap(),
+        ..hover("D", Point3::origin())
+    };
+    let show = Arc::new(Show::new("scripted", 0.1, stage, vec![a, b, c, d]).unwrap());
+    let scenario = Scenario {
+        show,
+        failures: vec![ScheduledFailure {
+            drone: DroneId(0),
+            onset: 10.0,
+            mode: FailureMode::Drop,
+        }],
+        wind: WindParams {
+            mean: [0.0, 0.0],
+            gust_sigma: 0.0,
+            gust_tau: 5.0,
+        },
+        seed: 1,
+    };
+    evaluate::<std::io::Sink>(&scenario, &mut ParkB, &EvalConfig::default(), None).unwrap()
+}
+
+#[test]
+fn a_recovery_is_checked_until_the_show_ends_with_the_drones_it_leaves_parked() {
+    // D's show runs through the spot where B stays parked, 30 s after the recovery.
+    let o = park_b_and_fly_past(0.0);
+    assert_eq!(o.recovery_collision_free, Some(false), "{o:?}");
+    // 10 m to the side it meets nobody.
+    let o = park_b_and_fly_past(10.0);
+    assert_eq!(o.recovery_collision_free, Some(true), "{o:?}");
+}
+
 /// Does nothing, records when it is called, and says its picture is stale as told.
 struct Watcher {
     stale: bool,
