@@ -442,6 +442,23 @@ impl Space {
 mod tests {
     use super::*;
 
+    proptest::proptest! {
+        /// The bitset path and the sorting path give the same set as a plain sort.
+        #[test]
+        fn from_unsorted_is_the_set_of_its_keys(
+            keys in proptest::collection::vec(0u32..5_000, 0..300),
+            far in proptest::option::of(1u32 << 29..u32::MAX),
+        ) {
+            let mut keys = keys;
+            keys.extend(far);
+            let mut want: Vec<u32> = keys.clone();
+            want.sort_unstable();
+            want.dedup();
+            let got: Vec<u32> = Space::from_unsorted(keys).iter().map(|c| c.0).collect();
+            proptest::prop_assert_eq!(got, want);
+        }
+    }
+
     #[test]
     fn bad_probability_is_rejected() {
         let mut o = Occupancy::new();

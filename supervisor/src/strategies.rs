@@ -409,7 +409,7 @@ impl Strategy for PipelineStrategy {
             .filter(|d| !self.occupancy.contains_key(&d.0))
             .collect();
         let stale = self.stale_drones(incident);
-        if !stale.is_empty() {
+        if !stale.is_empty() && tracing::enabled!(tracing::Level::DEBUG) {
             // Why each is predicted again: where it is against its rollouts.
             let frame = incident.telemetry.back();
             let why: Vec<String> = stale
