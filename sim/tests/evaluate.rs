@@ -97,17 +97,23 @@ impl Strategy for HoldB {
     }
 
     fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
-        let at = incident.show.drones()[1].trajectory.at_clamped(incident.step);
-        let trajectory = Trajectory::new(incident.step, vec![at; 100]).unwrap();
         Ok(Response {
-            plan: Some(showguard_shared::plan::FormationPlan {
-                plans: vec![showguard_shared::plan::DronePlan {
-                    drone: DroneId(1),
-                    trajectory,
-                }],
-            }),
+            plan: Some(hover_here(incident, 1, 100)),
             ..Response::default()
         })
+    }
+}
+
+/// A plan of `steps` samples that keeps drone `i` where its show has it at the incident.
+fn hover_here(incident: &Incident<'_>, i: u32, steps: usize) -> showguard_shared::plan::FormationPlan {
+    let at = incident.show.drones()[i as usize]
+        .trajectory
+        .at_clamped(incident.step);
+    showguard_shared::plan::FormationPlan {
+        plans: vec![showguard_shared::plan::DronePlan {
+            drone: DroneId(i),
+            trajectory: Trajectory::new(incident.step, vec![at; steps]).unwrap(),
+        }],
     }
 }
 
@@ -133,14 +139,8 @@ impl Strategy for ParkB {
     }
 
     fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
-        let at = incident.show.drones()[1].trajectory.at_clamped(incident.step);
         Ok(Response {
-            plan: Some(showguard_shared::plan::FormationPlan {
-                plans: vec![showguard_shared::plan::DronePlan {
-                    drone: DroneId(1),
-                    trajectory: Trajectory::new(incident.step, vec![at; 10]).unwrap(),
-                }],
-            }),
+            plan: Some(hover_here(incident, 1, 10)),
             recover_at: Some(incident.step + 20),
             ..Response::default()
         })
@@ -150,14 +150,8 @@ impl Strategy for ParkB {
         &mut self,
         incident: &Incident<'_>,
     ) -> Result<Option<showguard_sim::evaluate::Recovery>, StrategyError> {
-        let at = incident.show.drones()[2].trajectory.at_clamped(incident.step);
         Ok(Some(showguard_sim::evaluate::Recovery {
-            plan: showguard_shared::plan::FormationPlan {
-                plans: vec![showguard_shared::plan::DronePlan {
-                    drone: DroneId(2),
-                    trajectory: Trajectory::new(incident.step, vec![at; 10]).unwrap(),
-                }],
-            },
+            plan: hover_here(incident, 2, 10),
             vacancies: vec![DroneId(1)],
             assignments: vec![],
             hidden: 1,
