@@ -411,13 +411,15 @@ impl Strategy for PipelineStrategy {
         let stale = self.stale_drones(incident);
         if !stale.is_empty() && tracing::enabled!(tracing::Level::DEBUG) {
             // Why each is predicted again: where it is against its rollouts.
+            // At the frame's step, as `stale_drones` decided.
             let frame = incident.telemetry.back();
+            let step = frame.map(|f| showguard_telemetry::measured_step(f, incident.show.dt()));
             let why: Vec<String> = stale
                 .iter()
                 .filter_map(|d| {
                     let set = self.rollouts.get(&d.0)?;
                     let p = frame?.poses.get(d.0 as usize)?.p;
-                    let k = incident.step.saturating_sub(set.start_step) as usize;
+                    let k = step?.saturating_sub(set.start_step) as usize;
                     let len = set.paths.iter().map(Vec::len).max().unwrap_or(0);
                     let near = set
                         .paths
