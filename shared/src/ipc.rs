@@ -152,6 +152,9 @@ pub struct IncidentHeader {
     pub detected_ns: u64,
     /// Why each fallen drone was detected (entry `i` for `fallen[i]`), one of [`reason`].
     pub reasons: [u8; MAX_FALLEN],
+    /// The launch point of each fallen drone (entry `i` for `fallen[i]`), m: where a
+    /// return-to-launch flies, from the show. The predictor reads it.
+    pub homes: [[f32; 3]; MAX_FALLEN],
 }
 
 /// Detection reasons of the fallen drones of an incident ([`IncidentHeader::reasons`]).
@@ -202,7 +205,25 @@ impl Default for IncidentHeader {
             stamp_ns: 0,
             detected_ns: 0,
             reasons: [reason::UNKNOWN; MAX_FALLEN],
+            homes: [[0.0; 3]; MAX_FALLEN],
         }
+    }
+}
+
+impl IncidentHeader {
+    /// Sets entry `i` of the fallen drones: `drone` of `show`, detected for `why` (one of
+    /// [`reason`]), with its launch point from the show (the origin for an id the show does
+    /// not have). Entries past [`MAX_FALLEN`] are ignored.
+    pub fn set_fallen(&mut self, i: usize, show: &crate::Show, drone: crate::DroneId, why: u8) {
+        if i >= MAX_FALLEN {
+            return;
+        }
+        self.fallen[i] = drone.0;
+        self.reasons[i] = why;
+        self.homes[i] = show
+            .drones()
+            .get(drone.0 as usize)
+            .map_or([0.0; 3], |d| d.home().map(|c| c as f32).into());
     }
 }
 

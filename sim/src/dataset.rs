@@ -44,7 +44,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 pub const MAGIC: [u8; 8] = *b"SGDATA\0\0";
 
 /// The format version this build writes and reads (also stored in [`Dataset::version`]).
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 /// Highest mean wind speed drawn for an episode, m/s (the lowest is 0).
 pub const WIND_SPEED_MAX: f64 = 8.0;
@@ -220,6 +220,9 @@ pub struct Episode {
     pub show_seed: u64,
     /// The failing drone's id in its show.
     pub drone: u32,
+    /// Its launch point (the first point of its show trajectory, where a return-to-launch
+    /// flies): the base station knows it from the show.
+    pub home: [f32; 3],
     /// Time step, s.
     pub dt: f32,
     /// Step of the failure's onset.
@@ -608,6 +611,10 @@ fn try_episode(
         id,
         show_seed: base.seed,
         drone: focal.id.0,
+        home: {
+            let h = focal.home();
+            [h.x as f32, h.y as f32, h.z as f32]
+        },
         dt: dt as f32,
         onset_step: onset,
         detection_step: detection,

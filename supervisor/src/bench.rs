@@ -523,8 +523,8 @@ fn simulated_incident(
         window: cfg.pipeline.window_steps as u32,
         ..IncidentHeader::default()
     };
-    for (i, f) in failed.iter().enumerate() {
-        h.fallen[i] = f.0;
+    for (i, &f) in failed.iter().enumerate() {
+        h.set_fallen(i, show, f, showguard_shared::ipc::reason::SIM);
     }
     Ok(Some((h, windows)))
 }

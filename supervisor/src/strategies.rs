@@ -272,8 +272,8 @@ impl PipelineStrategy {
                         t0_step: incident.step,
                         ..IncidentHeader::default()
                     };
-                    for (i, d) in chunk.iter().enumerate() {
-                        h.fallen[i] = d.0;
+                    for (i, &d) in chunk.iter().enumerate() {
+                        h.set_fallen(i, incident.show, d, showguard_shared::ipc::reason::SIM);
                     }
                     let inputs = showguard_predictor::stage::inputs_of(&h, &windows);
                     let spec = RolloutSpec {

@@ -61,6 +61,7 @@ fn incident(drones: usize, fallen: usize, seed: u64) -> Incident {
             let tr = &show.drone(id).unwrap().trajectory;
             FallenInput {
                 drone: id.0,
+                home: tr.points()[0],
                 window: (t0 - 19..=t0)
                     .map(|s| WindowPose {
                         step: s,

@@ -75,6 +75,7 @@ fn incident_at(drones: usize, fallen: usize, seed: u64, later: u32) -> Incident 
                 .collect();
             FallenInput {
                 drone: id.0,
+                home: tr.points()[0],
                 window,
                 neighbours: vec![],
             }

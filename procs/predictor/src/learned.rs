@@ -176,7 +176,7 @@ impl Learned {
                     landed[r] = true;
                 }
                 pts[r].push(q);
-                x[r * F_DEC..(r + 1) * F_DEC].copy_from_slice(&dec_features(&vel, &q));
+                x[r * F_DEC..(r + 1) * F_DEC].copy_from_slice(&dec_features(&vel, &q, &enc[r / n].home));
             }
             if k < k_max {
                 let xt = Tensor::from_slice(&x, (rows, F_DEC), &self.dev)?;
@@ -263,6 +263,7 @@ mod tests {
         ];
         FallenInput {
             drone,
+            home: Point3::new(0.0, 0.0, 0.0),
             window,
             neighbours: nb,
         }
@@ -337,6 +338,7 @@ mod tests {
         assert!(p.predict(&[], &spec(4, 10, 0)).unwrap().is_empty());
         let e = FallenInput {
             drone: 7,
+            home: Point3::origin(),
             window: vec![],
             neighbours: vec![],
         };

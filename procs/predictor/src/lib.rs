@@ -59,6 +59,8 @@ pub struct WindowPose {
 pub struct FallenInput {
     /// The drone's id.
     pub drone: u32,
+    /// Its launch point in the show (where a return-to-launch flies).
+    pub home: Point3<f64>,
     /// Its reported poses, oldest first.
     pub window: Vec<WindowPose>,
     /// Its neighbours' windows (same steps), for models that use them.
@@ -249,6 +251,7 @@ mod tests {
             .collect();
         FallenInput {
             drone,
+            home: Point3::origin(),
             window,
             neighbours: vec![],
         }
@@ -304,6 +307,7 @@ mod tests {
     fn empty_window_is_an_error() {
         let input = FallenInput {
             drone: 9,
+            home: Point3::origin(),
             window: vec![],
             neighbours: vec![],
         };

@@ -31,7 +31,8 @@ pub fn inputs_of(header: &IncidentHeader, items: &[WindowSample]) -> Vec<FallenI
     };
     header.fallen[..n]
         .iter()
-        .map(|&drone| {
+        .zip(&header.homes)
+        .map(|(&drone, home)| {
             let mine: Vec<&WindowSample> = items.iter().filter(|w| w.owner == drone).collect();
             let window = mine
                 .iter()
@@ -51,6 +52,7 @@ pub fn inputs_of(header: &IncidentHeader, items: &[WindowSample]) -> Vec<FallenI
                 .collect();
             FallenInput {
                 drone,
+                home: Point3::from(home.map(f64::from)),
                 window,
                 neighbours,
             }

@@ -214,8 +214,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             ..IncidentHeader::default()
         };
         for (i, f) in fallen.iter().enumerate() {
-            h.fallen[i] = f.0.0;
-            h.reasons[i] = f.1;
+            h.set_fallen(i, &show, f.0, f.1);
         }
         h.stamp_ns = monotonic_ns();
         incident_out.send(&h, &windows)?;

@@ -230,9 +230,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             detected_ns,
                             ..IncidentHeader::default()
                         };
-                        for (i, f) in fallen.iter().enumerate() {
-                            h.fallen[i] = f.0;
-                            h.reasons[i] = reason::SIM;
+                        for (i, &f) in fallen.iter().enumerate() {
+                            h.set_fallen(i, &show, f, reason::SIM);
                         }
                         h.stamp_ns = monotonic_ns();
                         incident_out.send(&h, &windows)?;
