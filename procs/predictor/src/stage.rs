@@ -192,6 +192,43 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use showguard_shared::DroneId;
+    use showguard_shared::ipc::reason;
+    use showguard_shared::showgen::{GenerateParams, generate};
+
+    #[test]
+    fn inputs_carry_each_fallen_drones_launch_point_from_the_show() {
+        let show = generate(&GenerateParams {
+            drones: 12,
+            ..GenerateParams::default()
+        })
+        .unwrap();
+        let mut h = IncidentHeader {
+            n_fallen: 2,
+            ..IncidentHeader::default()
+        };
+        h.set_fallen(0, &show, DroneId(3), reason::MODE);
+        h.set_fallen(1, &show, DroneId(8), reason::SIM);
+        let items: Vec<WindowSample> = [3u32, 8]
+            .iter()
+            .map(|&d| WindowSample {
+                owner: d,
+                drone: d,
+                step: 40,
+                p: [1.0, 2.0, 30.0],
+                ..WindowSample::default()
+            })
+            .collect();
+        let inputs = inputs_of(&h, &items);
+        assert_eq!(inputs.len(), 2);
+        for (input, id) in inputs.iter().zip([3, 8]) {
+            assert_eq!(input.drone, id);
+            let home = show.drones()[id as usize].home();
+            assert!((input.home - home).norm() < 1e-4, "{} vs {home}", input.home);
+        }
+        assert_ne!(inputs[0].home, inputs[1].home);
+        assert_eq!(h.reasons[..2], [reason::MODE, reason::SIM]);
+    }
 
     #[test]
     fn select_loads_the_configured_model_or_falls_back_only_when_allowed() {
