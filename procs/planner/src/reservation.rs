@@ -50,6 +50,24 @@ struct StepIndex {
     /// Bucket → range of `order`.
     buckets: KeyMap<u64, (u32, u32)>,
     sealed: bool,
+    /// Bounding box of every segment of the step (a query outside it meets none).
+    lo: [f64; 3],
+    hi: [f64; 3],
+}
+
+impl StepIndex {
+    fn push(&mut self, seg: Segment) {
+        if self.segs.is_empty() {
+            self.lo = [f64::INFINITY; 3];
+            self.hi = [f64::NEG_INFINITY; 3];
+        }
+        for ax in 0..3 {
+            self.lo[ax] = self.lo[ax].min(seg.a[ax].min(seg.b[ax]));
+            self.hi[ax] = self.hi[ax].max(seg.a[ax].max(seg.b[ax]));
+        }
+        self.segs.push(seg);
+        self.sealed = false;
+    }
 }
 
 /// The reservation table.
@@ -102,7 +120,7 @@ impl Reservations {
 
     fn bucket_of(&self, p: &Point3<f64>) -> [i64; 3] {
         let m = self.grid.stage().min();
-        [0, 1, 2].map(|a| ((p[a] - m[a]) / self.bucket).floor() as i64)
+        [0, 1, 2].map(|a| floor_i64((p[a] - m[a]) / self.bucket))
     }
 
     fn key([i, j, k]: [i64; 3]) -> u64 {
@@ -135,9 +153,7 @@ impl Reservations {
             let Some(a) = traj.at(s) else { continue };
             let b = traj.at(s + 1).unwrap_or(a);
             self.half_max = self.half_max.max(0.5 * (b - a).norm());
-            let idx = self.slot(s);
-            idx.segs.push(Segment { a, b, owner });
-            idx.sealed = false;
+            self.slot(s).push(Segment { a, b, owner });
         }
     }
 
@@ -156,7 +172,7 @@ impl Reservations {
     pub fn seal(&mut self) {
         let m = self.grid.stage().min();
         let bucket = self.bucket;
-        let bucket_of = |p: &Point3<f64>| [0, 1, 2].map(|a| ((p[a] - m[a]) / bucket).floor() as i64);
+        let bucket_of = |p: &Point3<f64>| [0, 1, 2].map(|a| floor_i64((p[a] - m[a]) / bucket));
         for idx in &mut self.steps {
             if idx.sealed {
                 continue;
@@ -222,6 +238,9 @@ impl Reservations {
         let near = 2.0 * self.radius + 3f64.sqrt() * self.grid.spec().cell;
         let lo = a.inf(b) - Vector3::repeat(near);
         let hi = a.sup(b) + Vector3::repeat(near);
+        if (0..3).any(|ax| idx.lo[ax] > hi[ax] || idx.hi[ax] < lo[ax]) {
+            return None;
+        }
         let mut mine: Option<Vec<[u32; 3]>> = None;
         let mut check = |seg: &Segment| -> bool {
             if seg.owner == me {
@@ -287,6 +306,13 @@ impl Reservations {
             self.conflicts(me, s, &a, &b).map(|o| (s, o))
         })
     }
+}
+
+/// `x.floor() as i64` without the libm call (`floor` is not an instruction on baseline
+/// x86-64); saturates like the cast for values beyond `i64`.
+fn floor_i64(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x { i - 1 } else { i }
 }
 
 /// Distance between segments `p0 p1` and `q0 q1` (closest points, clamped; Ericson,

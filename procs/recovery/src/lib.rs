@@ -1116,6 +1116,31 @@ fn merge_one(
     // transits) are asked there. The final check asks every table anyway.
     let start = input.start;
     let stage = input.grid.stage();
+    let slot_tables = &tables[..SLOT_TABLES.min(tables.len())];
+    // From its rendezvous `r` on, every candidate flies the slot itself, so the slot's
+    // conflicts with those tables are the same for every transit: found once here, and a
+    // rendezvous that leaves one of them ahead is not even tried. Near the start the
+    // inherited conflicts are forgiven (`first_new_conflict`), so those rendezvous are
+    // checked candidate by candidate as before.
+    let latest_r = last
+        .saturating_add(DEPARTURE_WAITS.iter().copied().max().unwrap_or(0))
+        .min(slot.end_step())
+        .max(last);
+    let slot_conflicts: Vec<(u32, DroneId)> = (earliest..=window_end.max(latest_r + 1))
+        .filter_map(|s| {
+            let a = slot.at(s)?;
+            let b = slot.at(s + 1).unwrap_or(a);
+            slot_tables
+                .iter()
+                .find_map(|t| t.conflicts(me, s, &a, &b))
+                .map(|o| (s, o))
+        })
+        .collect();
+    let cached = |r: u32| r > start.saturating_add(INHERITED_STEPS);
+    let slot_blocked = |r: u32| -> Option<(u32, DroneId)> {
+        let end = window_end.max(r + 1);
+        slot_conflicts.iter().find(|&&(s, _)| s >= r && s <= end).copied()
+    };
     let conflict = |traj: &Trajectory, r: u32| {
         // The transit's samples must stay in the stage: the Hermite pieces are checked at
         // a few points only, and one that comes down onto a slot near the ground can dip a
@@ -1124,15 +1149,15 @@ fn merge_one(
             return Some((s, me));
         }
         first_new_conflict(tables, me, traj, (start, r.saturating_sub(1)), start).or_else(|| {
-            first_new_conflict(
-                &tables[..SLOT_TABLES.min(tables.len())],
-                me,
-                traj,
-                (r, window_end.max(r + 1)),
-                start,
-            )
+            if cached(r) {
+                slot_blocked(r)
+            } else {
+                first_new_conflict(slot_tables, me, traj, (r, window_end.max(r + 1)), start)
+            }
         })
     };
+    // Whether no candidate with rendezvous `r` can be conflict-free.
+    let hopeless = |r: u32| cached(r) && slot_blocked(r).is_some();
     let try_transit = |r: u32, tr: Transit| -> Result<Option<(u32, Transit, Trajectory)>, RecoveryError> {
         let traj = assemble(me, &tr, input.start, r, slot, dt)?;
         Ok(conflict(&traj, r).is_none().then_some((r, tr, traj)))
@@ -1151,6 +1176,9 @@ fn merge_one(
         Vector3::new(-6.0, 6.0, 0.0),
     ];
     for r in earliest..=last {
+        if hopeless(r) {
+            continue;
+        }
         if let Some(tr) = leg.direct(r, dt, lim, input.grid) {
             let traj = assemble(me, &tr, input.start, r, slot, dt)?;
             match conflict(&traj, r) {
@@ -1187,7 +1215,7 @@ fn merge_one(
             let first = earliest + wait;
             let latest = (last + wait).min(slot.end_step());
             for r in [first, first + (latest.saturating_sub(first)) / 2, latest] {
-                if r > latest {
+                if r > latest || hopeless(r) {
                     continue;
                 }
                 if let Some(tr) = late.direct(r, dt, lim, input.grid)
