@@ -22,22 +22,17 @@ pub struct Encoded {
     pub mask_bias: Vec<f32>,
     /// The last reported position (where the rollouts start).
     pub p0: Point3<f64>,
-    /// The drone's launch point.
-    pub home: Point3<f64>,
 }
 
-/// Decoder features of a stride: its mean velocity `vel`, the position `p` it ends at and
-/// the drone's launch point `home`.
-pub fn dec_features(vel: &Vector3<f64>, p: &Point3<f64>, home: &Point3<f64>) -> [f32; F_DEC] {
-    let to_home = (home - p) / POS_SCALE;
+/// Decoder features of a stride: its mean velocity `vel` and the position `p` it ends at.
+pub fn dec_features(vel: &Vector3<f64>, p: &Point3<f64>) -> [f32; F_DEC] {
     [
         (vel.x / VEL_SCALE) as f32,
         (vel.y / VEL_SCALE) as f32,
         (vel.z / VEL_SCALE) as f32,
         (p.z / ALT_SCALE) as f32,
-        to_home.x as f32,
-        to_home.y as f32,
-        to_home.z as f32,
+        (p.x / POS_SCALE) as f32,
+        (p.y / POS_SCALE) as f32,
     ]
 }
 
@@ -58,7 +53,6 @@ pub fn encode_input(input: &FallenInput, cfg: &ModelConfig, dt: f64) -> Result<E
     let t = cfg.obs_steps;
     let m = cfg.max_neighbours;
     let w = last_n(&input.window, t + 1);
-    let home = input.home;
     let mut obs = Vec::with_capacity(t * F_OBS);
     for i in 1..=t {
         let (a, b) = (&w[i - 1], &w[i]);
@@ -76,9 +70,8 @@ pub fn encode_input(input: &FallenInput, cfg: &ModelConfig, dt: f64) -> Result<E
             (fd.y / VEL_SCALE) as f32,
             (fd.z / VEL_SCALE) as f32,
             (b.p.z / ALT_SCALE) as f32,
-            ((home.x - b.p.x) / POS_SCALE) as f32,
-            ((home.y - b.p.y) / POS_SCALE) as f32,
-            ((home.z - b.p.z) / POS_SCALE) as f32,
+            (b.p.x / POS_SCALE) as f32,
+            (b.p.y / POS_SCALE) as f32,
         ]);
     }
     let focal = &w[1..];
@@ -115,7 +108,6 @@ pub fn encode_input(input: &FallenInput, cfg: &ModelConfig, dt: f64) -> Result<E
         edges,
         mask_bias,
         p0,
-        home,
     })
 }
 
@@ -157,7 +149,6 @@ pub fn episode_input(ep: &Episode) -> FallenInput {
 pub fn episode_targets(
     ep: &Episode,
     p0: &Point3<f64>,
-    home: &Point3<f64>,
     cfg: &ModelConfig,
     dt: f64,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
@@ -183,7 +174,7 @@ pub fn episode_targets(
         ]);
         valid.push(if (k - 1) * s < len { 1.0 } else { 0.0 });
         if k < k_max {
-            dec.extend_from_slice(&dec_features(&vel, &q, home));
+            dec.extend_from_slice(&dec_features(&vel, &q));
         }
         prev = q;
     }
@@ -215,7 +206,7 @@ mod tests {
             .collect();
         FallenInput {
             drone: 1,
-            home: Point3::new(-20.0, 0.0, 0.0),
+            home: Point3::origin(),
             window,
             neighbours: nb,
         }
@@ -232,11 +223,6 @@ mod tests {
         assert!((e.edges[1] - 0.2).abs() < 1e-6);
         // Finite-difference velocity 1 m/s.
         assert!((e.obs[3] - 0.2).abs() < 1e-5, "{}", e.obs[3]);
-        // The newest step's vector to the launch point: (-20, 0, 0) - (1.9, 0, 50), / 100.
-        let last = &e.obs[(cfg.obs_steps - 1) * F_OBS..];
-        assert!((last[7] + 0.219).abs() < 1e-5, "{}", last[7]);
-        assert!(last[8].abs() < 1e-6 && (last[9] + 0.5).abs() < 1e-6, "{last:?}");
-        assert_eq!(e.home, Point3::new(-20.0, 0.0, 0.0));
         let e = encode_input(&input(2), &cfg, 0.1).unwrap();
         assert_eq!(e.mask_bias.iter().filter(|&&b| b == 0.0).count(), 2);
         let short = FallenInput {

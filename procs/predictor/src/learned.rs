@@ -176,7 +176,7 @@ impl Learned {
                     landed[r] = true;
                 }
                 pts[r].push(q);
-                x[r * F_DEC..(r + 1) * F_DEC].copy_from_slice(&dec_features(&vel, &q, &enc[r / n].home));
+                x[r * F_DEC..(r + 1) * F_DEC].copy_from_slice(&dec_features(&vel, &q));
             }
             if k < k_max {
                 let xt = Tensor::from_slice(&x, (rows, F_DEC), &self.dev)?;
@@ -263,7 +263,7 @@ mod tests {
         ];
         FallenInput {
             drone,
-            home: Point3::new(0.0, 0.0, 0.0),
+            home: Point3::origin(),
             window,
             neighbours: nb,
         }
@@ -304,68 +304,6 @@ mod tests {
                 assert!((u - v).norm() < 1e-3, "{u} vs {v}");
             }
         }
-    }
-
-    /// The model reads the launch point: on simulated return-to-launch failures, rollouts
-    /// given the true launch point end nearer the true trajectory than rollouts given the
-    /// launch point mirrored through the drone's position.
-    #[test]
-    fn return_to_launch_rollouts_head_for_the_launch_point() {
-        use crate::features::episode_input;
-        use showguard_sim::dataset::{DatasetParams, generate_dataset};
-        use showguard_sim::scenario::ModeWeights;
-        let params = DatasetParams {
-            episodes: 40,
-            seed: 77,
-            shows: 2,
-            modes: ModeWeights {
-                drop: 0.0,
-                land: 0.0,
-                land_no_gps: 0.0,
-                rtl: 1.0,
-            },
-            ..DatasetParams::default()
-        };
-        let ds = generate_dataset(&params, None).unwrap();
-        let mut p = Learned::builtin().unwrap();
-        let horizon = 150;
-        let (mut err_true, mut err_mirror, mut nearer) = (0.0, 0.0, 0);
-        for ep in &ds.episodes {
-            let input = episode_input(ep);
-            let p0 = input.window.last().unwrap().p;
-            let away = Point3::new(2.0 * p0.x - input.home.x, 2.0 * p0.y - input.home.y, input.home.z);
-            let mirrored = FallenInput {
-                home: away,
-                ..input.clone()
-            };
-            let k = horizon.min(ep.future.len()) - 1;
-            let truth = Point3::from(ep.future[k].map(f64::from));
-            let mean_err = |set: &RolloutSet| -> f64 {
-                set.paths
-                    .iter()
-                    .map(|path| (path[k + 1] - truth).norm())
-                    .sum::<f64>()
-                    / set.paths.len() as f64
-            };
-            let a = mean_err(&p.predict(&[input], &spec(32, horizon, 5)).unwrap()[0]);
-            let b = mean_err(&p.predict(&[mirrored], &spec(32, horizon, 5)).unwrap()[0]);
-            err_true += a;
-            err_mirror += b;
-            nearer += usize::from(a < b);
-        }
-        let n = ds.episodes.len() as f64;
-        let (err_true, err_mirror) = (err_true / n, err_mirror / n);
-        eprintln!(
-            "RTL end error: true launch point {err_true:.2} m, mirrored {err_mirror:.2} m, nearer {nearer}/40"
-        );
-        assert!(
-            err_true < 0.7 * err_mirror,
-            "{err_true:.2} m vs {err_mirror:.2} m"
-        );
-        assert!(
-            nearer >= 28,
-            "nearer with the true launch point in {nearer} of 40"
-        );
     }
 
     #[test]

@@ -59,7 +59,8 @@ pub struct WindowPose {
 pub struct FallenInput {
     /// The drone's id.
     pub drone: u32,
-    /// Its launch point in the show (where a return-to-launch flies).
+    /// Its launch point in the show (where a return-to-launch flies). The shipped
+    /// network does not read it yet (see `procs/predictor/model/README.md`).
     pub home: Point3<f64>,
     /// Its reported poses, oldest first.
     pub window: Vec<WindowPose>,

@@ -12,10 +12,8 @@
 //!
 //! * the **encoder** runs at the telemetry step (0.1 s) over the last
 //!   [`ModelConfig::obs_steps`] reported poses; inputs: reported velocity, finite-difference
-//!   velocity, altitude, the vector to the drone's launch point (where a return-to-launch
-//!   flies; the base station knows it from the show) and the edges' relative
-//!   position/velocity. No absolute horizontal position: the network is the same
-//!   wherever a show's origin lies;
+//!   velocity, altitude, horizontal position (the launch pad, where RTL flies, is below the
+//!   show), and the edges' relative position/velocity;
 //! * the **decoder** runs at [`ModelConfig::stride`] telemetry steps per LSTM step (0.5 s
 //!   by default) and predicts the mean velocity over the next stride, which keeps
 //!   back-propagation through time short (40 steps for 20 s) and rollouts cheap.
@@ -27,7 +25,7 @@
 //! mismatch.
 //!
 //! Inputs are normalised: velocities by [`VEL_SCALE`], altitude by [`ALT_SCALE`],
-//! the vector to the launch point by [`POS_SCALE`], relative positions by [`REL_SCALE`]. The Gaussian
+//! horizontal position by [`POS_SCALE`], relative positions by [`REL_SCALE`]. The Gaussian
 //! is over the normalised stride velocity; its scale is `softplus(·) + sigma_floor`.
 
 use candle_core::{D, DType, Device, Tensor};
@@ -41,16 +39,16 @@ use std::collections::BTreeMap;
 pub const VEL_SCALE: f64 = 5.0;
 /// Altitudes are divided by this, m.
 pub const ALT_SCALE: f64 = 50.0;
-/// The vector to the launch point is divided by this, m.
+/// Horizontal positions are divided by this, m.
 pub const POS_SCALE: f64 = 100.0;
 /// Relative positions of neighbours are divided by this, m.
 pub const REL_SCALE: f64 = 10.0;
 
 /// Encoder features per step: reported velocity (3), finite-difference velocity (3),
-/// altitude, launch point minus position (3).
-pub const F_OBS: usize = 10;
-/// Decoder features per step: stride velocity (3), altitude, launch point minus position (3).
-pub const F_DEC: usize = 7;
+/// altitude, x, y.
+pub const F_OBS: usize = 9;
+/// Decoder features per step: stride velocity (3), altitude, x, y.
+pub const F_DEC: usize = 6;
 /// Spatial-edge features per step: relative position (3), relative velocity (3).
 pub const F_EDGE: usize = 6;
 

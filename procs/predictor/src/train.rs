@@ -172,7 +172,7 @@ fn samples(ds: &Dataset, cfg: &ModelConfig) -> Result<Samples, TrainError> {
         let input = episode_input(ep);
         let e = encode_input(&input, cfg, dt)
             .map_err(|e| TrainError::Invalid(format!("episode {}: {e}", ep.id)))?;
-        let (t, v, d) = episode_targets(ep, &e.p0, &e.home, cfg, dt);
+        let (t, v, d) = episode_targets(ep, &e.p0, cfg, dt);
         s.obs.extend(e.obs);
         s.edges.extend(e.edges);
         s.mask.extend(e.mask_bias);
