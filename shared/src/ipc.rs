@@ -153,7 +153,8 @@ pub struct IncidentHeader {
     /// Why each fallen drone was detected (entry `i` for `fallen[i]`), one of [`reason`].
     pub reasons: [u8; MAX_FALLEN],
     /// The launch point of each fallen drone (entry `i` for `fallen[i]`), m: where a
-    /// return-to-launch flies, from the show. The predictor reads it.
+    /// return-to-launch flies, from the show. The predictor stage passes it on as
+    /// `FallenInput::home`.
     pub homes: [[f32; 3]; MAX_FALLEN],
 }
 

@@ -633,14 +633,14 @@ fn first_conflict(
 ) -> Option<(u32, DroneId)> {
     let from = from.max(traj.start_step());
     let to = to.min(traj.end_step());
-    (from..=to).find_map(|s| {
-        let a = traj.at(s)?;
-        let b = traj.at(s + 1).unwrap_or(a);
-        tables
-            .iter()
-            .find_map(|t| t.conflicts(me, s, &a, &b))
-            .map(|o| (s, o))
-    })
+    (from..=to).find_map(|s| conflict_at(tables, me, traj, s).map(|o| (s, o)))
+}
+
+/// The drone of `tables` that `traj` meets during step `s`, if any.
+fn conflict_at(tables: &[&Reservations], me: DroneId, traj: &Trajectory, s: u32) -> Option<DroneId> {
+    let a = traj.at(s)?;
+    let b = traj.at(s + 1).unwrap_or(a);
+    tables.iter().find_map(|t| t.conflicts(me, s, &a, &b))
 }
 
 /// Plans the recovery of `input` with `params`.
@@ -1127,14 +1127,7 @@ fn merge_one(
         .min(slot.end_step())
         .max(last);
     let slot_conflicts: Vec<(u32, DroneId)> = (earliest..=window_end.max(latest_r + 1))
-        .filter_map(|s| {
-            let a = slot.at(s)?;
-            let b = slot.at(s + 1).unwrap_or(a);
-            slot_tables
-                .iter()
-                .find_map(|t| t.conflicts(me, s, &a, &b))
-                .map(|o| (s, o))
-        })
+        .filter_map(|s| conflict_at(slot_tables, me, slot, s).map(|o| (s, o)))
         .collect();
     let cached = |r: u32| r > start.saturating_add(INHERITED_STEPS);
     let slot_blocked = |r: u32| -> Option<(u32, DroneId)> {
