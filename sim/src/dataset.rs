@@ -611,10 +611,7 @@ fn try_episode(
         id,
         show_seed: base.seed,
         drone: focal.id.0,
-        home: {
-            let h = focal.home();
-            [h.x as f32, h.y as f32, h.z as f32]
-        },
+        home: focal.home().map(|c| c as f32).into(),
         dt: dt as f32,
         onset_step: onset,
         detection_step: detection,
