@@ -1321,24 +1321,29 @@ fn choose_idles(
     for &c in &parked {
         let h = &input.hidden[c];
         // Hover, land straight down, climb to the ceiling, back off to the stage's rear
-        // edge (at its height or down at the floor), or to a side edge.
-        let mut options = vec![h.idle.clone()];
+        // edge (at its height or down at the floor), or to a side edge; when none is
+        // clear, the rest spots of a lattice over the stage, nearest first.
         let rear = (hi.y - margin).max(h.p.y);
-        for to in [
+        let fixed = [
             Point3::new(h.p.x, h.p.y, (lo.z + margin).min(h.p.z)),
             Point3::new(h.p.x, h.p.y, (hi.z - margin).max(h.p.z)),
             Point3::new(h.p.x, rear, h.p.z),
             Point3::new(h.p.x, rear, (lo.z + margin).min(h.p.z)),
             Point3::new((lo.x + margin).min(h.p.x), h.p.y, h.p.z),
             Point3::new((hi.x - margin).max(h.p.x), h.p.y, h.p.z),
-        ] {
-            let m = showguard_planner::straight_move(h.id, h.p, to, start, end, dt, &input.limits)
-                .map_err(|e| RecoveryError::Setup(e.to_string()))?;
-            options.push(m);
-        }
+        ];
+        let spacing = input.limits.parking_spacing.max(2.0 * body.radius) * REST_LATTICE_SPACINGS;
+        // (The lattice is built only when the fixed moves are spent.)
+        let lattice = std::iter::once(()).flat_map(|()| rest_spots(&h.p, &lo, &hi, margin, spacing));
+        let targets = fixed.into_iter().chain(lattice.take(MAX_REST_SPOTS));
+        let options = std::iter::once(Ok(h.idle.clone())).chain(targets.map(|to| {
+            showguard_planner::straight_move(h.id, h.p, to, start, end, dt, &input.limits)
+                .map_err(|e| RecoveryError::Setup(e.to_string()))
+        }));
         let mut first_hit = None;
         let mut pick = None;
         for option in options {
+            let option = option?;
             // A conflict of a pair already in conflict at the start step, while the two
             // separate, is inherited (see `RecoveryPlan::inherited`).
             let mut from = start;
@@ -1393,6 +1398,43 @@ fn choose_idles(
         decided.insert(h.id);
     }
     Ok((idles, unresolved))
+}
+
+/// Rest spots tried for an idle parked drone once its fixed moves all meet someone, at
+/// most this many.
+const MAX_REST_SPOTS: usize = 160;
+
+/// The rest-spot lattice's spacing in parking spacings (coarser than the parking
+/// spacing: nearby spots see the same traffic).
+const REST_LATTICE_SPACINGS: f64 = 2.0;
+
+/// The points of a lattice of spacing `spacing` over the stage `lo..hi` (kept `margin`
+/// inside it), nearest to `p` first; the floor layer (at `lo.z + margin`) is on the
+/// lattice whatever the spacing.
+fn rest_spots(
+    p: &Point3<f64>,
+    lo: &Point3<f64>,
+    hi: &Point3<f64>,
+    margin: f64,
+    spacing: f64,
+) -> Vec<Point3<f64>> {
+    let axis = |a: f64, b: f64| -> Vec<f64> {
+        let (a, b) = (a + margin, b - margin);
+        if b < a || spacing <= 0.0 {
+            return Vec::new();
+        }
+        let n = ((b - a) / spacing).floor() as usize;
+        (0..=n).map(|i| a + i as f64 * spacing).collect()
+    };
+    let (xs, ys, zs) = (axis(lo.x, hi.x), axis(lo.y, hi.y), axis(lo.z, hi.z));
+    let mut spots = Vec::with_capacity(xs.len() * ys.len() * zs.len());
+    for &z in &zs {
+        for &x in &xs {
+            spots.extend(ys.iter().map(|&y| Point3::new(x, y, z)));
+        }
+    }
+    spots.sort_by(|a, b| (a - p).norm_squared().total_cmp(&(b - p).norm_squared()));
+    spots
 }
 
 /// Checks the recovery formation over the transit window: every assigned plan and every
@@ -1873,6 +1915,70 @@ mod tests {
                         (p - q).norm() > 2.0 * Body::default().radius,
                         "meets its slot at step {s}"
                     );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_parked_drone_boxed_in_on_every_fixed_move_finds_a_rest_spot() {
+        let (show, grid) = sixty();
+        let start = (show.n_steps() / 2) as u32;
+        let (lo, hi) = (grid.stage().min(), grid.stage().max());
+        let p = Point3::new(
+            0.5 * (lo.x + hi.x),
+            lo.y + 0.35 * (hi.y - lo.y),
+            0.5 * (lo.z + hi.z),
+        );
+        let me = DroneId(0);
+        let mut input = RecoveryInput::from_incident(
+            &show,
+            &grid,
+            Body::default(),
+            MotionLimits::default(),
+            start,
+            start,
+            &[],
+            &[(me, p)],
+        )
+        .unwrap();
+        // Only the blockers fly: every fixed move of `choose_idles` meets one.
+        input.keep_flying.clear();
+        let n = (show.n_steps() as u32 - start) as usize;
+        let block = |k: u32, at: Point3<f64>, from: u32| DronePlan {
+            drone: DroneId(10_000 + k),
+            trajectory: Trajectory::new(from, vec![at; n]).unwrap(),
+        };
+        let margin = Body::default().radius + 0.5;
+        let fixed = [
+            Point3::new(p.x, p.y, lo.z + margin),
+            Point3::new(p.x, p.y, hi.z - margin),
+            Point3::new(p.x, hi.y - margin, p.z),
+            Point3::new(p.x, hi.y - margin, lo.z + margin),
+            Point3::new(lo.x + margin, p.y, p.z),
+            Point3::new(hi.x - margin, p.y, p.z),
+        ];
+        // Hovering is met later (someone flies to its spot), each straight move 3 m out.
+        input.keep_flying.push(block(0, p, start + 100));
+        for (k, to) in fixed.iter().enumerate() {
+            input
+                .keep_flying
+                .push(block(k as u32 + 1, p + 3.0 * (to - p).normalize(), start));
+        }
+        let c = input.hidden.iter().position(|h| h.id == me).unwrap();
+        let slot = &show.drone(me).unwrap().trajectory;
+        let (idles, unresolved) = choose_idles(&input, &[slot]).unwrap();
+        assert!(unresolved[c].is_none(), "no rest spot: {:?}", unresolved[c]);
+        let rest = *idles[c].points().last().unwrap();
+        assert!(
+            fixed.iter().all(|f| (f - rest).norm() > 1.0),
+            "a fixed move got through"
+        );
+        let contact = 2.0 * Body::default().radius;
+        for b in input.keep_flying.iter().map(|b| &b.trajectory).chain([slot]) {
+            for s in start..=b.end_step() {
+                if let (Some(a), Some(q)) = (idles[c].at(s), b.at(s)) {
+                    assert!((a - q).norm() > contact, "meets a blocker at step {s}");
                 }
             }
         }
