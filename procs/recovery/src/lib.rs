@@ -1239,7 +1239,8 @@ fn slot_owner(r: usize) -> DroneId {
 /// The idle plan of every hidden drone: its own, except for a parked drone whose
 /// hovering would meet a show trajectory (of the drones that keep flying, the idle spares
 /// or any vacant slot, its own included) before the show ends; it moves out of the way
-/// instead (straight down, up, to the rear or a side edge: the first clear one). Returns
+/// instead (straight down, up, to the rear or a side edge, then the rest spots of a stage
+/// lattice nearest first: the first clear one, see [`rest_spots`]). Returns
 /// the plans and the first conflict no choice avoids.
 #[allow(clippy::type_complexity)]
 fn choose_idles(
