@@ -107,8 +107,12 @@ pub struct HiddenDrone {
     pub p: Point3<f64>,
     /// Velocity at the plan's start step, m/s.
     pub v: Vector3<f64>,
-    /// For a parked drone, its own show slot (a vacancy); `None` for a spare.
+    /// For a parked drone, its own show slot (a vacancy); `None` for a spare (a parked
+    /// spare included: its show trajectory is no slot).
     pub own_slot: Option<DroneId>,
+    /// Parked by the planner (a show drone or a spare): it hovers at its parking point
+    /// when it gets no slot, which nothing in the show keeps clear of.
+    pub parked: bool,
     /// What it flies when it gets no slot, from the plan's start on (a spare: its show
     /// trajectory; a parked drone: hovering at its parking point).
     pub idle: Trajectory,
@@ -224,6 +228,7 @@ impl<'a> RecoveryInput<'a> {
                     p: d.trajectory.at_clamped(start),
                     v: d.trajectory.velocity(start.saturating_sub(1), dt),
                     own_slot: None,
+                    parked: false,
                     idle: rest,
                 });
             } else {
@@ -242,6 +247,7 @@ impl<'a> RecoveryInput<'a> {
                 p,
                 v: Vector3::zeros(),
                 own_slot: show.drone(id).filter(|d| !d.hidden).map(|d| d.id),
+                parked: true,
                 idle,
             });
         }
@@ -1250,7 +1256,7 @@ fn choose_idles(
     let mut idles: Vec<Trajectory> = input.hidden.iter().map(|h| h.idle.clone()).collect();
     let mut unresolved = vec![None; input.hidden.len()];
     let parked: Vec<usize> = (0..input.hidden.len())
-        .filter(|&c| input.hidden[c].own_slot.is_some())
+        .filter(|&c| input.hidden[c].parked)
         .collect();
     if parked.is_empty() {
         return Ok((idles, unresolved));
@@ -1268,13 +1274,7 @@ fn choose_idles(
         .keep_flying
         .iter()
         .map(|p| (p.drone, &p.trajectory))
-        .chain(
-            input
-                .hidden
-                .iter()
-                .filter(|h| h.own_slot.is_none())
-                .map(|h| (h.id, &h.idle)),
-        )
+        .chain(input.hidden.iter().filter(|h| !h.parked).map(|h| (h.id, &h.idle)))
         .chain(
             (0..input.vacancies.len())
                 .zip(slots)
@@ -1561,7 +1561,7 @@ fn verify(
         if assigned.contains(&c) {
             continue;
         }
-        let flies_show = h.own_slot.is_none() && idles[c] == h.idle;
+        let flies_show = !h.parked && idles[c] == h.idle;
         let show_from = if flies_show { start } else { window_end + 1 };
         if let Some((step, other)) = check(h.id, &idles[c], show_from, false) {
             return Err((
@@ -1981,6 +1981,56 @@ mod tests {
                 if let (Some(a), Some(q)) = (idles[c].at(s), b.at(s)) {
                     assert!((a - q).norm() > contact, "meets a blocker at step {s}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn a_parked_spare_does_not_hover_where_the_show_flies_later() {
+        let (show, grid) = sixty();
+        let start = (show.n_steps() / 2) as u32;
+        let (lo, hi) = (grid.stage().min(), grid.stage().max());
+        let p = Point3::new(
+            0.5 * (lo.x + hi.x),
+            lo.y + 0.35 * (hi.y - lo.y),
+            0.5 * (lo.z + hi.z),
+        );
+        let spare = show
+            .drones()
+            .iter()
+            .find(|d| d.hidden)
+            .expect("precondition: a spare")
+            .id;
+        let mut input = RecoveryInput::from_incident(
+            &show,
+            &grid,
+            Body::default(),
+            MotionLimits::default(),
+            start,
+            start,
+            &[],
+            &[(spare, p)],
+        )
+        .unwrap();
+        // A show drone flies through its parking point later.
+        input.keep_flying.clear();
+        let n = (show.n_steps() as u32 - start) as usize;
+        let later = Trajectory::new(start + 100, vec![p; n]).unwrap();
+        input.keep_flying.push(DronePlan {
+            drone: DroneId(10_000),
+            trajectory: later.clone(),
+        });
+        let c = input.hidden.iter().position(|h| h.id == spare).unwrap();
+        assert!(input.hidden[c].parked && input.hidden[c].own_slot.is_none());
+        let (idles, unresolved) = choose_idles(&input, &[]).unwrap();
+        assert!(unresolved[c].is_none(), "no way out: {:?}", unresolved[c]);
+        assert!(idles[c] != input.hidden[c].idle, "it hovers where the show flies");
+        for s in later.start_step()..=later.end_step() {
+            if let (Some(a), Some(q)) = (idles[c].at(s), later.at(s)) {
+                assert!(
+                    (a - q).norm() > 2.0 * Body::default().radius,
+                    "meets it at step {s}"
+                );
             }
         }
     }
