@@ -1921,9 +1921,14 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_parked_drone_boxed_in_on_every_fixed_move_finds_a_rest_spot() {
-        let (show, grid) = sixty();
+    /// Drone `me` of [`sixty`] parked mid-stage at the middle step, and nobody else flying
+    /// (the tests add their own blockers, see [`hovering`]): the start, the parking point
+    /// and the input.
+    fn parked_alone<'a>(
+        show: &'a Show,
+        grid: &'a Grid,
+        me: DroneId,
+    ) -> (u32, Point3<f64>, RecoveryInput<'a>) {
         let start = (show.n_steps() / 2) as u32;
         let (lo, hi) = (grid.stage().min(), grid.stage().max());
         let p = Point3::new(
@@ -1931,10 +1936,9 @@ mod tests {
             lo.y + 0.35 * (hi.y - lo.y),
             0.5 * (lo.z + hi.z),
         );
-        let me = DroneId(0);
         let mut input = RecoveryInput::from_incident(
-            &show,
-            &grid,
+            show,
+            grid,
             Body::default(),
             MotionLimits::default(),
             start,
@@ -1943,13 +1947,27 @@ mod tests {
             &[(me, p)],
         )
         .unwrap();
-        // Only the blockers fly: every fixed move of `choose_idles` meets one.
         input.keep_flying.clear();
-        let n = (show.n_steps() as u32 - start) as usize;
-        let block = |k: u32, at: Point3<f64>, from: u32| DronePlan {
+        (start, p, input)
+    }
+
+    /// Blocker `k`: hovering at `at` from step `from` to the end of `show`.
+    fn hovering(show: &Show, k: u32, at: Point3<f64>, from: u32) -> DronePlan {
+        let n = (show.n_steps() as u32).saturating_sub(from).max(1) as usize;
+        DronePlan {
             drone: DroneId(10_000 + k),
             trajectory: Trajectory::new(from, vec![at; n]).unwrap(),
-        };
+        }
+    }
+
+    #[test]
+    fn a_parked_drone_boxed_in_on_every_fixed_move_finds_a_rest_spot() {
+        let (show, grid) = sixty();
+        let me = DroneId(0);
+        let (start, p, mut input) = parked_alone(&show, &grid, me);
+        let (lo, hi) = (grid.stage().min(), grid.stage().max());
+        // Only the blockers fly: every fixed move of `choose_idles` meets one.
+        let block = |k: u32, at: Point3<f64>, from: u32| hovering(&show, k, at, from);
         let margin = Body::default().radius + 0.5;
         let fixed = [
             Point3::new(p.x, p.y, lo.z + margin),
@@ -1988,38 +2006,17 @@ mod tests {
     #[test]
     fn a_parked_spare_does_not_hover_where_the_show_flies_later() {
         let (show, grid) = sixty();
-        let start = (show.n_steps() / 2) as u32;
-        let (lo, hi) = (grid.stage().min(), grid.stage().max());
-        let p = Point3::new(
-            0.5 * (lo.x + hi.x),
-            lo.y + 0.35 * (hi.y - lo.y),
-            0.5 * (lo.z + hi.z),
-        );
         let spare = show
             .drones()
             .iter()
             .find(|d| d.hidden)
             .expect("precondition: a spare")
             .id;
-        let mut input = RecoveryInput::from_incident(
-            &show,
-            &grid,
-            Body::default(),
-            MotionLimits::default(),
-            start,
-            start,
-            &[],
-            &[(spare, p)],
-        )
-        .unwrap();
+        let (start, p, mut input) = parked_alone(&show, &grid, spare);
         // A show drone flies through its parking point later.
-        input.keep_flying.clear();
-        let n = (show.n_steps() as u32 - start) as usize;
-        let later = Trajectory::new(start + 100, vec![p; n]).unwrap();
-        input.keep_flying.push(DronePlan {
-            drone: DroneId(10_000),
-            trajectory: later.clone(),
-        });
+        let later = hovering(&show, 0, p, start + 100);
+        input.keep_flying.push(later.clone());
+        let later = later.trajectory;
         let c = input.hidden.iter().position(|h| h.id == spare).unwrap();
         assert!(input.hidden[c].parked && input.hidden[c].own_slot.is_none());
         let (idles, unresolved) = choose_idles(&input, &[]).unwrap();
