@@ -1674,6 +1674,17 @@ mod tests {
 
     /// Mid-show, drones 3 and 10 of [`sixty`] fallen: the step and the input.
     fn two_fallen<'a>(show: &'a Show, grid: &'a Grid) -> (u32, RecoveryInput<'a>) {
+        mid_show(show, grid, &[DroneId(3), DroneId(10)], &[])
+    }
+
+    /// The input at the middle step of `show` (default body and limits), `fallen` down and
+    /// `parked` parked: the step and the input.
+    fn mid_show<'a>(
+        show: &'a Show,
+        grid: &'a Grid,
+        fallen: &[DroneId],
+        parked: &[(DroneId, Point3<f64>)],
+    ) -> (u32, RecoveryInput<'a>) {
         let start = (show.n_steps() / 2) as u32;
         let input = RecoveryInput::from_incident(
             show,
@@ -1682,8 +1693,8 @@ mod tests {
             MotionLimits::default(),
             start,
             start,
-            &[DroneId(3), DroneId(10)],
-            &[],
+            fallen,
+            parked,
         )
         .unwrap();
         (start, input)
@@ -1929,24 +1940,13 @@ mod tests {
         grid: &'a Grid,
         me: DroneId,
     ) -> (u32, Point3<f64>, RecoveryInput<'a>) {
-        let start = (show.n_steps() / 2) as u32;
         let (lo, hi) = (grid.stage().min(), grid.stage().max());
         let p = Point3::new(
             0.5 * (lo.x + hi.x),
             lo.y + 0.35 * (hi.y - lo.y),
             0.5 * (lo.z + hi.z),
         );
-        let mut input = RecoveryInput::from_incident(
-            show,
-            grid,
-            Body::default(),
-            MotionLimits::default(),
-            start,
-            start,
-            &[],
-            &[(me, p)],
-        )
-        .unwrap();
+        let (start, mut input) = mid_show(show, grid, &[], &[(me, p)]);
         input.keep_flying.clear();
         (start, p, input)
     }
