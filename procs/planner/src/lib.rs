@@ -24,7 +24,7 @@ pub mod rrt_dag;
 pub mod stage;
 pub mod straight_line;
 
-use nalgebra::Point3;
+use nalgebra::{Point3, Vector3};
 use showguard_fusion::{Fusion, ParkingSpace};
 use showguard_shared::Trajectory;
 use showguard_shared::footprint::{Body, capsule_cells_ijk, sphere_cells};
@@ -188,6 +188,10 @@ pub struct PlanOutcome {
     /// them (at rest from the deadline on): still parked at `t_end`, at the risk of that
     /// spot. Not in `plan`, not unplaced.
     pub kept: Vec<DroneId>,
+    /// Movers parked at a rest spot outside the parking space because their DAG reached
+    /// no parking vertex (its least-risk rest vertex, or braking to rest in place): in
+    /// `plan`, parked at `t_end`, at that spot's risk.
+    pub outside_parking: Vec<DroneId>,
     /// Collision check of the whole formation (movers and the drones that keep flying).
     pub collision: Result<(), showguard_shared::plan::PlanConflict>,
     /// `Psafe` of each planned drone's path.
@@ -316,4 +320,118 @@ pub fn straight_move(
         .map(|s| a + d * sigma(f64::from(s - start) * dt))
         .collect();
     Trajectory::new(start, pts).map_err(|source| PlanError::Trajectory { drone, source })
+}
+
+/// A drone at `p` with velocity `v` at step `t0` brakes at the acceleration limit; with
+/// `land_z` it then descends straight down to that height (trapezoidal speed profile
+/// within the vertical limits). The trajectory lasts until `until` (at least until it
+/// is at rest). The hover and land baselines brake this way, and the RRT-DAG planner
+/// when a mover finds no parking path.
+pub fn brake_trajectory(
+    p: Point3<f64>,
+    v: Vector3<f64>,
+    t0: u32,
+    until: u32,
+    dt: f64,
+    lim: &MotionLimits,
+    land_z: Option<f64>,
+) -> Result<Trajectory, showguard_shared::trajectory::TrajectoryError> {
+    let a = lim.max_accel.max(1e-6);
+    let speed = v.norm();
+    let tau = speed / a;
+    let dir = if speed > 1e-9 { v / speed } else { Vector3::zeros() };
+    let braked = |t: f64| {
+        let t = t.min(tau);
+        p + v * t - dir * (0.5 * a * t * t)
+    };
+    let stop = braked(tau);
+    // Vertical descent after the stop: accelerate to the vertical limit, cruise, brake.
+    let descent = land_z.map(|z| (stop.z - z).max(0.0));
+    let vmax = lim.max_speed_z.max(1e-6);
+    let down = |s: f64, d: f64| -> f64 {
+        // Distance covered s seconds into a trapezoidal descent of length d.
+        let ta = vmax / a;
+        let (ta, vpk) = if a * ta * ta > d {
+            ((d / a).sqrt(), (d * a).sqrt())
+        } else {
+            (ta, vmax)
+        };
+        let cruise = (d - a * ta * ta) / vpk;
+        if s <= ta {
+            0.5 * a * s * s
+        } else if s <= ta + cruise {
+            0.5 * a * ta * ta + vpk * (s - ta)
+        } else {
+            let r = (2.0 * ta + cruise - s).max(0.0);
+            d - 0.5 * a * r * r
+        }
+    };
+    let descent_time = descent.map_or(0.0, |d| {
+        if d <= 0.0 {
+            0.0
+        } else {
+            let ta = (vmax / a).min((d / a).sqrt());
+            let vpk = (a * ta).min(vmax);
+            2.0 * ta + (d - a * ta * ta).max(0.0) / vpk
+        }
+    });
+    let total = tau + descent_time;
+    let last = until.max(t0 + (total / dt).ceil() as u32 + 1);
+    let pts = (t0..=last)
+        .map(|s| {
+            let t = f64::from(s - t0) * dt;
+            let mut q = braked(t);
+            if let Some(d) = descent
+                && t > tau
+            {
+                q.z = stop.z - down(t - tau, d).min(d);
+            }
+            q
+        })
+        .collect();
+    Trajectory::new(t0, pts)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn braking_stays_within_the_limits_and_comes_to_rest() {
+        let lim = MotionLimits::default();
+        let dt = 0.1;
+        let v = Vector3::new(6.0, -3.0, 1.5);
+        let t = brake_trajectory(Point3::new(0.0, 0.0, 50.0), v, 100, 120, dt, &lim, None).unwrap();
+        let pts = t.points();
+        let vel: Vec<Vector3<f64>> = pts.windows(2).map(|w| (w[1] - w[0]) / dt).collect();
+        assert!((vel[0] - v).norm() < lim.max_accel * dt + 1e-9);
+        for w in vel.windows(2) {
+            assert!(((w[1] - w[0]) / dt).norm() <= lim.max_accel + 1e-6);
+        }
+        assert!(vel.last().unwrap().norm() < 1e-9, "at rest at the end");
+        assert!(t.end_step() >= 120);
+    }
+
+    #[test]
+    fn landing_descends_to_the_ground_within_the_vertical_limit() {
+        let lim = MotionLimits::default();
+        let dt = 0.1;
+        let t = brake_trajectory(
+            Point3::new(0.0, 0.0, 40.0),
+            Vector3::new(2.0, 0.0, 0.0),
+            0,
+            10,
+            dt,
+            &lim,
+            Some(0.3),
+        )
+        .unwrap();
+        let last = *t.points().last().unwrap();
+        assert!((last.z - 0.3).abs() < 1e-6, "landed at {}", last.z);
+        for w in t.points().windows(2) {
+            assert!(((w[1].z - w[0].z) / dt).abs() <= lim.max_speed_z + 1e-6);
+        }
+        // 39.7 m at ≤ 2 m/s takes at least 19.85 s.
+        assert!(f64::from(t.end_step()) * dt >= 19.85);
+    }
 }

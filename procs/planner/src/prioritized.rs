@@ -17,11 +17,17 @@
 //! batch is accepted, and the others are planned again first in the next batch against the
 //! grown table. A batch always accepts its first planned drone, so the merge ends, and
 //! the work stays close to one DAG per drone. A drone whose DAG reaches no parking vertex is re-planned with a
-//! doubled vertex budget and moved to the front of the order, at most `max_attempts` times;
-//! then it keeps flying its trajectory as commanded, joins the table, and any plan
-//! accepted earlier that meets that trajectory is planned again. A drone an earlier plan
-//! parked stays parked where it is ([`PlanOutcome::kept`]: the plan stays valid, at that
-//! spot's risk); any other is reported unplaced (the plan is not valid).
+//! doubled vertex budget and moved to the front of the order, at most `max_attempts` times.
+//! On its last attempt, if no vertex can park in the parking space, it parks at the DAG's
+//! rest vertex anywhere whose path and hover until the deadline cost least (free of the
+//! table until the hold limit, keeping the spacing, no certain tile). Failing that, a drone
+//! an earlier plan parked stays parked where it is ([`PlanOutcome::kept`]: the plan stays
+//! valid, at that spot's risk), and any other brakes to rest where it is when the braking
+//! path and the spot are free of the table and of certain tiles ([`Scene::brake_in_place`]).
+//! Both fallbacks are listed in [`PlanOutcome::outside_parking`] (parked at that spot's
+//! risk, which their `Psafe` carries). A drone left without any keeps flying its trajectory
+//! as commanded, joins the table, any plan accepted earlier that meets that trajectory is
+//! planned again, and it is reported unplaced (the plan is not valid).
 //!
 //! The deadline is `t_end`, but never fewer actions after `t0` than a drone at the speed
 //! limit needs to brake to rest and park ([`RrtDagPlanner::min_actions`]); a refresh just
@@ -59,6 +65,10 @@ pub struct RrtDagPlanner {
     /// How long after the deadline a parking spot must stay clear of the drones that keep
     /// flying, s.
     pub hold_margin_s: f64,
+    /// A mover whose DAG reaches no parking vertex on its last attempt parks at the DAG's
+    /// least-risk rest spot outside the parking space, or else brakes to rest where it is
+    /// ([`Scene::brake_in_place`]), when that spot is free, instead of flying on.
+    pub rest_fallback: bool,
 }
 
 impl Default for RrtDagPlanner {
@@ -71,6 +81,7 @@ impl Default for RrtDagPlanner {
             batch: 2,
             alpha: 1.0,
             hold_margin_s: 5.0,
+            rest_fallback: true,
         }
     }
 }
@@ -227,6 +238,19 @@ impl RrtDagPlanner {
         // parked where an earlier plan put them (`kept`, removed from `unplaced` at the end).
         let mut unplaced = Vec::new();
         let mut kept = Vec::new();
+        // Movers parked at a rest spot outside the parking space (the fallbacks).
+        let mut outside_parking = Vec::new();
+        let template = Scene {
+            grid,
+            body,
+            risk: &risk,
+            parking,
+            limits: &self.limits,
+            reserved: &[],
+            t0: fusion.t0,
+            park_by,
+            hold_until,
+        };
         let batch = self.batch.max(1);
         // Time in the parallel DAG rounds, and their number (for the debug log).
         let (mut t_round, mut rounds) = (std::time::Duration::ZERO, 0usize);
@@ -243,15 +267,8 @@ impl RrtDagPlanner {
             starts.seal();
             let tables = [&base, &fixed, &starts];
             let scene = Scene {
-                grid,
-                body,
-                risk: &risk,
-                parking,
-                limits: &self.limits,
                 reserved: &tables,
-                t0: fusion.t0,
-                park_by,
-                hold_until,
+                ..template
             };
             let take = batch.min(pending.len());
             let c1 = std::time::Instant::now();
@@ -280,6 +297,37 @@ impl RrtDagPlanner {
                             .and_then(|d| hovers(&d.trajectory, park_by, hold_until))
                             .is_some_and(|at| grid.stage().contains(&at));
                         let reason = movers.iter().find(|(m, _)| *m == id).map(|(_, r)| *r);
+                        // Not parked yet: it brakes to rest where it is, if that is free.
+                        let brake = (!parked && self.rest_fallback)
+                            .then(|| show.drone(id))
+                            .flatten()
+                            .and_then(|d| {
+                                let tables = [&base, &fixed, &starts];
+                                let scene = Scene {
+                                    reserved: &tables,
+                                    ..template
+                                };
+                                scene.brake_in_place(
+                                    id,
+                                    d.trajectory.at_clamped(fusion.t0),
+                                    d.trajectory.velocity(fusion.t0, dt),
+                                )
+                            });
+                        if let Some(p) = brake {
+                            tracing::warn!(
+                                drone = %id,
+                                ?reason,
+                                attempts = attempt + 1,
+                                psafe = p.psafe(),
+                                "no parking path found: {why}; it brakes to rest where it is"
+                            );
+                            fixed.reserve(id, &p.trajectory, fusion.t0, park_by);
+                            fixed.park(id, p.goal);
+                            fixed.seal();
+                            accepted.push(p);
+                            outside_parking.push(id);
+                            continue;
+                        }
                         let speed = show
                             .drone(id)
                             .map(|d| d.trajectory.velocity(fusion.t0, dt).norm());
@@ -316,6 +364,7 @@ impl RrtDagPlanner {
                                         .is_none()
                                 });
                             accepted = keep;
+                            outside_parking.retain(|d| !back.iter().any(|p| p.drone == *d));
                             again.extend(back.iter().map(|p| (p.drone, 0)));
                             fixed = base.empty_like();
                             for p in &accepted {
@@ -339,6 +388,16 @@ impl RrtDagPlanner {
                             fixed.reserve(id, &p.trajectory, fusion.t0, park_by);
                             fixed.park(id, p.goal);
                             fixed.seal();
+                            if !p.in_parking {
+                                tracing::warn!(
+                                    drone = %id,
+                                    attempts = attempt + 1,
+                                    psafe = p.psafe(),
+                                    at = ?[p.goal.x, p.goal.y, p.goal.z].map(|c| (c * 10.0).round() / 10.0),
+                                    "no parking vertex reached: it parks at its least-risk rest spot"
+                                );
+                                outside_parking.push(id);
+                            }
                             accepted.push(p);
                         }
                     }
@@ -379,6 +438,7 @@ impl RrtDagPlanner {
             movers,
             unplaced,
             kept,
+            outside_parking,
             collision,
             psafe,
             score,
@@ -413,6 +473,7 @@ impl RrtDagPlanner {
                     &self.dag,
                     budget,
                     attempt > 0,
+                    self.rest_fallback && attempt + 1 >= self.max_attempts,
                     drone_seed(seed, id, attempt),
                 )
             });

@@ -115,6 +115,9 @@ pub struct DronePath {
     pub goal: Point3<f64>,
     /// Step at which it comes to rest there.
     pub parked_at: u32,
+    /// Whether the spot is in the parking space; `false` for a fallback rest spot
+    /// outside it, whose hover risk until the deadline is in `cost`.
+    pub in_parking: bool,
     /// Vertices the DAG grew.
     pub vertices: usize,
     /// Edges the DAG kept.
@@ -235,6 +238,60 @@ impl Scene<'_> {
             && (step..=self.hold_until.max(self.park_by)).all(|s| !self.conflicts(me, s, p, p))
     }
 
+    /// The fallback of a mover whose DAG reached no parking vertex: it brakes at the
+    /// acceleration limit from its state at `t0` (`p0`, `v0`) and holds still where it comes
+    /// to rest ([`crate::brake_trajectory`]). Accepted only if that spot keeps the parking
+    /// spacing and the drone can hover there until `hold_until`, and the braking path stays
+    /// in the stage, meets no reserved body and enters no tile with `Pr = 1`; the spot need
+    /// not be in the parking space (the plan carries its risk, `C` of the path's tiles).
+    pub fn brake_in_place(&self, drone: DroneId, p0: Point3<f64>, v0: Vector3<f64>) -> Option<DronePath> {
+        let dt = self.grid.spec().dt;
+        let trajectory =
+            crate::brake_trajectory(p0, v0, self.t0, self.park_by, dt, self.limits, None).ok()?;
+        let pts = trajectory.points();
+        let goal = *pts.last()?;
+        let mut buf = Vec::new();
+        let cost = self.edge_weight(drone, self.t0, pts, &mut buf)?
+            + self.rest_cost(drone, &goal, trajectory.end_step())?;
+        if cost >= CERTAIN_TILE {
+            return None;
+        }
+        let rest = pts
+            .iter()
+            .rposition(|p| (p - goal).norm() > 1e-9)
+            .map_or(0, |i| i + 1);
+        Some(DronePath {
+            drone,
+            cost,
+            goal,
+            parked_at: self.t0 + rest as u32,
+            in_parking: false,
+            trajectory,
+            vertices: 0,
+            edges: 0,
+        })
+    }
+
+    /// `C` of hovering at `p` from `step` to the deadline (both included), for a rest spot
+    /// outside the parking space: `None` unless a drone at rest there keeps the parking
+    /// spacing and meets no reserved body until `hold_until`, and no hovered tile is
+    /// certain.
+    fn rest_cost(&self, me: DroneId, p: &Point3<f64>, step: u32) -> Option<f64> {
+        let free = self
+            .reserved
+            .iter()
+            .all(|r| r.spacing_ok(p, self.limits.parking_spacing))
+            && (step..=self.hold_until.max(self.park_by)).all(|s| !self.conflicts(me, s, p, p));
+        if !free {
+            return None;
+        }
+        let mut buf = Vec::new();
+        let c: f64 = (step..=self.park_by.max(step))
+            .map(|s| self.risk.segment_cost(s, p, p, &mut buf))
+            .sum();
+        (c < CERTAIN_TILE).then_some(c)
+    }
+
     /// Parking cells near `start` (cell centres, nearest first), at most `n`.
     fn parking_candidates(&self, start: &Point3<f64>, n: usize, reach: f64) -> Vec<Point3<f64>> {
         let g = self.grid;
@@ -283,6 +340,23 @@ struct Dag {
     by_layer: Vec<Vec<usize>>,
     edges: usize,
     buf: Vec<showguard_shared::grid::CellKey>,
+    /// Every vertex by its exact state `(layer, p, v)`: an action that reaches a state
+    /// already in the DAG adds an edge to it, not a copy (a drone boxed in, whose growth
+    /// keeps coming to rest on the same spot, would spend its budget on copies).
+    states: std::collections::HashMap<[u64; 7], usize>,
+}
+
+/// The exact state of a vertex, for [`Dag::states`].
+fn state_key(layer: u32, p: &Point3<f64>, v: &Vector3<f64>) -> [u64; 7] {
+    [
+        u64::from(layer),
+        p.x.to_bits(),
+        p.y.to_bits(),
+        p.z.to_bits(),
+        v.x.to_bits(),
+        v.y.to_bits(),
+        v.z.to_bits(),
+    ]
 }
 
 /// What growing one drone's DAG needs.
@@ -305,6 +379,17 @@ impl Dag {
             return None;
         }
         let step = g.scene.t0 + (layer - 1) * g.m;
+        let key = state_key(layer, &q, &qv);
+        if let Some(&id) = self.states.get(&key) {
+            // A state already grown: one more edge into it, if this one is new.
+            if !self.vs[id].preds.iter().any(|&(f, _)| f == from) {
+                let pts = edge_points(&self.vs[from], &self.vs[id], g.m, g.dt);
+                let w = g.scene.edge_weight(g.drone, step, &pts, &mut self.buf)?;
+                self.vs[id].preds.push((from, w));
+                self.edges += 1;
+            }
+            return Some(id);
+        }
         let cand = Vertex {
             p: q,
             v: qv,
@@ -315,6 +400,7 @@ impl Dag {
         let w = g.scene.edge_weight(g.drone, step, &pts, &mut self.buf)?;
         let id = self.vs.len();
         self.vs.push(cand);
+        self.states.insert(key, id);
         self.vs[id].preds.push((from, w));
         self.edges += 1;
         // Extra DAG edges from the nearest other vertices of the layer before.
@@ -413,8 +499,10 @@ pub enum Unreached {
 }
 
 /// Grows the DAG for `drone` from its show state (`p0`, `v0`) at `scene.t0` and returns
-/// its safest parking path, or `None` when no parking vertex was reached; `escape` adds
-/// the escape chains (for a re-plan).
+/// its safest parking path, or why no parking vertex was reached; `escape` adds the escape
+/// chains (for a re-plan). With `rest_anywhere` (a last attempt), when no vertex can park
+/// in the parking space, the path ends at the vertex at rest anywhere whose path and hover
+/// until the deadline cost least ([`DronePath::in_parking`] false).
 #[allow(clippy::too_many_arguments)]
 pub fn plan_drone(
     scene: &Scene<'_>,
@@ -424,6 +512,7 @@ pub fn plan_drone(
     params: &RrtDagParams,
     budget: usize,
     escape: bool,
+    rest_anywhere: bool,
     seed: u64,
 ) -> Result<DronePath, Unreached> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -434,7 +523,8 @@ pub fn plan_drone(
     let layers = (scene.park_by.saturating_sub(scene.t0) / m).max(1);
     let step_of = |layer: u32| scene.t0 + layer * m;
     let goals = scene.parking_candidates(&p0, params.parking_candidates, params.search_radius);
-    if goals.is_empty() {
+    // No parking cell in reach: only a last attempt grows the DAG (for a rest spot).
+    if goals.is_empty() && !rest_anywhere {
         return Err(Unreached::NoParkingCell);
     }
     let mut dag = Dag {
@@ -448,6 +538,7 @@ pub fn plan_drone(
         by_layer: vec![Vec::new(); layers as usize + 1],
         edges: 0,
         buf: Vec::new(),
+        states: std::collections::HashMap::from([(state_key(0, &p0, &v0), 0)]),
     };
     dag.by_layer[0].push(0);
     let ctx = Grow {
@@ -516,7 +607,7 @@ pub fn plan_drone(
     while dag.vs.len() < budget && attempts < budget * 8 {
         attempts += 1;
         // Sample.
-        let goal_sample = rng.random::<f64>() < params.goal_bias;
+        let goal_sample = !goals.is_empty() && rng.random::<f64>() < params.goal_bias;
         let x = if goal_sample {
             goals[rng.random_range(0..goals.len())]
         } else {
@@ -584,18 +675,29 @@ pub fn plan_drone(
         }
     }
     // Best parking vertex: least cost, then earliest.
-    let mut best: Option<usize> = None;
     let mut order: Vec<usize> = (0..vs.len())
         .filter(|&i| cost[i].is_finite() && vs[i].v.norm() < 1e-9 && step_of(vs[i].layer) < scene.park_by)
         .collect();
     order.sort_by(|&a, &b| cost[a].total_cmp(&cost[b]).then(vs[a].layer.cmp(&vs[b].layer)));
-    for i in order {
-        if scene.can_hover(drone, &vs[i].p, step_of(vs[i].layer)) {
-            best = Some(i);
-            break;
+    let mut best = order
+        .iter()
+        .find(|&&i| scene.can_hover(drone, &vs[i].p, step_of(vs[i].layer)))
+        .map(|&i| (i, cost[i], true));
+    if best.is_none() && rest_anywhere {
+        // The least-risk rest spot: path and hover together (the order is by path cost,
+        // so the scan stops once a path alone costs more than the best found).
+        for &i in &order {
+            if best.is_some_and(|(_, c, _)| cost[i] >= c) {
+                break;
+            }
+            if let Some(h) = scene.rest_cost(drone, &vs[i].p, step_of(vs[i].layer))
+                && best.is_none_or(|(_, c, _)| cost[i] + h < c)
+            {
+                best = Some((i, cost[i] + h, false));
+            }
         }
     }
-    let Some(goal) = best else {
+    let Some((goal, goal_cost, in_parking)) = best else {
         if vs.len() == 1 {
             return Err(Unreached::Stuck);
         }
@@ -625,9 +727,10 @@ pub fn plan_drone(
     Ok(DronePath {
         drone,
         trajectory,
-        cost: cost[goal],
+        cost: goal_cost,
         goal: g,
         parked_at,
+        in_parking,
         vertices: vs.len(),
         edges,
     })
@@ -700,6 +803,7 @@ mod tests {
             &RrtDagParams::default(),
             250,
             true,
+            false,
             seed,
         )
         .ok()?;
@@ -729,5 +833,64 @@ mod tests {
         assert!(feasible(&p0, &v0, &p1, &v1, 0.5, &lim));
         let back = Vector3::new(-2.0, 0.0, 0.0);
         assert!(!feasible(&p0, &v0, &p0, &back, 0.5, &lim));
+    }
+
+    #[test]
+    fn a_last_attempt_rests_outside_a_parking_space_with_no_cell_left() {
+        // Every cell blocked for parking, nobody else around, no risk: a mover finds no
+        // parking cell; only a last attempt (`rest_anywhere`) grows its DAG and rests at
+        // a spot outside the parking space, at rest by the deadline, at zero cost.
+        use showguard_shared::grid::{GridSpec, Stage};
+        use showguard_shared::occupancy::{Occupancy, Space};
+        let grid = Grid::new(
+            Stage::new([0.0; 3], [40.0, 20.0, 20.0]).unwrap(),
+            GridSpec::default(),
+        )
+        .unwrap();
+        let body = Body::default();
+        let lim = MotionLimits::default();
+        let [nx, ny, nz] = grid.dims();
+        let parking = ParkingSpace::new(0, nz - 1, Space::from_unsorted((0..nx * ny * nz).collect()));
+        let base = Reservations::for_plans(&grid, &body);
+        let risk = RiskField::new(&grid, &body, &Occupancy::new());
+        let tables = [&base];
+        let scene = Scene {
+            grid: &grid,
+            body: &body,
+            risk: &risk,
+            parking: &parking,
+            limits: &lim,
+            reserved: &tables,
+            t0: 0,
+            park_by: 60,
+            hold_until: 80,
+        };
+        let (p0, v0) = (Point3::new(10.0, 10.0, 10.0), Vector3::new(3.0, 0.0, 0.0));
+        let plan = |rest| {
+            plan_drone(
+                &scene,
+                DroneId(0),
+                p0,
+                v0,
+                &RrtDagParams::default(),
+                250,
+                false,
+                rest,
+                7,
+            )
+        };
+        assert_eq!(plan(false), Err(Unreached::NoParkingCell));
+        let path = plan(true).unwrap();
+        assert!(!path.in_parking);
+        assert_eq!(path.cost, 0.0);
+        let t = &path.trajectory;
+        assert_eq!(t.end_step(), 60);
+        assert!(path.parked_at < 60);
+        assert!((t.at_clamped(path.parked_at) - path.goal).norm() < 1e-9);
+        assert!((t.at_clamped(60) - path.goal).norm() < 1e-9);
+        assert!(grid.stage().contains(&path.goal));
+        // It leaves with the show's velocity.
+        let v = (t.at_clamped(1) - t.at_clamped(0)) / grid.spec().dt;
+        assert!((v - v0).norm() < lim.max_accel * grid.spec().dt * 1.5);
     }
 }

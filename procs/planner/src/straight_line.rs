@@ -131,6 +131,7 @@ impl StraightLine {
             movers,
             unplaced,
             kept: Vec::new(),
+            outside_parking: Vec::new(),
             collision,
             psafe,
             score,

@@ -466,6 +466,8 @@ fn a_parked_drone_that_finds_no_new_plan_stays_parked() {
     let mut tiny = planner();
     tiny.dag.vertex_budget = 1;
     tiny.max_attempts = 1;
+    // Without the rest-spot fallbacks (tested below), which would place both.
+    tiny.rest_fallback = false;
     let out = tiny
         .plan(&show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, 3)
         .unwrap();
@@ -482,4 +484,79 @@ fn a_parked_drone_that_finds_no_new_plan_stays_parked() {
         out.movers.len()
     );
     assert!(!out.unplaced.is_empty());
+}
+
+#[test]
+fn a_mover_without_a_parking_vertex_rests_outside_the_parking_space_where_that_is_free() {
+    // A DAG too small to reach any parking cell: a mover whose rest spot (its start, when
+    // at rest, or where it brakes to rest) and the way there are free of everyone and of
+    // certain tiles parks there at that spot's risk; without the fallback the same drone
+    // flies its show, unplaced.
+    let mut tiny = planner();
+    tiny.dag.vertex_budget = 1;
+    tiny.max_attempts = 1;
+    let mut off = tiny;
+    off.rest_fallback = false;
+    let mut braked = 0;
+    for seed in 1..=3 {
+        let inc = incident(150, 6, seed);
+        let (t0, dt) = (inc.fusion.t0, inc.grid.spec().dt);
+        let out = tiny
+            .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, seed)
+            .unwrap();
+        let without = off
+            .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, seed)
+            .unwrap();
+        assert!(without.outside_parking.is_empty());
+        full_check(&inc, &out).unwrap();
+        assert!(out.collision.is_ok(), "{:?}", out.collision);
+        let risk = RiskField::new(&inc.grid, &inc.body, &inc.fusion.combined);
+        for d in &out.outside_parking {
+            assert!(
+                without.unplaced.contains(d),
+                "seed {seed}: {d} needed no fallback"
+            );
+            assert!(!out.unplaced.contains(d));
+            let plan = out
+                .plan
+                .plans
+                .iter()
+                .find(|p| p.drone == *d)
+                .expect("a braked drone has a plan");
+            let t = &plan.trajectory;
+            let pts = t.points();
+            assert!(t.end_step() >= inc.fusion.t_end, "held until the deadline");
+            assert!(
+                (pts[pts.len() - 1] - pts[pts.len() - 2]).norm() < 1e-9,
+                "at rest at the end"
+            );
+            // It brakes from the show's motion within the acceleration limit.
+            let show = &inc.show.drone(*d).unwrap().trajectory;
+            let v0 = (t.at(t0 + 1).unwrap() - t.at(t0).unwrap()) / dt;
+            assert!((v0 - show.velocity(t0, dt)).norm() <= tiny.limits.max_accel * dt + 1e-6);
+            let vel: Vec<Vector3<f64>> = pts.windows(2).map(|w| (w[1] - w[0]) / dt).collect();
+            for w in vel.windows(2) {
+                assert!(((w[1] - w[0]) / dt).norm() <= tiny.limits.max_accel + 1e-6);
+            }
+            // No certain tile on the way, and its reported Psafe is that of its tiles.
+            let c = risk.trajectory_cost(t, t0);
+            assert!(
+                c < showguard_planner::rrt_dag::CERTAIN_TILE,
+                "seed {seed}: {d} enters a Pr = 1 tile"
+            );
+            let (_, psafe) = out.psafe.iter().find(|(x, _)| x == d).unwrap();
+            assert!(
+                (psafe - (-c).exp()).abs() < 1e-6 * psafe.max(1e-12),
+                "{psafe} vs {}",
+                (-c).exp()
+            );
+        }
+        assert_eq!(
+            out.unplaced.len() + out.outside_parking.len(),
+            without.unplaced.len() + without.outside_parking.len(),
+            "seed {seed}: the fallback only places drones the DAG could not"
+        );
+        braked += out.outside_parking.len();
+    }
+    assert!(braked > 0, "no mover rested outside the parking space");
 }
