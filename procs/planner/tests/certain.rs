@@ -1,6 +1,6 @@
 //! Property tests of the planner on incidents with certain tiles: a plan never enters a
-//! tile with `Pr = 1` when the mover can avoid it, every mover parks in the parking space,
-//! and `Psafe = e^(−C*)` of each path.
+//! tile with `Pr = 1` when the mover can avoid it, every mover parks in the parking space
+//! (or is reported resting outside it), and `Psafe = e^(−C*)` of each path.
 #![allow(clippy::unwrap_used)]
 
 use nalgebra::Vector3;
@@ -198,7 +198,17 @@ fn avoids_certain_tiles(show_seed: u64, fallen: usize, q: f64, plan_seed: u64) -
             hit.map(|&t| g.tile(t))
         );
         let last = p.trajectory.at(p.trajectory.end_step()).unwrap();
-        assert_or!(parks_at(&inc.grid, &inc.body, &inc.fusion.parking, &last));
+        assert_or!(
+            parks_at(&inc.grid, &inc.body, &inc.fusion.parking, &last)
+                != out.outside_parking.contains(&p.drone),
+            "drone {} parks {} the parking space but is reported otherwise",
+            p.drone,
+            if out.outside_parking.contains(&p.drone) {
+                "in"
+            } else {
+                "outside"
+            }
+        );
         let reported = out.psafe.iter().find(|(d, _)| *d == p.drone).unwrap().1;
         let direct = inc.fusion.combined.psafe(fp.tiles().iter().copied());
         assert_or!(reported > 0.0);

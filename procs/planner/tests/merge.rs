@@ -211,7 +211,7 @@ fn rrt_dag_plans_are_valid_collision_free_and_parked() {
             let t = &p.trajectory;
             assert_eq!(t.start_step(), inc.fusion.t0);
             assert!(t.end_step() >= inc.fusion.t_end);
-            // Parked: at rest in the parking space at the end.
+            // Parked: at rest at the end, in the parking space unless reported outside it.
             let last = t.at(t.end_step()).unwrap();
             let before = t.at(t.end_step() - 1).unwrap();
             assert!(
@@ -219,7 +219,10 @@ fn rrt_dag_plans_are_valid_collision_free_and_parked() {
                 "drone {} still moving at the end",
                 p.drone
             );
-            assert!(parks_at(&inc.grid, &inc.body, &inc.fusion.parking, &last));
+            assert_eq!(
+                parks_at(&inc.grid, &inc.body, &inc.fusion.parking, &last),
+                !out.outside_parking.contains(&p.drone)
+            );
             // Psafe = e^(−C*), checked against the occupancy's own product over the tiles.
             let fp = Footprint::of_trajectory(&inc.grid, &inc.body, t).unwrap();
             let direct = inc.fusion.combined.psafe(fp.tiles().iter().copied());
@@ -375,7 +378,8 @@ proptest::proptest! {
     #![proptest_config(proptest::prelude::ProptestConfig { cases: 6, ..Default::default() })]
 
     /// Random incidents (show, time, cluster size, planner seed): the merged plan passes the
-    /// independent formation check, every mover is parked in the parking space, and no
+    /// independent formation check, every mover is parked (in the parking space unless
+    /// reported outside it, [`PlanOutcome::outside_parking`]), and no
     /// planned path is less safe than `e^(−C*)` says.
     #[test]
     fn merge_is_collision_free_for_random_incidents(
@@ -392,7 +396,10 @@ proptest::proptest! {
         proptest::prop_assert!(out.valid(), "unplaced {:?}", out.unplaced);
         for p in &out.plan.plans {
             let last = p.trajectory.at(p.trajectory.end_step()).unwrap();
-            proptest::prop_assert!(parks_at(&inc.grid, &inc.body, &inc.fusion.parking, &last));
+            proptest::prop_assert_eq!(
+                parks_at(&inc.grid, &inc.body, &inc.fusion.parking, &last),
+                !out.outside_parking.contains(&p.drone)
+            );
             let fp = Footprint::of_trajectory(&inc.grid, &inc.body, &p.trajectory).unwrap();
             let direct = inc.fusion.combined.psafe(fp.tiles().iter().copied());
             let reported = out.psafe.iter().find(|(d, _)| *d == p.drone).unwrap().1;
