@@ -314,18 +314,14 @@ impl RrtDagPlanner {
                                 )
                             });
                         if let Some(p) = brake {
-                            tracing::warn!(
-                                drone = %id,
-                                ?reason,
-                                attempts = attempt + 1,
-                                psafe = p.psafe(),
-                                "no parking path found: {why}; it brakes to rest where it is"
+                            accept(
+                                p,
+                                &mut fixed,
+                                &mut accepted,
+                                &mut outside_parking,
+                                fusion.t0,
+                                park_by,
                             );
-                            fixed.reserve(id, &p.trajectory, fusion.t0, park_by);
-                            fixed.park(id, p.goal);
-                            fixed.seal();
-                            accepted.push(p);
-                            outside_parking.push(id);
                             continue;
                         }
                         let speed = show
@@ -385,20 +381,14 @@ impl RrtDagPlanner {
                         if clash {
                             again.push((id, attempt));
                         } else {
-                            fixed.reserve(id, &p.trajectory, fusion.t0, park_by);
-                            fixed.park(id, p.goal);
-                            fixed.seal();
-                            if !p.in_parking {
-                                tracing::warn!(
-                                    drone = %id,
-                                    attempts = attempt + 1,
-                                    psafe = p.psafe(),
-                                    at = ?[p.goal.x, p.goal.y, p.goal.z].map(|c| (c * 10.0).round() / 10.0),
-                                    "no parking vertex reached: it parks at its least-risk rest spot"
-                                );
-                                outside_parking.push(id);
-                            }
-                            accepted.push(p);
+                            accept(
+                                p,
+                                &mut fixed,
+                                &mut accepted,
+                                &mut outside_parking,
+                                fusion.t0,
+                                park_by,
+                            );
                         }
                     }
                 }
@@ -503,6 +493,33 @@ impl RrtDagPlanner {
         }
         Ok(results)
     }
+}
+
+/// Fixes `p` in the merge: its path until `park_by` and its parking spot join the table of
+/// fixed plans; a rest spot outside the parking space (a fallback) is logged and listed in
+/// `outside`.
+fn accept(
+    p: DronePath,
+    fixed: &mut Reservations,
+    accepted: &mut Vec<DronePath>,
+    outside: &mut Vec<DroneId>,
+    t0: u32,
+    park_by: u32,
+) {
+    fixed.reserve(p.drone, &p.trajectory, t0, park_by);
+    fixed.park(p.drone, p.goal);
+    fixed.seal();
+    if !p.in_parking {
+        tracing::warn!(
+            drone = %p.drone,
+            psafe = p.psafe(),
+            braked_in_place = p.vertices == 0,
+            at = ?[p.goal.x, p.goal.y, p.goal.z].map(|c| (c * 10.0).round() / 10.0),
+            "no parking vertex reached: it rests outside the parking space"
+        );
+        outside.push(p.drone);
+    }
+    accepted.push(p);
 }
 
 /// Where `traj` hovers over `from..=to` (the same point at every step), if it does.

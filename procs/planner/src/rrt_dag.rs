@@ -230,11 +230,15 @@ impl Scene<'_> {
 
     /// Whether a drone at rest at `p` from `step` may hover there until the deadline.
     fn can_hover(&self, me: DroneId, p: &Point3<f64>, step: u32) -> bool {
-        parks_at(self.grid, self.body, self.parking, p)
-            && self
-                .reserved
-                .iter()
-                .all(|r| r.spacing_ok(p, self.limits.parking_spacing))
+        parks_at(self.grid, self.body, self.parking, p) && self.hover_free(me, p, step)
+    }
+
+    /// Whether a drone at rest at `p` from `step` keeps the parking spacing and meets no
+    /// reserved body until `hold_until`.
+    fn hover_free(&self, me: DroneId, p: &Point3<f64>, step: u32) -> bool {
+        self.reserved
+            .iter()
+            .all(|r| r.spacing_ok(p, self.limits.parking_spacing))
             && (step..=self.hold_until.max(self.park_by)).all(|s| !self.conflicts(me, s, p, p))
     }
 
@@ -277,12 +281,7 @@ impl Scene<'_> {
     /// spacing and meets no reserved body until `hold_until`, and no hovered tile is
     /// certain.
     fn rest_cost(&self, me: DroneId, p: &Point3<f64>, step: u32) -> Option<f64> {
-        let free = self
-            .reserved
-            .iter()
-            .all(|r| r.spacing_ok(p, self.limits.parking_spacing))
-            && (step..=self.hold_until.max(self.park_by)).all(|s| !self.conflicts(me, s, p, p));
-        if !free {
+        if !self.hover_free(me, p, step) {
             return None;
         }
         let mut buf = Vec::new();
