@@ -751,18 +751,44 @@ mod tests {
         assert!((va - v0).norm() < 1e-12 && (vb - v1).norm() < 1e-12);
     }
 
+    /// Runs `f` on a scene from step 0 over `grid` with no risk, the default body and
+    /// limits, `parking` and the one table `base`.
+    fn with_scene<R>(
+        grid: &Grid,
+        parking: &ParkingSpace,
+        base: &Reservations,
+        park_by: u32,
+        hold_until: u32,
+        f: impl FnOnce(&Scene<'_>) -> R,
+    ) -> R {
+        let body = Body::default();
+        let lim = MotionLimits::default();
+        let risk = RiskField::new(grid, &body, &showguard_shared::occupancy::Occupancy::new());
+        let tables = [base];
+        f(&Scene {
+            grid,
+            body: &body,
+            risk: &risk,
+            parking,
+            limits: &lim,
+            reserved: &tables,
+            t0: 0,
+            park_by,
+            hold_until,
+        })
+    }
+
     /// A vertical picture (x–z plane) of drones 2 m apart flying along x at 3.3 m/s, the
     /// one in its middle left out: where that one may stop, the drone behind it flies on.
     fn formation_scene_stops(seed: u64) -> Option<DronePath> {
         use showguard_shared::grid::{GridSpec, Stage};
-        use showguard_shared::occupancy::{Occupancy, Space};
+        use showguard_shared::occupancy::Space;
         let grid = Grid::new(
             Stage::new([0.0; 3], [120.0, 40.0, 60.0]).unwrap(),
             GridSpec::default(),
         )
         .unwrap();
         let body = Body::default();
-        let lim = MotionLimits::default();
         let steps = 300u32;
         let v = Vector3::new(3.3, 0.0, 0.0);
         let p0 = Point3::new(30.0, 20.0, 30.0);
@@ -780,31 +806,20 @@ mod tests {
             }
         }
         base.seal();
-        let risk = RiskField::new(&grid, &body, &Occupancy::new());
         let parking = ParkingSpace::new(0, grid.dims()[2] - 1, Space::new());
-        let tables = [&base];
-        let scene = Scene {
-            grid: &grid,
-            body: &body,
-            risk: &risk,
-            parking: &parking,
-            limits: &lim,
-            reserved: &tables,
-            t0: 0,
-            park_by: 100,
-            hold_until: 150,
-        };
-        let path = plan_drone(
-            &scene,
-            DroneId(0),
-            p0,
-            v,
-            &RrtDagParams::default(),
-            250,
-            true,
-            false,
-            seed,
-        )
+        let path = with_scene(&grid, &parking, &base, 100, 150, |scene| {
+            plan_drone(
+                scene,
+                DroneId(0),
+                p0,
+                v,
+                &RrtDagParams::default(),
+                250,
+                true,
+                false,
+                seed,
+            )
+        })
         .ok()?;
         // At rest by the deadline and clear of the formation all the way.
         let traj = &path.trajectory;
@@ -840,7 +855,7 @@ mod tests {
         // parking cell; only a last attempt (`rest_anywhere`) grows its DAG and rests at
         // a spot outside the parking space, at rest by the deadline, at zero cost.
         use showguard_shared::grid::{GridSpec, Stage};
-        use showguard_shared::occupancy::{Occupancy, Space};
+        use showguard_shared::occupancy::Space;
         let grid = Grid::new(
             Stage::new([0.0; 3], [40.0, 20.0, 20.0]).unwrap(),
             GridSpec::default(),
@@ -851,32 +866,21 @@ mod tests {
         let [nx, ny, nz] = grid.dims();
         let parking = ParkingSpace::new(0, nz - 1, Space::from_unsorted((0..nx * ny * nz).collect()));
         let base = Reservations::for_plans(&grid, &body);
-        let risk = RiskField::new(&grid, &body, &Occupancy::new());
-        let tables = [&base];
-        let scene = Scene {
-            grid: &grid,
-            body: &body,
-            risk: &risk,
-            parking: &parking,
-            limits: &lim,
-            reserved: &tables,
-            t0: 0,
-            park_by: 60,
-            hold_until: 80,
-        };
         let (p0, v0) = (Point3::new(10.0, 10.0, 10.0), Vector3::new(3.0, 0.0, 0.0));
         let plan = |rest| {
-            plan_drone(
-                &scene,
-                DroneId(0),
-                p0,
-                v0,
-                &RrtDagParams::default(),
-                250,
-                false,
-                rest,
-                7,
-            )
+            with_scene(&grid, &parking, &base, 60, 80, |scene| {
+                plan_drone(
+                    scene,
+                    DroneId(0),
+                    p0,
+                    v0,
+                    &RrtDagParams::default(),
+                    250,
+                    false,
+                    rest,
+                    7,
+                )
+            })
         };
         assert_eq!(plan(false), Err(Unreached::NoParkingCell));
         let path = plan(true).unwrap();
