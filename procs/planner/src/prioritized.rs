@@ -238,8 +238,6 @@ impl RrtDagPlanner {
         // parked where an earlier plan put them (`kept`, removed from `unplaced` at the end).
         let mut unplaced = Vec::new();
         let mut kept = Vec::new();
-        // Movers parked at a rest spot outside the parking space (the fallbacks).
-        let mut outside_parking = Vec::new();
         let template = Scene {
             grid,
             body,
@@ -314,14 +312,7 @@ impl RrtDagPlanner {
                                 )
                             });
                         if let Some(p) = brake {
-                            accept(
-                                p,
-                                &mut fixed,
-                                &mut accepted,
-                                &mut outside_parking,
-                                fusion.t0,
-                                park_by,
-                            );
+                            accept(p, &mut fixed, &mut accepted, fusion.t0, park_by);
                             continue;
                         }
                         let speed = show
@@ -360,7 +351,6 @@ impl RrtDagPlanner {
                                         .is_none()
                                 });
                             accepted = keep;
-                            outside_parking.retain(|d| !back.iter().any(|p| p.drone == *d));
                             again.extend(back.iter().map(|p| (p.drone, 0)));
                             fixed = base.empty_like();
                             for p in &accepted {
@@ -381,14 +371,7 @@ impl RrtDagPlanner {
                         if clash {
                             again.push((id, attempt));
                         } else {
-                            accept(
-                                p,
-                                &mut fixed,
-                                &mut accepted,
-                                &mut outside_parking,
-                                fusion.t0,
-                                park_by,
-                            );
+                            accept(p, &mut fixed, &mut accepted, fusion.t0, park_by);
                         }
                     }
                 }
@@ -398,6 +381,12 @@ impl RrtDagPlanner {
             pending = again;
         }
         unplaced.retain(|d| !kept.contains(d));
+        // The fallbacks: accepted paths that rest outside the parking space.
+        let outside_parking = accepted
+            .iter()
+            .filter(|p| !p.in_parking)
+            .map(|p| p.drone)
+            .collect();
         let psafe: Vec<(DroneId, f64)> = accepted.iter().map(|p| (p.drone, p.psafe())).collect();
         let score = psafe.iter().map(|(_, p)| self.alpha * p).sum();
         let plan = FormationPlan {
@@ -496,16 +485,8 @@ impl RrtDagPlanner {
 }
 
 /// Fixes `p` in the merge: its path until `park_by` and its parking spot join the table of
-/// fixed plans; a rest spot outside the parking space (a fallback) is logged and listed in
-/// `outside`.
-fn accept(
-    p: DronePath,
-    fixed: &mut Reservations,
-    accepted: &mut Vec<DronePath>,
-    outside: &mut Vec<DroneId>,
-    t0: u32,
-    park_by: u32,
-) {
+/// fixed plans; a rest spot outside the parking space (a fallback) is logged.
+fn accept(p: DronePath, fixed: &mut Reservations, accepted: &mut Vec<DronePath>, t0: u32, park_by: u32) {
     fixed.reserve(p.drone, &p.trajectory, t0, park_by);
     fixed.park(p.drone, p.goal);
     fixed.seal();
@@ -517,7 +498,6 @@ fn accept(
             at = ?[p.goal.x, p.goal.y, p.goal.z].map(|c| (c * 10.0).round() / 10.0),
             "no parking vertex reached: it rests outside the parking space"
         );
-        outside.push(p.drone);
     }
     accepted.push(p);
 }
