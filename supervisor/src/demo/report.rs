@@ -346,7 +346,7 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
             .iter()
             .zip(&series)
             .find(|(f, e)| f.step >= te && e.missing <= e_after.missing)
-            .map(|(f, _)| f64::from(f.step - te) * dt);
+            .map(|(f, _)| (f64::from(f.step - te) * dt * 1e3).round() / 1e3);
     }
     let first_plan_t0 = rec.plans.first().map(|p| f64::from(p.header.t0_step) * dt);
     let before_plan = |t: &Truth| -> Option<u64> {
