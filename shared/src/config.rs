@@ -193,6 +193,9 @@ pub struct PlannerConfig {
     pub planner: String,
     /// Vertices of each drone's DAG (first attempt; each retry doubles it).
     pub vertex_budget: usize,
+    /// A drone's DAG stops growing once it holds a parking path with at least this
+    /// `Psafe` (1: only a path of no risk; above 1: never, the whole budget is grown).
+    pub stop_at_psafe: f64,
     /// Grid steps per action (one DAG layer).
     pub action_steps: u32,
     /// Attempts per drone before it is reported unplaced.
@@ -212,6 +215,7 @@ impl Default for PlannerConfig {
         Self {
             planner: "rrt-dag".into(),
             vertex_budget: 250,
+            stop_at_psafe: 0.999,
             action_steps: 5,
             max_attempts: 3,
             threads: 2,
@@ -518,6 +522,13 @@ impl Config {
                 "planner.vertex_budget",
                 pl.vertex_budget.to_string(),
                 "must be 10..=100000",
+            ));
+        }
+        if !(pl.stop_at_psafe > 0.0 && pl.stop_at_psafe.is_finite()) {
+            return Err(planner_bad(
+                "planner.stop_at_psafe",
+                pl.stop_at_psafe.to_string(),
+                "must be a number above 0 (1: stop only at a risk-free path; above 1: never stop early)",
             ));
         }
         if pl.action_steps == 0 || pl.action_steps > 50 {

@@ -106,6 +106,7 @@ impl RrtDagPlanner {
             limits: MotionLimits::from(&cfg.limits),
             dag: RrtDagParams {
                 vertex_budget: pc.vertex_budget,
+                stop_at_psafe: pc.stop_at_psafe,
                 action_steps: pc.action_steps,
                 ..RrtDagParams::default()
             },

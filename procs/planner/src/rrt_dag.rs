@@ -27,6 +27,13 @@
 //! body in the parking space, keeping the parking spacing from the drones already parked,
 //! and free to hover there until the parking deadline without meeting a reserved body.
 //! Its safety is `Psafe = e^(−C*)`.
+//!
+//! Growth stops early once the DAG holds a parking vertex whose path is safe enough
+//! (`Psafe ≥ stop_at_psafe`, 0.999 by default): each vertex keeps the cost of the cheapest
+//! path to it known when its edges were added, an upper bound of its `C`, so the stop
+//! never accepts a path less safe than the bar. Most detour movers start far from the
+//! falls: their goal chains already park at no risk, and the budget goes to the drones
+//! that need it (the whole merge waits for each round's slowest drone).
 
 use crate::reservation::Reservations;
 use crate::risk::RiskField;
@@ -58,6 +65,11 @@ pub struct RrtDagParams {
     pub parking_candidates: usize,
     /// Horizontal reach of sampling and parking search around the drone, m.
     pub search_radius: f64,
+    /// Growth stops once a parking path this safe is found (`Psafe ≥ stop_at_psafe`):
+    /// no path can be safer than 1, and a further `1 − stop_at_psafe` is not worth the
+    /// time the other drones wait for. 1 stops only at a path of no risk at all; above 1
+    /// growth always spends the whole budget.
+    pub stop_at_psafe: f64,
 }
 
 impl Default for RrtDagParams {
@@ -70,6 +82,7 @@ impl Default for RrtDagParams {
             dag_edges: 3,
             parking_candidates: 12,
             search_radius: 40.0,
+            stop_at_psafe: 0.999,
         }
     }
 }
@@ -343,6 +356,14 @@ struct Dag {
     /// already in the DAG adds an edge to it, not a copy (a drone boxed in, whose growth
     /// keeps coming to rest on the same spot, would spend its budget on copies).
     states: std::collections::HashMap<[u64; 7], usize>,
+    /// Per vertex, the cost of the cheapest path to it found when its edges were added:
+    /// an upper bound of its shortest-path `C` (an edge added later into a vertex lowers
+    /// its bound but not its descendants'); the exact `C` is the relaxation's at the end.
+    bound: Vec<f64>,
+    /// Vertices whose hover check failed (at rest, in the parking space or not).
+    no_hover: std::collections::HashSet<usize>,
+    /// A parking vertex whose bound is within the stop cost: growth ends.
+    done: bool,
 }
 
 /// The exact state of a vertex, for [`Dag::states`].
@@ -366,6 +387,8 @@ struct Grow<'s, 'a> {
     dt: f64,
     t: f64,
     dag_edges: usize,
+    /// `C = −ln stop_at_psafe`: a parking vertex this cheap ends the growth.
+    stop_cost: f64,
 }
 
 impl Dag {
@@ -386,6 +409,8 @@ impl Dag {
                 let w = g.scene.edge_weight(g.drone, step, &pts, &mut self.buf)?;
                 self.vs[id].preds.push((from, w));
                 self.edges += 1;
+                self.bound[id] = self.bound[id].min(self.bound[from] + w);
+                self.check_done(g, id);
             }
             return Some(id);
         }
@@ -402,6 +427,7 @@ impl Dag {
         self.states.insert(key, id);
         self.vs[id].preds.push((from, w));
         self.edges += 1;
+        self.bound.push(self.bound[from] + w);
         // Extra DAG edges from the nearest other vertices of the layer before.
         let mut others: Vec<usize> = self.by_layer[(layer - 1) as usize]
             .iter()
@@ -421,13 +447,35 @@ impl Dag {
             if let Some(w) = g.scene.edge_weight(g.drone, step, &pts, &mut self.buf) {
                 self.vs[id].preds.push((o, w));
                 self.edges += 1;
+                self.bound[id] = self.bound[id].min(self.bound[o] + w);
             }
         }
         self.by_layer[layer as usize].push(id);
         if (layer as usize) + 1 < self.by_layer.len() {
             self.growable.push(([q.x, q.y, q.z], id));
         }
+        self.check_done(g, id);
         Some(id)
+    }
+
+    /// Ends the growth when `id` is a parking vertex (at rest before the deadline, free
+    /// to hover there) whose path costs at most the stop cost.
+    fn check_done(&mut self, g: &Grow<'_, '_>, id: usize) {
+        let v = &self.vs[id];
+        let step = g.scene.t0 + v.layer * g.m;
+        if self.done
+            || self.bound[id] > g.stop_cost
+            || v.v.norm() >= 1e-9
+            || step >= g.scene.park_by
+            || self.no_hover.contains(&id)
+        {
+            return;
+        }
+        if g.scene.can_hover(g.drone, &v.p, step) {
+            self.done = true;
+        } else {
+            self.no_hover.insert(id);
+        }
     }
 }
 
@@ -538,6 +586,9 @@ pub fn plan_drone(
         edges: 0,
         buf: Vec::new(),
         states: std::collections::HashMap::from([(state_key(0, &p0, &v0), 0)]),
+        bound: vec![0.0],
+        no_hover: std::collections::HashSet::new(),
+        done: false,
     };
     dag.by_layer[0].push(0);
     let ctx = Grow {
@@ -547,14 +598,16 @@ pub fn plan_drone(
         dt,
         t,
         dag_edges: params.dag_edges,
+        stop_cost: -params.stop_at_psafe.min(1.0).ln(),
     };
+    let stop_growth = params.stop_at_psafe <= 1.0;
     // Goal-directed chains first: from the root, brake towards each of the nearest parking
     // cells and come to rest on it, so the DAG always holds the direct escapes; the random
     // growth then adds the detours around the fall zones.
     for g in goals.iter().take(3) {
         let mut at = 0usize;
         for _ in 0..layers {
-            if dag.vs.len() >= budget || dag.vs[at].layer >= layers {
+            if dag.vs.len() >= budget || dag.vs[at].layer >= layers || (stop_growth && dag.done) {
                 break;
             }
             let (p, v) = (dag.vs[at].p, dag.vs[at].v);
@@ -584,7 +637,7 @@ pub fn plan_drone(
         ] {
             let mut at = 0usize;
             for k in 1..=4u32.min(layers) {
-                if dag.vs.len() >= budget {
+                if dag.vs.len() >= budget || (stop_growth && dag.done) {
                     break;
                 }
                 let (p, v) = (dag.vs[at].p, dag.vs[at].v);
@@ -603,7 +656,7 @@ pub fn plan_drone(
     let (stage_lo, stage_hi) = (scene.grid.stage().min(), scene.grid.stage().max());
     let reach = params.search_radius;
     let mut attempts = 0usize;
-    while dag.vs.len() < budget && attempts < budget * 8 {
+    while dag.vs.len() < budget && attempts < budget * 8 && !(stop_growth && dag.done) {
         attempts += 1;
         // Sample.
         let goal_sample = !goals.is_empty() && rng.random::<f64>() < params.goal_bias;
@@ -751,10 +804,11 @@ mod tests {
         assert!((va - v0).norm() < 1e-12 && (vb - v1).norm() < 1e-12);
     }
 
-    /// Runs `f` on a scene from step 0 over `grid` with no risk, the default body and
-    /// limits, `parking` and the one table `base`.
-    fn with_scene<R>(
+    /// Runs `f` on a scene from step 0 over `grid` with the risk of `occ`, the default
+    /// body and limits, `parking` and the one table `base`.
+    fn with_risk_scene<R>(
         grid: &Grid,
+        occ: &showguard_shared::occupancy::Occupancy,
         parking: &ParkingSpace,
         base: &Reservations,
         park_by: u32,
@@ -763,7 +817,7 @@ mod tests {
     ) -> R {
         let body = Body::default();
         let lim = MotionLimits::default();
-        let risk = RiskField::new(grid, &body, &showguard_shared::occupancy::Occupancy::new());
+        let risk = RiskField::new(grid, &body, occ);
         let tables = [base];
         f(&Scene {
             grid,
@@ -776,6 +830,19 @@ mod tests {
             park_by,
             hold_until,
         })
+    }
+
+    /// [`with_risk_scene`] with no risk.
+    fn with_scene<R>(
+        grid: &Grid,
+        parking: &ParkingSpace,
+        base: &Reservations,
+        park_by: u32,
+        hold_until: u32,
+        f: impl FnOnce(&Scene<'_>) -> R,
+    ) -> R {
+        let occ = showguard_shared::occupancy::Occupancy::new();
+        with_risk_scene(grid, &occ, parking, base, park_by, hold_until, f)
     }
 
     /// A vertical picture (x–z plane) of drones 2 m apart flying along x at 3.3 m/s, the
@@ -895,5 +962,93 @@ mod tests {
         // It leaves with the show's velocity.
         let v = (t.at_clamped(1) - t.at_clamped(0)) / grid.spec().dt;
         assert!((v - v0).norm() < lim.max_accel * grid.spec().dt * 1.5);
+    }
+
+    #[test]
+    fn growth_stops_at_a_path_safe_enough_and_only_then() {
+        // An open stage, a drone at rest. With no risk, parking everywhere, the first
+        // parking path found is risk-free: growth stops long before the budget, at a
+        // path as safe as the full growth's. With every tile of the cells around the
+        // start at Pr = 0.5 during the first steps (those cells not in the parking
+        // space) no path reaches Psafe 0.999: the growth and its path are those of a
+        // planner that never stops early.
+        use showguard_shared::grid::{Cell, GridSpec, Stage};
+        use showguard_shared::occupancy::{Occupancy, Space};
+        let grid = Grid::new(
+            Stage::new([0.0; 3], [60.0, 60.0, 40.0]).unwrap(),
+            GridSpec::default(),
+        )
+        .unwrap();
+        let body = Body::default();
+        let base = Reservations::for_plans(&grid, &body);
+        let p0 = Point3::new(30.0, 30.0, 20.0);
+        let plan = |occ: &Occupancy, parking: &ParkingSpace, stop_at_psafe: f64| {
+            let params = RrtDagParams {
+                stop_at_psafe,
+                ..RrtDagParams::default()
+            };
+            with_risk_scene(&grid, occ, parking, &base, 60, 80, |scene| {
+                plan_drone(
+                    scene,
+                    DroneId(0),
+                    p0,
+                    Vector3::zeros(),
+                    &params,
+                    250,
+                    false,
+                    false,
+                    3,
+                )
+            })
+            .unwrap()
+        };
+        let everywhere = ParkingSpace::new(0, grid.dims()[2] - 1, Space::new());
+        let free = Occupancy::new();
+        let (early, full) = (plan(&free, &everywhere, 0.999), plan(&free, &everywhere, 2.0));
+        assert_eq!((early.cost, full.cost), (0.0, 0.0));
+        assert_eq!(full.vertices, 250);
+        assert!(
+            early.vertices * 5 < full.vertices,
+            "{} vs {}",
+            early.vertices,
+            full.vertices
+        );
+        assert!(early.in_parking && early.parked_at < 60);
+
+        let c = grid.cell_of(&p0).unwrap();
+        let mut near = Vec::new();
+        for di in -3i32..=3 {
+            for dj in -3i32..=3 {
+                for dk in -3i32..=3 {
+                    let cell = Cell {
+                        i: c.i.saturating_add_signed(di),
+                        j: c.j.saturating_add_signed(dj),
+                        k: c.k.saturating_add_signed(dk),
+                    };
+                    near.push(grid.cell_key(cell).unwrap());
+                }
+            }
+        }
+        let mut risky = Occupancy::new();
+        for step in 0..6 {
+            for &key in &near {
+                risky.set(grid.tile_key_of(key, step), 0.5).unwrap();
+            }
+        }
+        let outside = ParkingSpace::new(
+            0,
+            grid.dims()[2] - 1,
+            Space::from_unsorted(near.iter().map(|k| k.0).collect()),
+        );
+        let (early, full) = (plan(&risky, &outside, 0.999), plan(&risky, &outside, 2.0));
+        assert!(full.cost > 0.0 && early.psafe() < 0.999, "{}", early.psafe());
+        assert_eq!(early, full);
+        // A bar the full growth's path meets stops it again, at a path that meets it.
+        let bar = (-2.0 * full.cost).exp();
+        let loose = plan(&risky, &outside, bar);
+        assert!(
+            loose.psafe() >= bar && loose.vertices < full.vertices,
+            "{loose:?}"
+        );
     }
 }
