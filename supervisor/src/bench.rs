@@ -591,8 +591,10 @@ impl PlannerReport {
 
 /// Fusion + planning in process, on simulated incidents of the built-in show: ballistic
 /// rollouts, the real fusion, then the RRT-DAG and the straight-line baseline on the same
-/// fusion, each plan re-checked with the shared formation check.
+/// fusion, each plan re-checked with the shared formation check. The RRT-DAG is the one
+/// of `planner` (the `[planner]` section of the configuration: budget, early stop, …).
 pub fn run_planner(
+    planner: &showguard_shared::config::PlannerConfig,
     drones: usize,
     incidents: usize,
     fallen: usize,
@@ -604,15 +606,13 @@ pub fn run_planner(
     use showguard_planner::{MotionLimits, PlanOutcome, formation_with_show};
     use showguard_predictor::baseline::Ballistic;
     use showguard_predictor::{Predictor, RolloutSpec};
-    let cfg =
+    let mut cfg =
         showguard_shared::Config::from_toml(&format!("[pipeline]\ndrones = {drones}\n"), "bench planner")?;
+    cfg.planner = planner.clone();
     let show = std::sync::Arc::new(showguard_shared::showfile::pipeline_show(&cfg)?);
     let grid = showguard_shared::grid::Grid::new(*show.stage(), cfg.grid)?;
     let limits = MotionLimits::from(&cfg.limits);
-    let rrt = RrtDagPlanner {
-        limits,
-        ..RrtDagPlanner::default()
-    };
+    let rrt = RrtDagPlanner::from_config(&cfg);
     let straight = StraightLine {
         limits,
         ..StraightLine::default()

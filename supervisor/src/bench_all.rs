@@ -431,7 +431,7 @@ fn run_group(g: Group, exe: &Path, cfg: &Config, sizes: &Sizes, bar: &ProgressBa
         Group::Planner => {
             let (drones, incidents, fallen) = sizes.planner;
             bar.set_length(incidents as u64);
-            let report = bench::run_planner(drones, incidents, fallen, bar)?;
+            let report = bench::run_planner(&cfg.planner, drones, incidents, fallen, bar)?;
             Ok(planner_rows(&report))
         }
         Group::Recovery => {

@@ -668,7 +668,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             ..
         }) => {
             let bar = indicatif::ProgressBar::new(incidents as u64);
-            let report = bench::run_planner(drones, incidents, fallen, &bar)?;
+            let report = bench::run_planner(&cfg.planner, drones, incidents, fallen, &bar)?;
             bar.finish_and_clear();
             emit(format, &report, &report.table())?;
         }

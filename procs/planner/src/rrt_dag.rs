@@ -598,16 +598,20 @@ pub fn plan_drone(
         dt,
         t,
         dag_edges: params.dag_edges,
-        stop_cost: -params.stop_at_psafe.min(1.0).ln(),
+        // Above 1 no path qualifies: the growth spends its whole budget.
+        stop_cost: if params.stop_at_psafe <= 1.0 {
+            -params.stop_at_psafe.ln()
+        } else {
+            f64::NEG_INFINITY
+        },
     };
-    let stop_growth = params.stop_at_psafe <= 1.0;
     // Goal-directed chains first: from the root, brake towards each of the nearest parking
     // cells and come to rest on it, so the DAG always holds the direct escapes; the random
     // growth then adds the detours around the fall zones.
     for g in goals.iter().take(3) {
         let mut at = 0usize;
         for _ in 0..layers {
-            if dag.vs.len() >= budget || dag.vs[at].layer >= layers || (stop_growth && dag.done) {
+            if dag.vs.len() >= budget || dag.vs[at].layer >= layers || dag.done {
                 break;
             }
             let (p, v) = (dag.vs[at].p, dag.vs[at].v);
@@ -637,7 +641,7 @@ pub fn plan_drone(
         ] {
             let mut at = 0usize;
             for k in 1..=4u32.min(layers) {
-                if dag.vs.len() >= budget || (stop_growth && dag.done) {
+                if dag.vs.len() >= budget || dag.done {
                     break;
                 }
                 let (p, v) = (dag.vs[at].p, dag.vs[at].v);
@@ -656,7 +660,7 @@ pub fn plan_drone(
     let (stage_lo, stage_hi) = (scene.grid.stage().min(), scene.grid.stage().max());
     let reach = params.search_radius;
     let mut attempts = 0usize;
-    while dag.vs.len() < budget && attempts < budget * 8 && !(stop_growth && dag.done) {
+    while dag.vs.len() < budget && attempts < budget * 8 && !dag.done {
         attempts += 1;
         // Sample.
         let goal_sample = !goals.is_empty() && rng.random::<f64>() < params.goal_bias;
