@@ -808,6 +808,12 @@ mod tests {
         assert!((va - v0).norm() < 1e-12 && (vb - v1).norm() < 1e-12);
     }
 
+    /// The default grid over a stage from the origin to `max`.
+    fn open_grid(max: [f64; 3]) -> Grid {
+        use showguard_shared::grid::{GridSpec, Stage};
+        Grid::new(Stage::new([0.0; 3], max).unwrap(), GridSpec::default()).unwrap()
+    }
+
     /// Runs `f` on a scene from step 0 over `grid` with the risk of `occ`, the default
     /// body and limits, `parking` and the one table `base`.
     fn with_risk_scene<R>(
@@ -852,13 +858,8 @@ mod tests {
     /// A vertical picture (x–z plane) of drones 2 m apart flying along x at 3.3 m/s, the
     /// one in its middle left out: where that one may stop, the drone behind it flies on.
     fn formation_scene_stops(seed: u64) -> Option<DronePath> {
-        use showguard_shared::grid::{GridSpec, Stage};
         use showguard_shared::occupancy::Space;
-        let grid = Grid::new(
-            Stage::new([0.0; 3], [120.0, 40.0, 60.0]).unwrap(),
-            GridSpec::default(),
-        )
-        .unwrap();
+        let grid = open_grid([120.0, 40.0, 60.0]);
         let body = Body::default();
         let steps = 300u32;
         let v = Vector3::new(3.3, 0.0, 0.0);
@@ -925,13 +926,8 @@ mod tests {
         // Every cell blocked for parking, nobody else around, no risk: a mover finds no
         // parking cell; only a last attempt (`rest_anywhere`) grows its DAG and rests at
         // a spot outside the parking space, at rest by the deadline, at zero cost.
-        use showguard_shared::grid::{GridSpec, Stage};
         use showguard_shared::occupancy::Space;
-        let grid = Grid::new(
-            Stage::new([0.0; 3], [40.0, 20.0, 20.0]).unwrap(),
-            GridSpec::default(),
-        )
-        .unwrap();
+        let grid = open_grid([40.0, 20.0, 20.0]);
         let body = Body::default();
         let lim = MotionLimits::default();
         let [nx, ny, nz] = grid.dims();
@@ -976,13 +972,9 @@ mod tests {
         // start at Pr = 0.5 during the first steps (those cells not in the parking
         // space) no path reaches Psafe 0.999: the growth and its path are those of a
         // planner that never stops early.
-        use showguard_shared::grid::{Cell, GridSpec, Stage};
+        use showguard_shared::grid::Cell;
         use showguard_shared::occupancy::{Occupancy, Space};
-        let grid = Grid::new(
-            Stage::new([0.0; 3], [60.0, 60.0, 40.0]).unwrap(),
-            GridSpec::default(),
-        )
-        .unwrap();
+        let grid = open_grid([60.0, 60.0, 40.0]);
         let body = Body::default();
         let base = Reservations::for_plans(&grid, &body);
         let p0 = Point3::new(30.0, 30.0, 20.0);
