@@ -816,7 +816,7 @@ mod tests {
 
     /// Runs `f` on a scene from step 0 over `grid` with the risk of `occ`, the default
     /// body and limits, `parking` and the one table `base`.
-    fn with_risk_scene<R>(
+    fn with_scene<R>(
         grid: &Grid,
         occ: &showguard_shared::occupancy::Occupancy,
         parking: &ParkingSpace,
@@ -840,19 +840,6 @@ mod tests {
             park_by,
             hold_until,
         })
-    }
-
-    /// [`with_risk_scene`] with no risk.
-    fn with_scene<R>(
-        grid: &Grid,
-        parking: &ParkingSpace,
-        base: &Reservations,
-        park_by: u32,
-        hold_until: u32,
-        f: impl FnOnce(&Scene<'_>) -> R,
-    ) -> R {
-        let occ = showguard_shared::occupancy::Occupancy::new();
-        with_risk_scene(grid, &occ, parking, base, park_by, hold_until, f)
     }
 
     /// A vertical picture (x–z plane) of drones 2 m apart flying along x at 3.3 m/s, the
@@ -879,19 +866,27 @@ mod tests {
         }
         base.seal();
         let parking = ParkingSpace::new(0, grid.dims()[2] - 1, Space::new());
-        let path = with_scene(&grid, &parking, &base, 100, 150, |scene| {
-            plan_drone(
-                scene,
-                DroneId(0),
-                p0,
-                v,
-                &RrtDagParams::default(),
-                250,
-                true,
-                false,
-                seed,
-            )
-        })
+        let path = with_scene(
+            &grid,
+            &showguard_shared::occupancy::Occupancy::new(),
+            &parking,
+            &base,
+            100,
+            150,
+            |scene| {
+                plan_drone(
+                    scene,
+                    DroneId(0),
+                    p0,
+                    v,
+                    &RrtDagParams::default(),
+                    250,
+                    true,
+                    false,
+                    seed,
+                )
+            },
+        )
         .ok()?;
         // At rest by the deadline and clear of the formation all the way.
         let traj = &path.trajectory;
@@ -935,19 +930,27 @@ mod tests {
         let base = Reservations::for_plans(&grid, &body);
         let (p0, v0) = (Point3::new(10.0, 10.0, 10.0), Vector3::new(3.0, 0.0, 0.0));
         let plan = |rest| {
-            with_scene(&grid, &parking, &base, 60, 80, |scene| {
-                plan_drone(
-                    scene,
-                    DroneId(0),
-                    p0,
-                    v0,
-                    &RrtDagParams::default(),
-                    250,
-                    false,
-                    rest,
-                    7,
-                )
-            })
+            with_scene(
+                &grid,
+                &showguard_shared::occupancy::Occupancy::new(),
+                &parking,
+                &base,
+                60,
+                80,
+                |scene| {
+                    plan_drone(
+                        scene,
+                        DroneId(0),
+                        p0,
+                        v0,
+                        &RrtDagParams::default(),
+                        250,
+                        false,
+                        rest,
+                        7,
+                    )
+                },
+            )
         };
         assert_eq!(plan(false), Err(Unreached::NoParkingCell));
         let path = plan(true).unwrap();
@@ -983,7 +986,7 @@ mod tests {
                 stop_at_psafe,
                 ..RrtDagParams::default()
             };
-            with_risk_scene(&grid, occ, parking, &base, 60, 80, |scene| {
+            with_scene(&grid, occ, parking, &base, 60, 80, |scene| {
                 plan_drone(
                     scene,
                     DroneId(0),
