@@ -714,7 +714,11 @@ pub fn plan_drone(
         }
     }
     let Dag {
-        vs, by_layer, edges, ..
+        vs,
+        by_layer,
+        edges,
+        no_hover,
+        ..
     } = dag;
     // Shortest paths: one pass of relaxation in topological (layer) order.
     let mut cost = vec![f64::INFINITY; vs.len()];
@@ -737,7 +741,7 @@ pub fn plan_drone(
     order.sort_by(|&a, &b| cost[a].total_cmp(&cost[b]).then(vs[a].layer.cmp(&vs[b].layer)));
     let mut best = order
         .iter()
-        .find(|&&i| scene.can_hover(drone, &vs[i].p, step_of(vs[i].layer)))
+        .find(|&&i| !no_hover.contains(&i) && scene.can_hover(drone, &vs[i].p, step_of(vs[i].layer)))
         .map(|&i| (i, cost[i], true));
     if best.is_none() && rest_anywhere {
         // The least-risk rest spot: path and hover together (the order is by path cost,
