@@ -119,13 +119,28 @@ impl Spawned {
             (None, Some(s)) => describe_exit(s),
             (None, None) => "exit status unknown".to_string(),
         };
-        let _ = writeln!(
-            self.log,
-            "--- {} showguard supervisor: pid {} ended: {how} ---",
-            rfc3339(SystemTime::now()),
-            self.pid
+        append_line(
+            &mut self.log,
+            &format!(
+                "--- {} showguard supervisor: pid {} ended: {how} ---",
+                rfc3339(SystemTime::now()),
+                self.pid
+            ),
         );
         (status, how)
+    }
+}
+
+/// Appends `line` and a newline to a stage's log in one `write` call. The log is opened
+/// `O_APPEND` and the stage writes to the same file, so a line written in pieces (as
+/// `writeln!` on a `File` does, one call per formatted piece) could be cut by the stage's
+/// own output.
+fn append_line(log: &mut File, line: &str) {
+    let mut buf = String::with_capacity(line.len() + 1);
+    buf.push_str(line);
+    buf.push('\n');
+    if let Err(e) = log.write_all(buf.as_bytes()) {
+        tracing::warn!("writing a stage log line: {e}");
     }
 }
 
@@ -177,13 +192,15 @@ pub fn spawn(
         source,
     })?;
     let pid = proc.id();
-    let _ = writeln!(
-        log,
-        "--- {} showguard supervisor: started {} pid {pid} attempt {}: {} ---",
-        rfc3339(SystemTime::now()),
-        spec.name,
-        spec.attempt,
-        spec.argv.join(" ")
+    append_line(
+        &mut log,
+        &format!(
+            "--- {} showguard supervisor: started {} pid {pid} attempt {}: {} ---",
+            rfc3339(SystemTime::now()),
+            spec.name,
+            spec.attempt,
+            spec.argv.join(" ")
+        ),
     );
     let child = Spawned { proc, pid, log };
 

@@ -218,24 +218,36 @@ impl PidLock {
 /// Waits until the process holding the lock on `supervisor.pid` is gone, for at most
 /// `timeout`. Returns whether it is gone. Open the file with [`LockWatch::open`] *before*
 /// asking the daemon to exit: the daemon removes the file on its way out.
+///
+/// The daemon releases the lock a little before its process ends (it closes the file,
+/// then returns from `main`), so once the lock is free the watch also waits until the pid
+/// written in the file no longer names a live process: a caller told "gone" may rely on
+/// it.
 #[derive(Debug)]
 pub struct LockWatch {
     file: Option<File>,
+    pid: Option<i32>,
 }
 
 impl LockWatch {
     /// Opens the pid file of `rt` (if it exists) to watch its lock.
     pub fn open(rt: &RuntimeDir) -> Self {
-        Self {
-            file: File::open(rt.pid_path()).ok(),
-        }
+        let mut file = File::open(rt.pid_path()).ok();
+        let pid = file.as_mut().and_then(|f| {
+            let mut text = String::new();
+            f.read_to_string(&mut text).ok()?;
+            text.trim().parse().ok()
+        });
+        Self { file, pid }
     }
 
-    /// Blocks until the lock is free (the owner exited) or `timeout` passes.
+    /// Blocks until the lock is free and the owner's process has ended, or `timeout`
+    /// passes.
     pub fn wait_released(self, timeout: std::time::Duration) -> bool {
         let Some(file) = self.file else {
             return true;
         };
+        let t0 = std::time::Instant::now();
         let (tx, rx) = std::sync::mpsc::channel();
         // A blocking flock has no timeout: wait in a helper thread. If the timeout
         // passes, the thread stays blocked until the process exits, which is harmless.
@@ -245,10 +257,35 @@ impl LockWatch {
                 let locked = Flock::lock(file, FlockArg::LockShared).is_ok();
                 let _ = tx.send(locked);
             });
-        if spawned.is_err() {
+        if spawned.is_err() || !rx.recv_timeout(timeout).unwrap_or(false) {
             return false;
         }
-        rx.recv_timeout(timeout).unwrap_or(false)
+        let Some(pid) = self.pid else {
+            return true;
+        };
+        // The last steps of an exit take microseconds to a few milliseconds.
+        while process_lives(pid) {
+            if t0.elapsed() >= timeout {
+                return false;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        true
+    }
+}
+
+/// Whether `pid` names a process that has not ended (a zombie has ended).
+fn process_lives(pid: i32) -> bool {
+    if pid <= 0 {
+        return false;
+    }
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        // "pid (comm) STATE ...": the comm may hold spaces and parentheses.
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .and_then(|(_, rest)| rest.trim_start().chars().next())
+            .is_some_and(|state| state != 'Z' && state != 'X'),
+        Err(_) => false,
     }
 }
 
@@ -283,5 +320,25 @@ mod tests {
         assert!(!rt.pid_path().exists());
         let again = PidLock::acquire(&rt).unwrap();
         again.release();
+    }
+
+    #[test]
+    fn an_ended_process_does_not_live_even_before_it_is_reaped() {
+        assert!(process_lives(std::process::id() as i32));
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let pid = child.id() as i32;
+        // Not waited for yet: a zombie once it has exited.
+        let t0 = std::time::Instant::now();
+        while process_lives(pid) {
+            assert!(t0.elapsed().as_secs() < 10, "`true` did not end");
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        assert!(
+            std::path::Path::new(&format!("/proc/{pid}")).exists(),
+            "a zombie still has its entry"
+        );
+        child.wait().unwrap();
+        assert!(!process_lives(pid));
+        assert!(!process_lives(0));
     }
 }
