@@ -71,6 +71,8 @@ pub struct PipelineConfig {
     pub show: Option<std::path::PathBuf>,
     /// Visible drones of the built-in show.
     pub drones: usize,
+    /// Hidden spares of the built-in show; absent = 5 % of `drones`, rounded up.
+    pub spares: Option<usize>,
     /// Seed of the built-in show.
     pub show_seed: u64,
     /// Fleet source of the telemetry stage: `sim` (the simulator in real time) or
@@ -114,6 +116,7 @@ impl Default for PipelineConfig {
         Self {
             show: None,
             drones: 500,
+            spares: None,
             show_seed: 1,
             source: "sim".into(),
             speed: 1.0,
@@ -771,6 +774,17 @@ mod tests {
         let c = Config::default();
         let back = Config::from_toml(&c.to_toml(), "text").unwrap();
         assert_eq!(c, back);
+    }
+
+    #[test]
+    fn pipeline_spares_sets_the_hidden_drones_of_the_built_in_show() {
+        let c = Config::from_toml("[pipeline]\ndrones = 40\nspares = 7\n", "p.toml").unwrap();
+        assert_eq!(c.pipeline.spares, Some(7));
+        let show = crate::showfile::pipeline_show(&c).unwrap();
+        assert_eq!((show.drones().len(), show.hidden_count()), (47, 7));
+        // Absent: 5 % of the drones, rounded up.
+        let c = Config::from_toml("[pipeline]\ndrones = 40\n", "p.toml").unwrap();
+        assert_eq!(crate::showfile::pipeline_show(&c).unwrap().hidden_count(), 2);
     }
 
     #[test]

@@ -110,7 +110,8 @@ pub enum PipelineShowError {
 }
 
 /// The show the pipeline runs on: `pipeline.show` if set, else the built-in show of
-/// `pipeline.drones` and `pipeline.show_seed`; on the config's stage when it gives one.
+/// `pipeline.drones`, `pipeline.spares` and `pipeline.show_seed`; on the config's stage
+/// when it gives one.
 /// Every stage calls this with the same config and gets the same show.
 pub fn pipeline_show(config: &Config) -> Result<Show, PipelineShowError> {
     let p = &config.pipeline;
@@ -118,7 +119,7 @@ pub fn pipeline_show(config: &Config) -> Result<Show, PipelineShowError> {
         Some(path) => load(path, config)?,
         None => crate::showgen::generate(&crate::showgen::GenerateParams {
             drones: p.drones,
-            spares: None,
+            spares: p.spares,
             seed: p.show_seed,
             dt: config.grid.dt,
             limits: config.limits,

@@ -55,6 +55,10 @@ pub enum EvalCmd {
         /// Drones of the built-in show (ignored with --show).
         #[arg(long, default_value_t = 500)]
         drones: usize,
+        /// Hidden spares of the built-in show (default: `pipeline.spares`, else 5 % of
+        /// the drones; ignored with --show).
+        #[arg(long)]
+        spares: Option<usize>,
         /// Failing drones per scenario: a number or a range `LO-HI` (drawn per scenario).
         #[arg(long, default_value = "10-50")]
         fallen: String,
@@ -115,6 +119,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
             scenarios,
             first,
             drones,
+            spares,
             fallen,
             seed,
             cluster,
@@ -139,6 +144,9 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
                 c.recovery.assigner = r;
             }
             c.pipeline.drones = drones;
+            if spares.is_some() {
+                c.pipeline.spares = spares;
+            }
             if show.is_some() {
                 c.pipeline.show = show;
             }
