@@ -52,9 +52,10 @@ use showguard_shared::footprint::Body;
 use showguard_shared::grid::{Grid, Tile};
 use showguard_shared::plan::{DronePlan, FormationPlan, PlanConflict};
 use showguard_shared::show::{DroneId, Show};
+use std::cell::Cell;
 use std::collections::HashSet;
 use std::sync::atomic::{AtomicBool, Ordering};
-use transit::{Leg, Transit, assemble};
+use transit::{Leg, PlanProbe, Transit};
 
 /// Errors of recovery planning.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -604,29 +605,59 @@ fn reserve(table: &mut Reservations, owner: DroneId, traj: &Trajectory, from: u3
     }
 }
 
-/// [`first_conflict`] without the inherited ones (see [`RecoveryPlan::inherited`]): a
-/// conflict at `start`, and the same pair's during the next [`INHERITED_STEPS`].
-fn first_new_conflict(
+/// A conflict of the plan `at` (position by step, `None` outside it) over `from..=to`
+/// in any of `tables`, without the inherited ones (see [`RecoveryPlan::inherited`]: a
+/// conflict at `start`, and the same pair's during the next [`INHERITED_STEPS`]). Not
+/// necessarily the first: up to `start + INHERITED_STEPS` the steps are visited in order
+/// (the forgiving needs it), after that the steps around `hint` (where an earlier
+/// candidate met someone) first, then every [`PROBE_STRIDE`]-th step, then the ones in
+/// between. A contact lasts several steps, so a plan in conflict is usually rejected
+/// after a few queries; a plan without one costs the same full scan either way.
+fn new_conflict(
     tables: &[&Reservations],
     me: DroneId,
-    traj: &Trajectory,
+    at: &impl Fn(u32) -> Option<Point3<f64>>,
     (from, to): (u32, u32),
     start: u32,
+    hint: Option<u32>,
 ) -> Option<(u32, DroneId)> {
-    let mut from = from;
+    let query = |s: u32| conflict_with(tables, me, at, s).map(|o| (s, o));
+    let forgiving_end = start.saturating_add(INHERITED_STEPS);
     let mut at_start: Vec<DroneId> = Vec::new();
-    loop {
-        match first_conflict(tables, me, traj, from, to) {
-            Some((step, other)) if step == start => {
-                at_start.push(other);
-                from = step + 1;
-            }
-            Some((step, other)) if step <= start + INHERITED_STEPS && at_start.contains(&other) => {
-                from = step + 1;
-            }
-            found => return found,
+    for s in from..=to.min(forgiving_end) {
+        match query(s) {
+            Some((step, other)) if step == start => at_start.push(other),
+            Some((_, other)) if at_start.contains(&other) => {}
+            found @ Some(_) => return found,
+            None => {}
         }
     }
+    let lo = from.max(forgiving_end.saturating_add(1));
+    if lo > to {
+        return None;
+    }
+    if let Some(h) = hint {
+        let near = h.saturating_sub(PROBE_STRIDE / 2).max(lo)..=h.saturating_add(PROBE_STRIDE / 2).min(to);
+        if let found @ Some(_) = near.clone().find_map(query) {
+            return found;
+        }
+    }
+    (0..PROBE_STRIDE).find_map(|phase| (lo + phase..=to).step_by(PROBE_STRIDE as usize).find_map(query))
+}
+
+/// Step stride of [`new_conflict`]'s first pass.
+const PROBE_STRIDE: u32 = 4;
+
+/// The drone of `tables` that the plan `at` meets during step `s`, if any.
+fn conflict_with(
+    tables: &[&Reservations],
+    me: DroneId,
+    at: &impl Fn(u32) -> Option<Point3<f64>>,
+    s: u32,
+) -> Option<DroneId> {
+    let a = at(s)?;
+    let b = at(s + 1).unwrap_or(a);
+    tables.iter().find_map(|t| t.conflicts(me, s, &a, &b))
 }
 
 /// The first conflict of `traj` over `from..=to` in any of `tables`.
@@ -644,9 +675,7 @@ fn first_conflict(
 
 /// The drone of `tables` that `traj` meets during step `s`, if any.
 fn conflict_at(tables: &[&Reservations], me: DroneId, traj: &Trajectory, s: u32) -> Option<DroneId> {
-    let a = traj.at(s)?;
-    let b = traj.at(s + 1).unwrap_or(a);
-    tables.iter().find_map(|t| t.conflicts(me, s, &a, &b))
+    conflict_with(tables, me, &|s| traj.at(s), s)
 }
 
 /// Plans the recovery of `input` with `params`.
@@ -1126,7 +1155,7 @@ fn merge_one(
     // From its rendezvous `r` on, every candidate flies the slot itself, so the slot's
     // conflicts with those tables are the same for every transit: found once here, and a
     // rendezvous that leaves one of them ahead is not even tried. Near the start the
-    // inherited conflicts are forgiven (`first_new_conflict`), so those rendezvous are
+    // inherited conflicts are forgiven (`new_conflict`), so those rendezvous are
     // checked candidate by candidate as before.
     let latest_r = last
         .saturating_add(DEPARTURE_WAITS.iter().copied().max().unwrap_or(0))
@@ -1140,26 +1169,39 @@ fn merge_one(
         let end = window_end.max(r + 1);
         slot_conflicts.iter().find(|&&(s, _)| s >= r && s <= end).copied()
     };
-    let conflict = |traj: &Trajectory, r: u32| {
+    // Where the last candidate met someone: the next one, flown a step later or through
+    // another waypoint, usually meets the same drone there.
+    let hint: Cell<Option<u32>> = Cell::new(None);
+    let conflict = |probe: &PlanProbe<'_>, r: u32| {
         // The transit's samples must stay in the stage: the Hermite pieces are checked at
         // a few points only, and one that comes down onto a slot near the ground can dip a
         // millimetre below it between them (reported as the drone meeting itself).
-        if let Some(s) = (start..r).find(|&s| traj.at(s).is_some_and(|p| !stage.contains(&p))) {
-            return Some((s, me));
+        if let Some(i) = probe.head().iter().position(|p| !stage.contains(p)) {
+            return Some((start + i as u32, me));
         }
-        first_new_conflict(tables, me, traj, (start, r.saturating_sub(1)), start).or_else(|| {
-            if cached(r) {
-                slot_blocked(r)
-            } else {
-                first_new_conflict(slot_tables, me, traj, (r, window_end.max(r + 1)), start)
-            }
-        })
+        let at = |s: u32| probe.at(s);
+        let found =
+            new_conflict(tables, me, &at, (start, r.saturating_sub(1)), start, hint.get()).or_else(|| {
+                if cached(r) {
+                    slot_blocked(r)
+                } else {
+                    new_conflict(slot_tables, me, &at, (r, window_end.max(r + 1)), start, None)
+                }
+            });
+        if let Some((step, _)) = found {
+            hint.set(Some(step));
+        }
+        found
     };
     // Whether no candidate with rendezvous `r` can be conflict-free.
     let hopeless = |r: u32| cached(r) && slot_blocked(r).is_some();
     let try_transit = |r: u32, tr: Transit| -> Result<Option<(u32, Transit, Trajectory)>, RecoveryError> {
-        let traj = assemble(me, &tr, input.start, r, slot, dt)?;
-        Ok(conflict(&traj, r).is_none().then_some((r, tr, traj)))
+        let probe = PlanProbe::new(&tr, start, r, slot, dt);
+        if conflict(&probe, r).is_some() {
+            return Ok(None);
+        }
+        let traj = probe.assemble(me)?;
+        Ok(Some((r, tr, traj)))
     };
     // Detours: through a point beside, above or below the straight line's midpoint.
     let offsets = [
@@ -1179,9 +1221,12 @@ fn merge_one(
             continue;
         }
         if let Some(tr) = leg.direct(r, dt, lim, input.grid) {
-            let traj = assemble(me, &tr, input.start, r, slot, dt)?;
-            match conflict(&traj, r) {
-                None => return Ok(Some((r, tr, traj))),
+            let probe = PlanProbe::new(&tr, start, r, slot, dt);
+            match conflict(&probe, r) {
+                None => {
+                    let traj = probe.assemble(me)?;
+                    return Ok(Some((r, tr, traj)));
+                }
                 Some((step, other)) => {
                     tracing::trace!(drone = %me, r, step, other = %other, "transit conflict")
                 }
@@ -1698,6 +1743,60 @@ mod tests {
         )
         .unwrap();
         (start, input)
+    }
+
+    #[test]
+    fn new_conflict_finds_a_contact_wherever_it_is_and_forgives_only_inherited_ones() {
+        use showguard_shared::grid::Stage;
+        let grid = Grid::new(
+            Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 40.0]).unwrap(),
+            GridSpec::default(),
+        )
+        .unwrap();
+        let (near, far) = (Point3::new(0.0, 0.0, 10.0), Point3::new(20.0, 0.0, 10.0));
+        let other = DroneId(1);
+        let mut table = Reservations::for_plans(&grid, &Body::default());
+        table.reserve(other, &Trajectory::hover(0, near, 201).unwrap(), 0, 200);
+        table.seal();
+        let me = DroneId(2);
+        let start = 50;
+        // At `near` (on the other drone) during the steps of `on`, far away otherwise.
+        let plan = |on: &[std::ops::RangeInclusive<u32>]| {
+            let on = on.to_vec();
+            move |s: u32| {
+                (s <= 200).then(|| {
+                    if on.iter().any(|r| r.contains(&s)) {
+                        near
+                    } else {
+                        far
+                    }
+                })
+            }
+        };
+        let find = |at: &dyn Fn(u32) -> Option<Point3<f64>>, hint| {
+            new_conflict(&[&table], me, &at, (start, 180), start, hint)
+        };
+        assert_eq!(find(&plan(&[]), None), None);
+        for k in (52..=170).step_by(7) {
+            let at = plan(&[k..=k + 2]);
+            for hint in [None, Some(30), Some(k), Some(k + 40), Some(400)] {
+                let (step, who) =
+                    find(&at, hint).unwrap_or_else(|| panic!("contact at {k} missed, hint {hint:?}"));
+                assert_eq!(who, other);
+                // Flying in during step k − 1 and out during step k + 2.
+                assert!(
+                    (k - 1..=k + 2).contains(&step),
+                    "contact at {k}..{}, found {step}",
+                    k + 2
+                );
+            }
+        }
+        // In contact at the start and for a few steps after: inherited, forgiven.
+        assert_eq!(find(&plan(&[start..=start + 5]), None), None);
+        assert_eq!(find(&plan(&[start..=start + 5]), Some(start + 3)), None);
+        // The same pair again later, or a contact that was not there at the start: found.
+        assert!(find(&plan(&[start..=start + 5, 100..=101]), Some(start + 3)).is_some());
+        assert!(find(&plan(&[start + 4..=start + 6]), None).is_some());
     }
 
     /// The rendezvous step on slot 3, if someone is assigned to it.

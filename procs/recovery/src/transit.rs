@@ -299,21 +299,53 @@ impl Leg<'_> {
 /// Steps between the rendezvous candidates [`Leg::earliest`] tries first.
 pub const SCAN_STRIDE: u32 = 4;
 
-/// The hidden drone's plan: the transit sampled at every step from `start` up to the step
-/// before `rendezvous`, then exactly the slot's samples from `rendezvous` to its end.
-pub fn assemble(
-    drone: DroneId,
-    transit: &Transit,
+/// A hidden drone's candidate plan: the transit sampled at every step from `start` up
+/// to the step before `rendezvous`, then exactly the slot's samples from `rendezvous` to
+/// its end. The merge checks candidates through [`PlanProbe::at`] and builds the
+/// [`Trajectory`] (a copy of the slot up to the show's end) of the accepted one only.
+#[derive(Debug, Clone)]
+pub struct PlanProbe<'a> {
     start: u32,
-    rendezvous: u32,
-    slot: &Trajectory,
-    dt: f64,
-) -> Result<Trajectory, RecoveryError> {
-    let mut pts: Vec<Point3<f64>> = (start..rendezvous)
-        .map(|s| transit.at(f64::from(s - start) * dt))
-        .collect();
-    pts.extend((rendezvous..=slot.end_step()).filter_map(|s| slot.at(s)));
-    Trajectory::new(start, pts).map_err(|source| RecoveryError::Trajectory { drone, source })
+    head: Vec<Point3<f64>>,
+    slot: &'a Trajectory,
+}
+
+impl<'a> PlanProbe<'a> {
+    /// `transit` flown from `start`, joining `slot` at `rendezvous` (≥ `start`; the slot
+    /// must be defined from there on).
+    pub fn new(transit: &Transit, start: u32, rendezvous: u32, slot: &'a Trajectory, dt: f64) -> Self {
+        let head = (start..rendezvous)
+            .map(|s| transit.at(f64::from(s - start) * dt))
+            .collect();
+        Self { start, head, slot }
+    }
+
+    /// Position at `step`: `None` before `start` and after the slot's end.
+    pub fn at(&self, step: u32) -> Option<Point3<f64>> {
+        let i = step.checked_sub(self.start)? as usize;
+        match self.head.get(i) {
+            Some(p) => Some(*p),
+            None => self.slot.at(step),
+        }
+    }
+
+    /// The transit's samples, from `start` up to the step before the rendezvous.
+    pub fn head(&self) -> &[Point3<f64>] {
+        &self.head
+    }
+
+    /// The last step of the plan (the slot's).
+    pub fn end_step(&self) -> u32 {
+        self.slot.end_step()
+    }
+
+    /// The plan as a trajectory of `drone`.
+    pub fn assemble(&self, drone: DroneId) -> Result<Trajectory, RecoveryError> {
+        let rendezvous = self.start + self.head.len() as u32;
+        let mut pts = self.head.clone();
+        pts.extend((rendezvous..=self.slot.end_step()).filter_map(|s| self.slot.at(s)));
+        Trajectory::new(self.start, pts).map_err(|source| RecoveryError::Trajectory { drone, source })
+    }
 }
 
 #[cfg(test)]
@@ -327,6 +359,39 @@ mod tests {
             GridSpec::default(),
         )
         .unwrap()
+    }
+
+    #[test]
+    fn a_probe_is_the_transit_then_the_slot_and_assembles_to_the_same_samples() {
+        let slot = Trajectory::new(
+            20,
+            (0..40)
+                .map(|i| Point3::new(10.0 + f64::from(i) * 0.1, 0.0, 10.0))
+                .collect(),
+        )
+        .unwrap();
+        let go = Transit {
+            pieces: vec![Hermite {
+                p: Point3::new(0.0, 0.0, 10.0),
+                v: Vector3::zeros(),
+                q: slot.at(30).unwrap(),
+                u: Vector3::new(1.0, 0.0, 0.0),
+                t: 2.0,
+            }],
+        };
+        let probe = PlanProbe::new(&go, 10, 30, &slot, 0.1);
+        assert_eq!(probe.head().len(), 20);
+        assert_eq!(probe.end_step(), 59);
+        let traj = probe.assemble(DroneId(7)).unwrap();
+        assert_eq!((traj.start_step(), traj.end_step()), (10, 59));
+        for s in 0..70 {
+            assert_eq!(probe.at(s), traj.at(s), "step {s}");
+        }
+        assert_eq!(probe.at(10), Some(go.at(0.0)));
+        assert_eq!(probe.at(29), Some(go.at(f64::from(19) * 0.1)));
+        assert_eq!(probe.at(30), slot.at(30));
+        assert_eq!(probe.at(9), None);
+        assert_eq!(probe.at(60), None);
     }
 
     #[test]
