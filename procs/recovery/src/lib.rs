@@ -637,8 +637,11 @@ fn new_conflict(
         return None;
     }
     if let Some(h) = hint {
-        let near = h.saturating_sub(PROBE_STRIDE / 2).max(lo)..=h.saturating_add(PROBE_STRIDE / 2).min(to);
-        if let found @ Some(_) = near.clone().find_map(query) {
+        let (a, b) = (
+            h.saturating_sub(PROBE_STRIDE / 2).max(lo),
+            h.saturating_add(PROBE_STRIDE / 2).min(to),
+        );
+        if let found @ Some(_) = (a..=b).find_map(query) {
             return found;
         }
     }
@@ -1197,7 +1200,8 @@ fn merge_one(
     let hopeless = |r: u32| cached(r) && slot_blocked(r).is_some();
     let try_transit = |r: u32, tr: Transit| -> Result<Option<(u32, Transit, Trajectory)>, RecoveryError> {
         let probe = PlanProbe::new(&tr, start, r, slot, dt);
-        if conflict(&probe, r).is_some() {
+        if let Some((step, other)) = conflict(&probe, r) {
+            tracing::trace!(drone = %me, r, step, other = %other, "transit conflict");
             return Ok(None);
         }
         let traj = probe.assemble(me)?;
@@ -1220,17 +1224,10 @@ fn merge_one(
         if hopeless(r) {
             continue;
         }
-        if let Some(tr) = leg.direct(r, dt, lim, input.grid) {
-            let probe = PlanProbe::new(&tr, start, r, slot, dt);
-            match conflict(&probe, r) {
-                None => {
-                    let traj = probe.assemble(me)?;
-                    return Ok(Some((r, tr, traj)));
-                }
-                Some((step, other)) => {
-                    tracing::trace!(drone = %me, r, step, other = %other, "transit conflict")
-                }
-            }
+        if let Some(tr) = leg.direct(r, dt, lim, input.grid)
+            && let Some(found) = try_transit(r, tr)?
+        {
+            return Ok(Some(found));
         }
         // Detours at the earliest rendezvous, half-way through the re-timing budget and at
         // its end only (each is ten candidates).
@@ -1747,12 +1744,7 @@ mod tests {
 
     #[test]
     fn new_conflict_finds_a_contact_wherever_it_is_and_forgives_only_inherited_ones() {
-        use showguard_shared::grid::Stage;
-        let grid = Grid::new(
-            Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 40.0]).unwrap(),
-            GridSpec::default(),
-        )
-        .unwrap();
+        let grid = crate::transit::tests::grid();
         let (near, far) = (Point3::new(0.0, 0.0, 10.0), Point3::new(20.0, 0.0, 10.0));
         let other = DroneId(1);
         let mut table = Reservations::for_plans(&grid, &Body::default());

@@ -349,11 +349,12 @@ impl<'a> PlanProbe<'a> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use showguard_shared::grid::{GridSpec, Stage};
 
-    fn grid() -> Grid {
+    /// A 100 × 100 × 40 m stage around the origin, default cells.
+    pub(crate) fn grid() -> Grid {
         Grid::new(
             Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 40.0]).unwrap(),
             GridSpec::default(),
