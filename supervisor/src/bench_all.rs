@@ -14,6 +14,9 @@
 //! and 1,000 drones; each incident takes about 20 s because the recovery stage waits for the
 //! fleet to reach the plan's end), and telemetry's load run lasts 30 s (standalone: 60 s).
 //!
+//! `--quick` runs every group at smoke-test sizes ([`Sizes::quick`]), for CI and a check
+//! that all groups work; its figures are not for reporting (the footer says so).
+//!
 //! A failing group (an error or a panic, e.g. a busy port) does not stop the others: it
 //! becomes an error row (`"error"` in JSON, an `error:` line in the table) and the command
 //! exits with 1 at the end.
@@ -81,6 +84,11 @@ pub struct AllArgs {
     /// pipeline, predictor, planner, recovery, telemetry, whatever the order given.
     #[arg(long, value_delimiter = ',', value_enum, value_name = "GROUP")]
     pub only: Vec<Group>,
+    /// Smoke-test sizes (see [`Sizes::quick`]): every group runs its real code at a
+    /// fraction of its size, in seconds instead of minutes. For CI and a quick check that
+    /// the groups work; the figures are too noisy to report.
+    #[arg(long)]
+    pub quick: bool,
     /// Output format (JSON: `{"bench": [{"group", "case", "metric", "value", "unit",
     /// "baseline", "baseline_value", "ratio", "error"}]}`).
     #[arg(long, value_enum, default_value_t)]
@@ -100,6 +108,8 @@ pub struct Sizes {
     pub recovery: (Vec<u64>, usize),
     /// `bench telemetry`: latency-run drones, fallen, load-run drones, load-run seconds.
     pub telemetry: (usize, usize, usize, f64),
+    /// Whether these are the [`Sizes::quick`] smoke-test sizes (the footer says so).
+    pub quick: bool,
 }
 
 impl Sizes {
@@ -112,12 +122,30 @@ impl Sizes {
             planner: (1000, 50, 12),
             recovery: (vec![1, 2, 3], 20),
             telemetry: (200, 40, 1000, 30.0),
+            quick: false,
+        }
+    }
+
+    /// `--quick`: the smallest sizes at which every group still runs its whole path
+    /// (the real stage processes, the model, both assigners at the full 50 × 150 problem
+    /// of `bench recovery`, the load run), one seed or a few calls each.
+    pub fn quick() -> Self {
+        Self {
+            predictor: (10, 16, 30, 3),
+            pipeline: (vec![200], 1, 5),
+            planner: (300, 3, 8),
+            recovery: (vec![1], 2),
+            telemetry: (60, 6, 200, 3.0),
+            quick: true,
         }
     }
 
     /// The footer line naming the sizes of the groups in `ran` that differ from the
     /// standalone defaults.
     fn footer(&self, ran: &[Group]) -> String {
+        if self.quick {
+            return "sizes: --quick smoke-test sizes (too small and noisy to report)\n".to_string();
+        }
         let mut short = Vec::new();
         if ran.contains(&Group::Pipeline) {
             let (drones, incidents, fallen) = &self.pipeline;
@@ -341,7 +369,12 @@ pub fn run(exe: &Path, cfg: &Config, args: &AllArgs) -> Result<ExitCode> {
     };
     groups.sort();
     groups.dedup();
-    let report = run_groups(exe, cfg, &groups, &Sizes::all_run());
+    let sizes = if args.quick {
+        Sizes::quick()
+    } else {
+        Sizes::all_run()
+    };
+    let report = run_groups(exe, cfg, &groups, &sizes);
     emit(args.format, &report, &report.table())?;
     let failed = report.failed();
     if failed.is_empty() {

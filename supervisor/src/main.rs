@@ -532,7 +532,10 @@ fn builtin(cfg: &Config, g: &GenArgs) -> Result<Show> {
     Ok(show)
 }
 
+#[allow(unsafe_code)]
 fn main() -> std::process::ExitCode {
+    // SAFETY: first thing in main, before any thread starts.
+    unsafe { showguard_predictor::learned::fix_candle_threads() };
     let cli = Cli::parse();
     init_tracing(cli.verbose);
     match run(cli) {

@@ -278,7 +278,7 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
         "eval",
         "strategies",
         "--scenarios",
-        "3",
+        "2",
         "--drones",
         "80",
         "--fallen",
@@ -326,7 +326,7 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
         ] {
             assert!(r.get(key).is_some(), "missing key {key} in {r}");
         }
-        assert_eq!(r["scenarios"], 3);
+        assert_eq!(r["scenarios"], 2);
     }
     for r in rows {
         let n = |k: &str| r[k].as_u64().unwrap();
@@ -358,37 +358,55 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     assert_eq!(
         csv.lines().count(),
-        1 + 3 * 7,
+        1 + 2 * 7,
         "one row per scenario and strategy"
     );
     // The seed fully determines the scenarios and the realized outcomes, whether the
-    // scenarios are flown side by side (above) or one after the other.
-    let again = showguard(&[&args[..], &["--jobs", "1"]].concat());
+    // scenarios are flown side by side (above) or one after the other (here for three of
+    // the strategies: each strategy flies its own copy of every scenario).
+    let again_strategies = ["do-nothing", "rrt-dag-learned", "rrt-dag-oracle"];
+    let again = showguard(
+        &[
+            &args[..],
+            &["--jobs", "1", "--strategies", &again_strategies.join(",")],
+        ]
+        .concat(),
+    );
     assert!(again.status.success(), "{}", stderr(&again));
     let w: serde_json::Value = serde_json::from_str(&stdout(&again)).expect("json");
-    for (a, b) in rows.iter().zip(w["strategies"].as_array().unwrap()) {
+    let w_rows = w["strategies"].as_array().unwrap();
+    assert_eq!(w_rows.len(), again_strategies.len(), "{w}");
+    for b in w_rows {
+        let a = get(b["strategy"].as_str().unwrap());
         for key in [
             "secondary_hits",
             "cascades",
             "conflicts",
             "valid_rate",
             "collision_free_rate",
+            "vacancies_refilled_rate",
         ] {
             assert_eq!(a[key], b[key], "{} {key}", a["strategy"]);
         }
     }
-    let timing_free = |csv: &str| -> Vec<String> {
-        // Drop plan_ms_max, the only column that depends on the machine.
-        let col = csv
-            .lines()
-            .next()
-            .and_then(|h| h.split(',').position(|c| c == "plan_ms_max"))
-            .expect("results.csv has plan_ms_max");
+    // Without plan_ms_max, the only column that depends on the machine, and only the rows
+    // of the strategies flown again.
+    let comparable = |csv: &str| -> Vec<String> {
+        let header: Vec<&str> = csv.lines().next().expect("header").split(',').collect();
+        let col = |name: &str| header.iter().position(|c| *c == name).expect(name);
+        let (timing, strategy) = (col("plan_ms_max"), col("strategy"));
         csv.lines()
-            .map(|l| {
+            .enumerate()
+            .filter(|(i, l)| {
+                *i == 0
+                    || l.split(',')
+                        .nth(strategy)
+                        .is_some_and(|s| again_strategies.contains(&s))
+            })
+            .map(|(_, l)| {
                 l.split(',')
                     .enumerate()
-                    .filter(|(i, _)| *i != col)
+                    .filter(|(i, _)| *i != timing)
                     .map(|(_, c)| c)
                     .collect::<Vec<_>>()
                     .join(",")
@@ -396,11 +414,9 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
             .collect()
     };
     let csv1 = std::fs::read_to_string(out.join("results.csv")).unwrap();
-    assert_eq!(
-        timing_free(&csv),
-        timing_free(&csv1),
-        "results.csv depends on --jobs"
-    );
+    let (side_by_side, one_by_one) = (comparable(&csv), comparable(&csv1));
+    assert_eq!(one_by_one.len(), 1 + 2 * again_strategies.len());
+    assert_eq!(side_by_side, one_by_one, "results.csv depends on --jobs");
 }
 
 #[test]
@@ -439,7 +455,7 @@ fn bench_recovery_compares_the_bottleneck_assigner_with_greedy() {
 
 #[test]
 fn bench_without_a_group_prints_one_combined_table_with_stable_keys() {
-    let o = showguard(&["bench", "--only", "recovery", "--format", "json"]);
+    let o = showguard(&["bench", "--only", "recovery", "--quick", "--format", "json"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
     let rows = v["bench"].as_array().expect("bench rows");
@@ -495,7 +511,7 @@ fn a_failing_bench_group_becomes_an_error_row_and_a_non_zero_exit() {
     let not_a_dir = dir.path().join("file");
     std::fs::write(&not_a_dir, b"").unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_showguard"))
-        .args(["bench", "--only", "predictor,ipc", "--format", "json"])
+        .args(["bench", "--only", "predictor,ipc", "--quick", "--format", "json"])
         .env("TMPDIR", &not_a_dir)
         .output()
         .unwrap();

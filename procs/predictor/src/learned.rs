@@ -11,7 +11,9 @@
 //! LSTM's sigmoids and tanhs, which dominate the time) per row and decoder step with the
 //! default sizes; 40 fallen × 64 rollouts × 200 steps is 40 decoder steps of 2 560 rows.
 //! Under contention (other processes on the 2 cores) candle's spinning thread pool loses
-//! time at every op barrier; `CANDLE_NUM_THREADS=1` is then faster. A row that reaches the ground (`z ≤ 0`) stops at the crossing point and stays
+//! time at every op barrier; `CANDLE_NUM_THREADS=1` is then faster. A process that runs the
+//! model calls [`fix_candle_threads`] first (candle otherwise counts the cores again at
+//! every matrix product). A row that reaches the ground (`z ≤ 0`) stops at the crossing point and stays
 //! there. The stride points are interpolated linearly back to the telemetry step.
 
 use crate::features::{Encoded, dec_features, encode_input};
@@ -23,6 +25,37 @@ use nalgebra::{Point3, Vector3};
 use rand::SeedableRng;
 use rand::rngs::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
+
+/// The environment variable candle's CPU matrix products read for their thread count.
+pub const MATMUL_THREADS_VAR: &str = "RAYON_NUM_THREADS";
+
+/// Fixes the thread count of candle's CPU matrix products for the whole process (and the
+/// processes it starts), at the count candle would pick itself; returns it. A count
+/// already in the environment is kept.
+///
+/// candle 0.11 asks for that count at every matrix product and, unless
+/// [`MATMUL_THREADS_VAR`] is set, counts the physical cores again each time: on x86 Linux
+/// by reading `/proc/cpuinfo` (about 0.1 ms here), a hundred times and more per `predict`
+/// call of the default model. The variable, set once, keeps candle's choice and drops the reads.
+///
+/// # Safety
+///
+/// It writes the process environment, which must not race with another thread reading or
+/// writing it: call it first thing in `main`, before any thread starts.
+#[allow(unsafe_code)]
+pub unsafe fn fix_candle_threads() -> usize {
+    let set = std::env::var(MATMUL_THREADS_VAR)
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .filter(|n| *n > 0);
+    if let Some(n) = set {
+        return n;
+    }
+    let n = num_cpus::get_physical().max(1);
+    // SAFETY: the caller guarantees no other thread runs yet.
+    unsafe { std::env::set_var(MATMUL_THREADS_VAR, n.to_string()) };
+    n
+}
 
 /// The learned predictor (name `learned`).
 #[derive(Debug, Clone)]

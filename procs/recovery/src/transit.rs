@@ -334,15 +334,10 @@ impl<'a> PlanProbe<'a> {
         &self.head
     }
 
-    /// The last step of the plan (the slot's).
-    pub fn end_step(&self) -> u32 {
-        self.slot.end_step()
-    }
-
-    /// The plan as a trajectory of `drone`.
-    pub fn assemble(&self, drone: DroneId) -> Result<Trajectory, RecoveryError> {
+    /// The plan as a trajectory of `drone` (the transit's samples move into it).
+    pub fn assemble(self, drone: DroneId) -> Result<Trajectory, RecoveryError> {
         let rendezvous = self.start + self.head.len() as u32;
-        let mut pts = self.head.clone();
+        let mut pts = self.head;
         pts.extend((rendezvous..=self.slot.end_step()).filter_map(|s| self.slot.at(s)));
         Trajectory::new(self.start, pts).map_err(|source| RecoveryError::Trajectory { drone, source })
     }
@@ -382,8 +377,8 @@ pub(crate) mod tests {
         };
         let probe = PlanProbe::new(&go, 10, 30, &slot, 0.1);
         assert_eq!(probe.head().len(), 20);
-        assert_eq!(probe.end_step(), 59);
-        let traj = probe.assemble(DroneId(7)).unwrap();
+        let traj = probe.clone().assemble(DroneId(7)).unwrap();
+        assert_eq!(traj.end_step(), 59);
         assert_eq!((traj.start_step(), traj.end_step()), (10, 59));
         for s in 0..70 {
             assert_eq!(probe.at(s), traj.at(s), "step {s}");
