@@ -535,9 +535,10 @@ fn builtin(cfg: &Config, g: &GenArgs) -> Result<Show> {
 #[allow(unsafe_code)]
 fn main() -> std::process::ExitCode {
     // SAFETY: first thing in main, before any thread starts.
-    unsafe { showguard_predictor::learned::fix_candle_threads() };
+    let matmul_threads = unsafe { showguard_predictor::learned::fix_candle_threads() };
     let cli = Cli::parse();
     init_tracing(cli.verbose);
+    tracing::debug!(matmul_threads, "candle's matrix products use this many threads");
     match run(cli) {
         Ok(code) => code,
         Err(e) => {
