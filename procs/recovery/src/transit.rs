@@ -378,7 +378,6 @@ pub(crate) mod tests {
         let probe = PlanProbe::new(&go, 10, 30, &slot, 0.1);
         assert_eq!(probe.head().len(), 20);
         let traj = probe.clone().assemble(DroneId(7)).unwrap();
-        assert_eq!(traj.end_step(), 59);
         assert_eq!((traj.start_step(), traj.end_step()), (10, 59));
         for s in 0..70 {
             assert_eq!(probe.at(s), traj.at(s), "step {s}");
