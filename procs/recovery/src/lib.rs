@@ -607,7 +607,10 @@ fn reserve(table: &mut Reservations, owner: DroneId, traj: &Trajectory, from: u3
 
 /// A conflict of the plan `at` (position by step, `None` outside it) over `from..=to`
 /// in any of `tables`, without the inherited ones (see [`RecoveryPlan::inherited`]: a
-/// conflict at `start`, and the same pair's during the next [`INHERITED_STEPS`]). Not
+/// conflict at `start`, and the same pair's during the next [`INHERITED_STEPS`], each
+/// only where `default_meets` says the drone's motion without this plan meets someone
+/// too: a plan that steers into a drone its own motion would have missed is not
+/// forgiven, however close the two were at the start). Not
 /// necessarily the first: up to `start + INHERITED_STEPS` the steps are visited in order
 /// (the forgiving needs it), after that the steps around `hint` (where an earlier
 /// candidate met someone) first, then every [`PROBE_STRIDE`]-th step, then the ones in
@@ -620,14 +623,15 @@ fn new_conflict(
     (from, to): (u32, u32),
     start: u32,
     hint: Option<u32>,
+    default_meets: &impl Fn(u32) -> bool,
 ) -> Option<(u32, DroneId)> {
     let query = |s: u32| conflict_with(tables, me, at, s).map(|o| (s, o));
     let forgiving_end = start.saturating_add(INHERITED_STEPS);
     let mut at_start: Vec<DroneId> = Vec::new();
     for s in from..=to.min(forgiving_end) {
         match query(s) {
-            Some((step, other)) if step == start => at_start.push(other),
-            Some((_, other)) if at_start.contains(&other) => {}
+            Some((step, other)) if step == start && default_meets(step) => at_start.push(other),
+            Some((_, other)) if at_start.contains(&other) && default_meets(s) => {}
             found @ Some(_) => return found,
             None => {}
         }
@@ -977,6 +981,7 @@ fn merge_with(
                 retime,
                 window_end,
                 &tables,
+                &input.hidden[c].idle,
             )?;
             match found {
                 Some((rendezvous, transit, trajectory)) => {
@@ -1144,8 +1149,13 @@ fn merge_one(
     retime: u32,
     window_end: u32,
     tables: &[&Reservations],
+    default: &Trajectory,
 ) -> Result<Option<(u32, Transit, Trajectory)>, RecoveryError> {
     let dt = input.show.dt();
+    // Whether the drone's motion without a transit (hovering where it is parked, or its
+    // own show path) meets someone during step `s`: only there is a transit forgiven a
+    // conflict near the start.
+    let default_meets = |s: u32| conflict_at(tables, me, default, s).is_some();
     let lim = &input.limits;
     let last = earliest.saturating_add(retime).min(slot.end_step());
     // The transit against every table; from the rendezvous on the drone flies a show slot,
@@ -1183,14 +1193,30 @@ fn merge_one(
             return Some((start + i as u32, me));
         }
         let at = |s: u32| probe.at(s);
-        let found =
-            new_conflict(tables, me, &at, (start, r.saturating_sub(1)), start, hint.get()).or_else(|| {
-                if cached(r) {
-                    slot_blocked(r)
-                } else {
-                    new_conflict(slot_tables, me, &at, (r, window_end.max(r + 1)), start, None)
-                }
-            });
+        let found = new_conflict(
+            tables,
+            me,
+            &at,
+            (start, r.saturating_sub(1)),
+            start,
+            hint.get(),
+            &default_meets,
+        )
+        .or_else(|| {
+            if cached(r) {
+                slot_blocked(r)
+            } else {
+                new_conflict(
+                    slot_tables,
+                    me,
+                    &at,
+                    (r, window_end.max(r + 1)),
+                    start,
+                    None,
+                    &default_meets,
+                )
+            }
+        });
         if let Some((step, _)) = found {
             hint.set(Some(step));
         }
@@ -1385,10 +1411,20 @@ fn choose_idles(
         }));
         let mut first_hit = None;
         let mut pick = None;
+        // Whether hovering on where it is parked meets someone during step `s`: only
+        // there is a move forgiven a conflict near the start.
+        let idle_meets = |s: u32| {
+            h.idle.window(s, s).is_some_and(|w| {
+                index.first_conflict(h.id, &w).is_some()
+                    || others.first_conflict(h.id, &w).is_some()
+                    || undecided_hover(h.id, &w, &decided).is_some()
+            })
+        };
         for option in options {
             let option = option?;
             // A conflict of a pair already in conflict at the start step, while the two
-            // separate, is inherited (see `RecoveryPlan::inherited`).
+            // separate, is inherited (see `RecoveryPlan::inherited`), where hovering on
+            // would meet someone too.
             let mut from = start;
             let mut at_start: Vec<DroneId> = Vec::new();
             let hit = loop {
@@ -1400,8 +1436,9 @@ fn choose_idles(
                     .or_else(|| others.first_conflict(h.id, &ahead))
                     .or_else(|| undecided_hover(h.id, &ahead, &decided));
                 match hit {
-                    Some((step, other)) if step == start => at_start.push(other),
-                    Some((step, other)) if step <= start + INHERITED_STEPS && at_start.contains(&other) => {}
+                    Some((step, other)) if step == start && idle_meets(step) => at_start.push(other),
+                    Some((step, other))
+                        if step <= start + INHERITED_STEPS && at_start.contains(&other) && idle_meets(step) => {}
                     found => break found,
                 }
                 from = hit.map_or(from, |(step, _)| step + 1);
@@ -1560,11 +1597,18 @@ fn verify(
     // own): it keeps apart from the other show trajectories of `keep` by construction, so
     // only `rest` (recovery and idle motion) is asked there.
     // Assigned drones are asked about the obstacles too, all the way.
-    let mut check =
-        |me: DroneId, traj: &Trajectory, show_from: u32, assigned: bool| -> Option<(u32, DroneId)> {
+    // A conflict is inherited only where the drone's motion without the plan (`default`)
+    // meets someone too.
+    let mut check = |me: DroneId,
+                     traj: &Trajectory,
+                     default: &Trajectory,
+                     show_from: u32,
+                     assigned: bool|
+     -> Option<(u32, DroneId)> {
             let mut from = start;
             let mut at_start: Vec<DroneId> = Vec::new();
             let n = if assigned { 2 } else { 1 };
+            let default_meets = |s: u32| conflict_at(&[keep, &rest, obstacles][..n + 1], me, default, s).is_some();
             loop {
                 let before_show = if from < show_from {
                     first_conflict(&[keep, &rest, obstacles][..n + 1], me, traj, from, show_from - 1)
@@ -1581,12 +1625,14 @@ fn verify(
                     )
                 });
                 match found {
-                    Some((step, other)) if step == start => {
+                    Some((step, other)) if step == start && default_meets(step) => {
                         inherited.push(collision(me, other, traj, step));
                         at_start.push(other);
                         from = step + 1;
                     }
-                    Some((step, other)) if step <= start + INHERITED_STEPS && at_start.contains(&other) => {
+                    Some((step, other))
+                        if step <= start + INHERITED_STEPS && at_start.contains(&other) && default_meets(step) =>
+                    {
                         from = step + 1;
                     }
                     found => return found,
@@ -1595,7 +1641,7 @@ fn verify(
         };
     for a in accepted {
         let me = input.hidden[a.col].id;
-        if let Some((step, other)) = check(me, &a.trajectory, a.rendezvous, true) {
+        if let Some((step, other)) = check(me, &a.trajectory, &input.hidden[a.col].idle, a.rendezvous, true) {
             return Err((collision(me, other, &a.trajectory, step), Some(me)));
         }
     }
@@ -1605,7 +1651,7 @@ fn verify(
         }
         let flies_show = !h.parked && idles[c] == h.idle;
         let show_from = if flies_show { start } else { window_end + 1 };
-        if let Some((step, other)) = check(h.id, &idles[c], show_from, false) {
+        if let Some((step, other)) = check(h.id, &idles[c], &h.idle, show_from, false) {
             return Err((
                 collision(h.id, other, &idles[c], step),
                 is_assigned(other).then_some(other),
@@ -1766,7 +1812,7 @@ mod tests {
             }
         };
         let find = |at: &dyn Fn(u32) -> Option<Point3<f64>>, hint| {
-            new_conflict(&[&table], me, &at, (start, 180), start, hint)
+            new_conflict(&[&table], me, &at, (start, 180), start, hint, &|_| true)
         };
         assert_eq!(find(&plan(&[]), None), None);
         for k in (52..=170).step_by(7) {
@@ -1789,6 +1835,15 @@ mod tests {
         // The same pair again later, or a contact that was not there at the start: found.
         assert!(find(&plan(&[start..=start + 5, 100..=101]), Some(start + 3)).is_some());
         assert!(find(&plan(&[start + 4..=start + 6]), None).is_some());
+        // Forgiven only where the drone's motion without the plan meets someone too: a
+        // plan that steers into a drone its own motion misses is not, even from the start.
+        let judged = |at: &dyn Fn(u32) -> Option<Point3<f64>>, own: &dyn Fn(u32) -> bool| {
+            new_conflict(&[&table], me, &at, (start, 180), start, None, &own)
+        };
+        let contact = plan(&[start..=start + 5]);
+        assert_eq!(judged(&contact, &|_| false), Some((start, other)));
+        assert_eq!(judged(&contact, &|s| s <= start + 2), Some((start + 3, other)));
+        assert_eq!(judged(&contact, &|s| s <= start + 5), None);
     }
 
     /// The rendezvous step on slot 3, if someone is assigned to it.
