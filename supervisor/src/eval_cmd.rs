@@ -88,9 +88,16 @@ pub enum EvalCmd {
         /// it, the planning times do; use 1 for clean timings).
         #[arg(long)]
         jobs: Option<usize>,
-        /// Directory for results.csv, strategies.md and strategies.png.
+        /// Directory for results.csv, strategies.md, strategies.png and flights.jsonl
+        /// (every flight, appended as it lands).
         #[arg(long, default_value = "strategies-eval")]
         out: PathBuf,
+        /// Keep the flights already in OUT/flights.jsonl (an interrupted run of the same
+        /// executable, show, configuration, seed, fallen range, layouts and replan
+        /// interval) and fly only the missing ones; the report is the same as an
+        /// uninterrupted run's.
+        #[arg(long)]
+        resume: bool,
         /// Output format.
         #[arg(long, value_enum, default_value_t)]
         format: Format,
@@ -130,6 +137,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
             replan_interval,
             jobs,
             out,
+            resume,
             format,
         } => {
             if !(replan_interval.is_finite() && replan_interval >= 0.0) {
@@ -177,7 +185,16 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
                 )
                 .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
             );
-            let report = es::run(show, &c, &run, &bar)?;
+            let identity = es::RunIdentity::of(&show, &c, &run)?;
+            let checkpoint = es::Checkpoint::open(&out, &identity, resume)?;
+            if checkpoint.resumed() > 0 {
+                eprintln!(
+                    "resuming: {} flights kept from {}",
+                    checkpoint.resumed(),
+                    out.join(es::Checkpoint::FILE).display()
+                );
+            }
+            let report = es::run(show, &c, &run, Some(&checkpoint), &bar)?;
             bar.finish_and_clear();
             report.write(&out)?;
             emit(

@@ -7,19 +7,24 @@
 //! [`crate::strategies`] flies every scenario; the report sums what happened per strategy
 //! and checks the acceptance (learned RRT-DAG within 10 % of do-nothing's
 //! secondary hits and within the oracle's plus 2 % of do-nothing's).
+//!
+//! Every flight is appended to `DIR/flights.jsonl` as it lands ([`Checkpoint`]): an
+//! evaluation that was stopped resumes with `--resume`, flying only what is missing.
 
 use crate::plot::{BarPanel, bars_png};
 use crate::strategies::{self, StrategyParams};
 use rand::rngs::ChaCha8Rng;
 use rand::{RngExt, SeedableRng};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use showguard_shared::config::Config;
 use showguard_shared::show::Show;
 use showguard_sim::evaluate::{EvalConfig, Outcome, evaluate};
 use showguard_sim::scenario::{Layout, Scenario, ScenarioParams};
+use std::collections::HashMap;
 use std::fmt::Write as _;
-use std::path::Path;
-use std::sync::Arc;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 /// Errors of the evaluation.
 #[derive(Debug, thiserror::Error)]
@@ -44,7 +49,7 @@ pub enum EvalError {
 }
 
 /// Which layouts the scenarios use.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Layouts {
     /// Alternately clustered (even scenarios) and uniform (odd).
@@ -145,7 +150,7 @@ pub struct StrategySummary {
 }
 
 /// One scenario flown by one strategy (a row of `results.csv`).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Row {
     /// Scenario index.
     pub scenario: usize,
@@ -234,11 +239,222 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
-/// Flies every scenario with every strategy; `progress` is told after each flight.
+/// What a run's flights depend on besides the scenario index and the strategy: a
+/// checkpoint written under another identity cannot be resumed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunIdentity {
+    /// Digest of the running executable (another build may fly differently).
+    pub build: String,
+    /// The show's name, drones and a digest of its trajectories and hidden flags.
+    pub show: String,
+    /// Digest of the whole configuration.
+    pub config: String,
+    /// Seed of the scenarios.
+    pub seed: u64,
+    /// Range of failing drones.
+    pub fallen: [usize; 2],
+    /// Layouts.
+    pub layouts: Layouts,
+    /// Minimum time between two strategy calls, s.
+    pub replan_interval: f64,
+}
+
+/// 64-bit FNV-1a over `words`.
+fn fnv(words: impl IntoIterator<Item = u64>) -> u64 {
+    words.into_iter().fold(0xcbf2_9ce4_8422_2325u64, |h, w| {
+        (h ^ w).wrapping_mul(0x100_0000_01b3)
+    })
+}
+
+impl RunIdentity {
+    /// The identity of `run` on `show` with `cfg`, flown by this executable.
+    pub fn of(show: &Show, cfg: &Config, run: &RunParams) -> Result<Self, EvalError> {
+        let exe = std::env::current_exe().and_then(std::fs::read).map_err(|e| {
+            EvalError::Args(format!(
+                "reading the running executable (for the checkpoint): {e}"
+            ))
+        })?;
+        let build = fnv(exe.chunks(8).map(|c| {
+            let mut w = [0u8; 8];
+            w[..c.len()].copy_from_slice(c);
+            u64::from_le_bytes(w)
+        }));
+        let traj = fnv(show.drones().iter().flat_map(|d| {
+            std::iter::once(u64::from(d.hidden)).chain(
+                d.trajectory
+                    .points()
+                    .iter()
+                    .flat_map(|p| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()]),
+            )
+        }));
+        let config = serde_json::to_vec(cfg).map_err(|e| EvalError::Args(format!("configuration: {e}")))?;
+        Ok(Self {
+            build: format!("{build:016x}"),
+            show: format!("{} ({} drones) {traj:016x}", show.name(), show.drones().len()),
+            config: format!("{:016x}", fnv(config.iter().map(|&b| u64::from(b)))),
+            seed: run.seed,
+            fallen: [run.fallen.0, run.fallen.1],
+            layouts: run.layouts,
+            replan_interval: run.replan_interval,
+        })
+    }
+
+    /// The first field in which `self` and `other` differ.
+    fn differs(&self, other: &Self) -> Option<&'static str> {
+        [
+            ("build (the executable)", self.build != other.build),
+            ("show", self.show != other.show),
+            ("configuration", self.config != other.config),
+            ("seed", self.seed != other.seed),
+            ("fallen", self.fallen != other.fallen),
+            ("layouts", self.layouts != other.layouts),
+            (
+                "replan interval",
+                self.replan_interval.to_bits() != other.replan_interval.to_bits(),
+            ),
+        ]
+        .into_iter()
+        .find_map(|(name, d)| d.then_some(name))
+    }
+}
+
+/// The first line of `flights.jsonl`.
+#[derive(Debug, Serialize, Deserialize)]
+struct CheckpointHeader {
+    identity: RunIdentity,
+}
+
+/// The flights of a run on disk, `DIR/flights.jsonl`: a header line with the
+/// [`RunIdentity`], then one [`Row`] per line, appended (and flushed) as each flight
+/// lands. Resuming keeps the rows of the same identity and flies only the missing
+/// (scenario, strategy) pairs; the rows are the same as an uninterrupted run's because a
+/// flight depends only on the identity, the scenario and the strategy.
+#[derive(Debug)]
+pub struct Checkpoint {
+    path: PathBuf,
+    done: HashMap<(usize, String), Row>,
+    file: Mutex<std::fs::File>,
+}
+
+impl Checkpoint {
+    /// The file name inside the output directory.
+    pub const FILE: &'static str = "flights.jsonl";
+
+    /// Opens `dir/flights.jsonl` for `identity`. With `resume`, the flights already there
+    /// are kept (an error if the file was written under another identity or a line other
+    /// than the last is malformed; a last line cut short by the interruption is dropped);
+    /// without, or when there is no file, it starts empty.
+    pub fn open(dir: &Path, identity: &RunIdentity, resume: bool) -> Result<Self, EvalError> {
+        let path = dir.join(Self::FILE);
+        let w = |detail: String| EvalError::Write {
+            path: path.display().to_string(),
+            detail,
+        };
+        std::fs::create_dir_all(dir).map_err(|e| EvalError::Write {
+            path: dir.display().to_string(),
+            detail: e.to_string(),
+        })?;
+        let mut done = HashMap::new();
+        let existing = if resume && path.exists() {
+            Some(std::fs::read_to_string(&path).map_err(|e| w(e.to_string()))?)
+        } else {
+            None
+        };
+        let mut keep_bytes = 0usize;
+        if let Some(text) = &existing {
+            let bad = |line: usize, what: String| {
+                EvalError::Args(format!("--resume: {} line {line}: {what}", path.display()))
+            };
+            let mut lines = text.split_inclusive('\n').enumerate().peekable();
+            let header = lines.next().map(|(_, l)| l).unwrap_or_default();
+            let header: CheckpointHeader = serde_json::from_str(header.trim_end())
+                .map_err(|e| bad(1, format!("not a checkpoint header ({e})")))?;
+            if let Some(field) = identity.differs(&header.identity) {
+                return Err(EvalError::Args(format!(
+                    "--resume: {} was written by another run: its {field} differs (start afresh without --resume, or use another --out)",
+                    path.display()
+                )));
+            }
+            keep_bytes = text.lines().next().map_or(0, |l| l.len() + 1);
+            while let Some((i, line)) = lines.next() {
+                let last = lines.peek().is_none();
+                match (serde_json::from_str::<Row>(line.trim_end()), line.ends_with('\n')) {
+                    (Ok(row), true) => {
+                        done.insert((row.scenario, row.outcome.strategy.clone()), row);
+                        keep_bytes += line.len();
+                    }
+                    // The interruption came while the last flight was being written.
+                    _ if last => {
+                        tracing::warn!(
+                            line = i + 1,
+                            "checkpoint: the last flight was cut short; flying it again"
+                        );
+                    }
+                    (Err(e), _) => return Err(bad(i + 1, e.to_string())),
+                    (Ok(_), false) => return Err(bad(i + 1, "a flight without its line end".into())),
+                }
+            }
+        }
+        let file = if existing.is_some() {
+            let f = std::fs::OpenOptions::new()
+                .write(true)
+                .open(&path)
+                .map_err(|e| w(e.to_string()))?;
+            // Drop a cut-short last line, then append after the kept ones.
+            f.set_len(keep_bytes as u64).map_err(|e| w(e.to_string()))?;
+            let mut f = f;
+            std::io::Seek::seek(&mut f, std::io::SeekFrom::End(0)).map_err(|e| w(e.to_string()))?;
+            f
+        } else {
+            let mut f = std::fs::File::create(&path).map_err(|e| w(e.to_string()))?;
+            let header = serde_json::to_string(&CheckpointHeader {
+                identity: identity.clone(),
+            })
+            .map_err(|e| w(e.to_string()))?;
+            writeln!(f, "{header}").map_err(|e| w(e.to_string()))?;
+            f
+        };
+        Ok(Self {
+            path,
+            done,
+            file: Mutex::new(file),
+        })
+    }
+
+    /// Flights kept from an earlier run.
+    pub fn resumed(&self) -> usize {
+        self.done.len()
+    }
+
+    /// The kept flight of `scenario` by `strategy`, if any.
+    fn get(&self, scenario: usize, strategy: &str) -> Option<&Row> {
+        self.done.get(&(scenario, strategy.to_string()))
+    }
+
+    /// Appends a flight (one line, flushed).
+    fn record(&self, row: &Row) -> Result<(), EvalError> {
+        let w = |detail: String| EvalError::Write {
+            path: self.path.display().to_string(),
+            detail,
+        };
+        let line = serde_json::to_string(row).map_err(|e| w(e.to_string()))?;
+        let mut f = self
+            .file
+            .lock()
+            .map_err(|_| w("the checkpoint lock is poisoned".into()))?;
+        writeln!(f, "{line}")
+            .and_then(|()| f.flush())
+            .map_err(|e| w(e.to_string()))
+    }
+}
+
+/// Flies every scenario with every strategy; `progress` is told after each flight. With a
+/// `checkpoint`, its kept flights are taken as they are and every new one is recorded.
 pub fn run(
     show: Arc<Show>,
     cfg: &Config,
     run: &RunParams,
+    checkpoint: Option<&Checkpoint>,
     progress: &indicatif::ProgressBar,
 ) -> Result<Report, EvalError> {
     let (lo, hi) = run.fallen;
@@ -275,21 +491,41 @@ pub fn run(
             if k >= run.scenarios {
                 return Ok(rows);
             }
-            let (sc, layout) = scenario(&show, run, run.first + k)?;
+            let index = run.first + k;
+            let kept = |name: &str| checkpoint.and_then(|c| c.get(index, name));
+            if built.iter().all(|s| kept(s.name()).is_some()) {
+                for (i, s) in built.iter().enumerate() {
+                    rows.extend(kept(s.name()).map(|r| (k, i, r.clone())));
+                    progress.inc(1);
+                }
+                continue;
+            }
+            let (sc, layout) = scenario(&show, run, index)?;
             for (i, s) in built.iter_mut().enumerate() {
-                progress.set_message(format!("scenario {k}: {}", s.name()));
+                if let Some(r) = kept(s.name()) {
+                    if r.seed != sc.seed {
+                        return Err(EvalError::Args(format!(
+                            "checkpoint: scenario {index} has seed {} there, {} here",
+                            r.seed, sc.seed
+                        )));
+                    }
+                    rows.push((k, i, r.clone()));
+                    progress.inc(1);
+                    continue;
+                }
+                progress.set_message(format!("scenario {index}: {}", s.name()));
                 let outcome = evaluate::<std::io::Sink>(&sc, s.as_mut(), &eval, None)?;
-                rows.push((
-                    k,
-                    i,
-                    Row {
-                        scenario: run.first + k,
-                        seed: sc.seed,
-                        layout,
-                        fallen: sc.failures.len(),
-                        outcome,
-                    },
-                ));
+                let row = Row {
+                    scenario: index,
+                    seed: sc.seed,
+                    layout,
+                    fallen: sc.failures.len(),
+                    outcome,
+                };
+                if let Some(c) = checkpoint {
+                    c.record(&row)?;
+                }
+                rows.push((k, i, row));
                 progress.inc(1);
             }
         }

@@ -420,6 +420,89 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
 }
 
 #[test]
+fn an_interrupted_eval_resumes_with_the_flights_it_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let (full, part) = (dir.path().join("full"), dir.path().join("part"));
+    let args = |out: &Path, seed: &str| -> Vec<String> {
+        [
+            "eval",
+            "strategies",
+            "--scenarios",
+            "3",
+            "--drones",
+            "80",
+            "--fallen",
+            "6-10",
+            "--seed",
+            seed,
+            "--strategies",
+            "do-nothing,rrt-dag-oracle",
+            "--jobs",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+        ]
+        .iter()
+        .map(|s| (*s).to_string())
+        .collect()
+    };
+    let run = |a: Vec<String>| showguard(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let o = run(args(&full, "11"));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let flights = std::fs::read_to_string(full.join("flights.jsonl")).unwrap();
+    let lines: Vec<&str> = flights.lines().collect();
+    assert_eq!(lines.len(), 1 + 3 * 2, "a header and one line per flight");
+    // Interrupted after three flights, in the middle of writing the fourth.
+    std::fs::create_dir_all(&part).unwrap();
+    let kept = format!("{}\n", lines[..4].join("\n"));
+    std::fs::write(
+        part.join("flights.jsonl"),
+        format!("{kept}{}", &lines[4][..lines[4].len() / 2]),
+    )
+    .unwrap();
+    let mut resume = args(&part, "11");
+    resume.push("--resume".into());
+    let o = run(resume.clone());
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("3 flights kept"), "{}", stderr(&o));
+    let after = std::fs::read_to_string(part.join("flights.jsonl")).unwrap();
+    assert!(after.starts_with(&kept), "the kept flights stay as they were");
+    assert_eq!(
+        after.lines().count(),
+        1 + 3 * 2,
+        "the cut-short flight is flown again"
+    );
+    // The same report, but for the planning times (the machine's).
+    let no_timing = |csv: &str| -> Vec<String> {
+        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let timing = header.iter().position(|c| *c == "plan_ms_max").unwrap();
+        csv.lines()
+            .map(|l| {
+                l.split(',')
+                    .enumerate()
+                    .filter(|(i, _)| *i != timing)
+                    .map(|(_, c)| c)
+                    .collect::<Vec<_>>()
+                    .join(",")
+            })
+            .collect()
+    };
+    let read = |d: &Path| std::fs::read_to_string(d.join("results.csv")).unwrap();
+    assert_eq!(no_timing(&read(&full)), no_timing(&read(&part)));
+    // Another seed's flights are not this run's; a broken line is named.
+    let mut other = args(&part, "12");
+    other.push("--resume".into());
+    let o = run(other);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("seed differs"), "{}", stderr(&o));
+    let broken = after.replacen("\"strategy\"", "\"strat", 2);
+    std::fs::write(part.join("flights.jsonl"), broken).unwrap();
+    let o = run(resume);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("flights.jsonl line 2"), "{}", stderr(&o));
+}
+
+#[test]
 fn bench_recovery_compares_the_bottleneck_assigner_with_greedy() {
     let o = showguard(&[
         "bench",

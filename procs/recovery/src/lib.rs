@@ -1438,7 +1438,9 @@ fn choose_idles(
                 match hit {
                     Some((step, other)) if step == start && idle_meets(step) => at_start.push(other),
                     Some((step, other))
-                        if step <= start + INHERITED_STEPS && at_start.contains(&other) && idle_meets(step) => {}
+                        if step <= start + INHERITED_STEPS
+                            && at_start.contains(&other)
+                            && idle_meets(step) => {}
                     found => break found,
                 }
                 from = hit.map_or(from, |(step, _)| step + 1);
@@ -1605,40 +1607,43 @@ fn verify(
                      show_from: u32,
                      assigned: bool|
      -> Option<(u32, DroneId)> {
-            let mut from = start;
-            let mut at_start: Vec<DroneId> = Vec::new();
-            let n = if assigned { 2 } else { 1 };
-            let default_meets = |s: u32| conflict_at(&[keep, &rest, obstacles][..n + 1], me, default, s).is_some();
-            loop {
-                let before_show = if from < show_from {
-                    first_conflict(&[keep, &rest, obstacles][..n + 1], me, traj, from, show_from - 1)
-                } else {
-                    None
-                };
-                let found = before_show.or_else(|| {
-                    first_conflict(
-                        &[&rest, obstacles][..n],
-                        me,
-                        traj,
-                        from.max(show_from),
-                        window_end,
-                    )
-                });
-                match found {
-                    Some((step, other)) if step == start && default_meets(step) => {
-                        inherited.push(collision(me, other, traj, step));
-                        at_start.push(other);
-                        from = step + 1;
-                    }
-                    Some((step, other))
-                        if step <= start + INHERITED_STEPS && at_start.contains(&other) && default_meets(step) =>
-                    {
-                        from = step + 1;
-                    }
-                    found => return found,
+        let mut from = start;
+        let mut at_start: Vec<DroneId> = Vec::new();
+        let n = if assigned { 2 } else { 1 };
+        let default_meets =
+            |s: u32| conflict_at(&[keep, &rest, obstacles][..n + 1], me, default, s).is_some();
+        loop {
+            let before_show = if from < show_from {
+                first_conflict(&[keep, &rest, obstacles][..n + 1], me, traj, from, show_from - 1)
+            } else {
+                None
+            };
+            let found = before_show.or_else(|| {
+                first_conflict(
+                    &[&rest, obstacles][..n],
+                    me,
+                    traj,
+                    from.max(show_from),
+                    window_end,
+                )
+            });
+            match found {
+                Some((step, other)) if step == start && default_meets(step) => {
+                    inherited.push(collision(me, other, traj, step));
+                    at_start.push(other);
+                    from = step + 1;
                 }
+                Some((step, other))
+                    if step <= start + INHERITED_STEPS
+                        && at_start.contains(&other)
+                        && default_meets(step) =>
+                {
+                    from = step + 1;
+                }
+                found => return found,
             }
-        };
+        }
+    };
     for a in accepted {
         let me = input.hidden[a.col].id;
         if let Some((step, other)) = check(me, &a.trajectory, &input.hidden[a.col].idle, a.rendezvous, true) {
