@@ -319,6 +319,51 @@ pub fn capsule_cells_ijk(
     }
 }
 
+/// Whether the capsules of `radius` about the segments `a1 → b1` and `a2 → b2` share an
+/// in-grid cell: some cell [`capsule_cells_ijk`] reports for both. Only the cells of the
+/// overlap of their two [`capsule_range`]s are tested (every shared cell lies in both),
+/// each with the same test, so the answer is the one of comparing the two cell sets.
+pub fn capsules_share_cell(
+    grid: &Grid,
+    (a1, b1): (&Point3<f64>, &Point3<f64>),
+    (a2, b2): (&Point3<f64>, &Point3<f64>),
+    radius: f64,
+) -> bool {
+    let (Some(r1), Some(r2)) = (
+        capsule_range(grid, a1, b1, radius),
+        capsule_range(grid, a2, b2, radius),
+    ) else {
+        return false;
+    };
+    let range: [(u32, u32); 3] = std::array::from_fn(|ax| (r1[ax].0.max(r2[ax].0), r1[ax].1.min(r2[ax].1)));
+    if range.iter().any(|(lo, hi)| lo > hi) {
+        return false;
+    }
+    let e = grid.spec().cell;
+    let origin = grid.stage().min();
+    let half = Vector3::repeat(0.5 * e);
+    let rr = radius * radius;
+    let outer = radius + 0.5 * 3f64.sqrt() * e + 1e-9;
+    let outer2 = outer * outer;
+    let (d1, d2) = (b1 - a1, b2 - a2);
+    let (dd1, dd2) = (d1.norm_squared(), d2.norm_squared());
+    for k in range[2].0..=range[2].1 {
+        let z = origin.z + f64::from(k) * e;
+        for j in range[1].0..=range[1].1 {
+            let y = origin.y + f64::from(j) * e;
+            for i in range[0].0..=range[0].1 {
+                let lo = Point3::new(origin.x + f64::from(i) * e, y, z);
+                if covers(a1, &d1, dd1, dd1 == 0.0, &lo, e, rr, rr, outer2, &half)
+                    && covers(a2, &d2, dd2, dd2 == 0.0, &lo, e, rr, rr, outer2, &half)
+                {
+                    return true;
+                }
+            }
+        }
+    }
+    false
+}
+
 /// Appends to `out` the keys of the cells within `radius` of the segment from `a` to `b`
 /// (a sphere when `a == b`). Cells outside the grid are skipped. Keys are in grid order
 /// (increasing), so each call's output is sorted.
@@ -545,6 +590,27 @@ mod tests {
             let mut fast = Vec::new();
             capsule_cells(&g, &a, &b, r, &mut fast);
             proptest::prop_assert_eq!(fast, capsule_cells_exhaustive(&g, &a, &b, r));
+        }
+
+        /// Two capsules share a cell exactly when their cell sets meet.
+        #[test]
+        fn capsules_share_a_cell_when_their_cell_sets_meet(
+            ax in -19.0f64..19.0, ay in -19.0f64..19.0, az in 0.0f64..39.0,
+            dx in -2.0f64..2.0, dy in -2.0f64..2.0, dz in -2.0f64..2.0,
+            ox in -2.5f64..2.5, oy in -2.5f64..2.5, oz in -2.5f64..2.5,
+            ex in -2.0f64..2.0, ey in -2.0f64..2.0, ez in -2.0f64..2.0,
+            r in 0.05f64..1.0, still in 0u8..3,
+        ) {
+            let g = grid();
+            let a1 = Point3::new(ax, ay, az);
+            let b1 = if still == 1 { a1 } else { a1 + Vector3::new(dx, dy, dz) };
+            let a2 = a1 + Vector3::new(ox, oy, oz);
+            let b2 = if still == 2 { a2 } else { a2 + Vector3::new(ex, ey, ez) };
+            let (mut c1, mut c2) = (Vec::new(), Vec::new());
+            capsule_cells(&g, &a1, &b1, r, &mut c1);
+            capsule_cells(&g, &a2, &b2, r, &mut c2);
+            let meet = c1.iter().any(|c| c2.binary_search(c).is_ok());
+            proptest::prop_assert_eq!(capsules_share_cell(&g, (&a1, &b1), (&a2, &b2), r), meet);
         }
     }
 

@@ -18,7 +18,7 @@
 use crate::risk::KeyMap;
 use nalgebra::{Point3, Vector3};
 use showguard_shared::Trajectory;
-use showguard_shared::footprint::{Body, capsule_cells_ijk, capsule_covers};
+use showguard_shared::footprint::{Body, capsules_share_cell};
 use showguard_shared::grid::Grid;
 use showguard_shared::show::DroneId;
 
@@ -241,8 +241,7 @@ impl Reservations {
         if (0..3).any(|ax| idx.lo[ax] > hi[ax] || idx.hi[ax] < lo[ax]) {
             return None;
         }
-        let mut mine: Option<Vec<[u32; 3]>> = None;
-        let mut check = |seg: &Segment| -> bool {
+        let check = |seg: &Segment| -> bool {
             if seg.owner == me {
                 return false;
             }
@@ -260,14 +259,7 @@ impl Reservations {
                     return true;
                 }
             }
-            let cells = mine.get_or_insert_with(|| {
-                let mut v = Vec::new();
-                capsule_cells_ijk(&self.grid, a, b, self.radius, |i, j, k| v.push([i, j, k]));
-                v
-            });
-            cells
-                .iter()
-                .any(|&[i, j, k]| capsule_covers(&self.grid, &seg.a, &seg.b, self.radius, i, j, k))
+            capsules_share_cell(&self.grid, (a, b), (&seg.a, &seg.b), self.radius)
         };
         if let Some(seg) = idx.segs[idx.tail.min(idx.segs.len())..].iter().find(|s| check(s)) {
             return Some(seg.owner);

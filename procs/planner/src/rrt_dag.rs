@@ -355,16 +355,44 @@ struct Dag {
     /// Every vertex by its exact state `(layer, p, v)`: an action that reaches a state
     /// already in the DAG adds an edge to it, not a copy (a drone boxed in, whose growth
     /// keeps coming to rest on the same spot, would spend its budget on copies).
-    states: std::collections::HashMap<[u64; 7], usize>,
+    states: StateMap,
     /// Per vertex, the cost of the cheapest path to it found when its edges were added:
     /// an upper bound of its shortest-path `C` (an edge added later into a vertex lowers
     /// its bound but not its descendants'); the exact `C` is the relaxation's at the end.
     bound: Vec<f64>,
-    /// Vertices whose hover check failed (at rest, in the parking space or not).
-    no_hover: std::collections::HashSet<usize>,
+    /// Per vertex: its hover check failed (at rest, in the parking space or not).
+    no_hover: Vec<bool>,
     /// A parking vertex whose bound is within the stop cost: growth ends.
     done: bool,
 }
+
+/// Hashes a [`state_key`]: its words, multiplied and rotated in (the keys are the DAG's
+/// own states, not an adversary's: SipHash bought nothing and cost a tenth of the growth).
+#[derive(Debug, Default, Clone, Copy)]
+struct StateHasher(u64);
+
+impl std::hash::Hasher for StateHasher {
+    fn finish(&self) -> u64 {
+        let h = self.0;
+        (h ^ (h >> 32)).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for c in bytes.chunks(8) {
+            let mut w = [0u8; 8];
+            w[..c.len()].copy_from_slice(c);
+            self.write_u64(u64::from_le_bytes(w));
+        }
+    }
+    fn write_u64(&mut self, x: u64) {
+        self.0 = (self.0.rotate_left(5) ^ x).wrapping_mul(0x51_7cc1_b727_220a_95);
+    }
+    fn write_usize(&mut self, x: usize) {
+        self.write_u64(x as u64);
+    }
+}
+
+/// Vertex index by exact state.
+type StateMap = std::collections::HashMap<[u64; 7], usize, std::hash::BuildHasherDefault<StateHasher>>;
 
 /// The exact state of a vertex, for [`Dag::states`].
 fn state_key(layer: u32, p: &Point3<f64>, v: &Vector3<f64>) -> [u64; 7] {
@@ -467,14 +495,17 @@ impl Dag {
             || self.bound[id] > g.stop_cost
             || v.v.norm() >= 1e-9
             || step >= g.scene.park_by
-            || self.no_hover.contains(&id)
+            || self.no_hover.get(id).is_some_and(|&x| x)
         {
             return;
         }
         if g.scene.can_hover(g.drone, &v.p, step) {
             self.done = true;
         } else {
-            self.no_hover.insert(id);
+            if self.no_hover.len() <= id {
+                self.no_hover.resize(id + 1, false);
+            }
+            self.no_hover[id] = true;
         }
     }
 }
@@ -585,9 +616,9 @@ pub fn plan_drone(
         by_layer: vec![Vec::new(); layers as usize + 1],
         edges: 0,
         buf: Vec::new(),
-        states: std::collections::HashMap::from([(state_key(0, &p0, &v0), 0)]),
+        states: StateMap::from_iter([(state_key(0, &p0, &v0), 0)]),
         bound: vec![0.0],
-        no_hover: std::collections::HashSet::new(),
+        no_hover: Vec::new(),
         done: false,
     };
     dag.by_layer[0].push(0);
@@ -741,7 +772,9 @@ pub fn plan_drone(
     order.sort_by(|&a, &b| cost[a].total_cmp(&cost[b]).then(vs[a].layer.cmp(&vs[b].layer)));
     let mut best = order
         .iter()
-        .find(|&&i| !no_hover.contains(&i) && scene.can_hover(drone, &vs[i].p, step_of(vs[i].layer)))
+        .find(|&&i| {
+            !no_hover.get(i).is_some_and(|&x| x) && scene.can_hover(drone, &vs[i].p, step_of(vs[i].layer))
+        })
         .map(|&i| (i, cost[i], true));
     if best.is_none() && rest_anywhere {
         // The least-risk rest spot: path and hover together (the order is by path cost,
