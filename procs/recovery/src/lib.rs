@@ -434,7 +434,10 @@ pub struct RecoveryPlan {
     /// Conflicts already there at the plan's first step, between drones whose every plan
     /// is at that place then (a drone parked where the show flies right after `t_end`),
     /// and the same pairs' conflicts during the next second while they separate: no
-    /// recovery plan can avoid them; they are reported, not counted in `collision`.
+    /// recovery plan can avoid them; they are reported, not counted in `collision`. A
+    /// conflict counts as inherited only at the steps where the drone's motion without
+    /// the recovery (hovering where it is parked, or its own show path) meets someone
+    /// too: a transit that steers into a drone it started beside is not excused.
     pub inherited: Vec<PlanConflict>,
     /// Figures.
     pub metrics: RecoveryMetrics,
