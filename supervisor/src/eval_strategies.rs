@@ -366,16 +366,18 @@ impl Checkpoint {
                 EvalError::Args(format!("--resume: {} line {line}: {what}", path.display()))
             };
             let mut lines = text.split_inclusive('\n').enumerate().peekable();
-            let header = lines.next().map(|(_, l)| l).unwrap_or_default();
-            let header: CheckpointHeader = serde_json::from_str(header.trim_end())
-                .map_err(|e| bad(1, format!("not a checkpoint header ({e})")))?;
+            let line = lines.next().map(|(_, l)| l).unwrap_or_default();
+            let header: CheckpointHeader = serde_json::from_str(line.trim_end())
+                .ok()
+                .filter(|_| line.ends_with('\n'))
+                .ok_or_else(|| bad(1, "not a checkpoint header".into()))?;
             if let Some(field) = identity.differs(&header.identity) {
                 return Err(EvalError::Args(format!(
                     "--resume: {} was written by another run: its {field} differs (start afresh without --resume, or use another --out)",
                     path.display()
                 )));
             }
-            keep_bytes = text.lines().next().map_or(0, |l| l.len() + 1);
+            keep_bytes = line.len();
             while let Some((i, line)) = lines.next() {
                 let last = lines.peek().is_none();
                 match (serde_json::from_str::<Row>(line.trim_end()), line.ends_with('\n')) {
@@ -492,17 +494,9 @@ pub fn run(
                 return Ok(rows);
             }
             let index = run.first + k;
-            let kept = |name: &str| checkpoint.and_then(|c| c.get(index, name));
-            if built.iter().all(|s| kept(s.name()).is_some()) {
-                for (i, s) in built.iter().enumerate() {
-                    rows.extend(kept(s.name()).map(|r| (k, i, r.clone())));
-                    progress.inc(1);
-                }
-                continue;
-            }
             let (sc, layout) = scenario(&show, run, index)?;
             for (i, s) in built.iter_mut().enumerate() {
-                if let Some(r) = kept(s.name()) {
+                if let Some(r) = checkpoint.and_then(|c| c.get(index, s.name())) {
                     if r.seed != sc.seed {
                         return Err(EvalError::Args(format!(
                             "checkpoint: scenario {index} has seed {} there, {} here",
