@@ -26,6 +26,10 @@ pub struct Incident<'a> {
     pub grid: &'a Grid,
     /// Current step.
     pub step: u32,
+    /// The step the answer takes effect: the current step plus the evaluation's
+    /// [`EvalConfig::latency_s`]. Plans start here (the drones fly their trajectories as
+    /// commanded until then).
+    pub plan_from: u32,
     /// Recent telemetry, oldest first, newest (this step's) last.
     pub telemetry: &'a VecDeque<TelemetryFrame>,
     /// Drones detected as failed since the strategy was last called.
@@ -134,6 +138,12 @@ pub struct EvalConfig {
     /// A hit that comes sooner than this after its hitter's detection, s, counts in
     /// [`Outcome::hits_within_reaction`] (see [`reaction_time`]).
     pub reaction_s: f64,
+    /// How long after a call its answer takes effect, s (a fixed figure, so that runs stay
+    /// deterministic: the base station's pipeline time, say its measured p99). The
+    /// strategy plans from that step ([`Incident::plan_from`]), the fleet flies on as
+    /// commanded meanwhile, and no call or recovery is made while an answer is pending.
+    /// 0 applies each answer at the step it was asked for.
+    pub latency_s: f64,
 }
 
 /// The time a drone at rest needs to move one contact distance (two body radii plus
@@ -158,6 +168,7 @@ impl Default for EvalConfig {
                 &Body::default(),
                 showguard_shared::config::ShowLimits::default().max_accel,
             ),
+            latency_s: 0.0,
         }
     }
 }
@@ -309,6 +320,13 @@ pub fn evaluate<W: Write>(
         )));
     }
     let grid = Grid::new(*show.stage(), cfg.grid).map_err(|e| crate::SimError::Scenario(e.to_string()))?;
+    if !(cfg.latency_s.is_finite() && cfg.latency_s >= 0.0) {
+        return Err(crate::SimError::Scenario(format!(
+            "latency {} s: expected seconds ≥ 0",
+            cfg.latency_s
+        )));
+    }
+    let latency_steps = (cfg.latency_s / show.dt()).round() as u32;
     strategy.reset(scenario.seed);
     let params = cfg.params;
     let mut fleet = scenario.fleet(params, cfg.body.radius, cfg.lead_in);
@@ -367,6 +385,8 @@ pub fn evaluate<W: Write>(
     let mut detected_at: std::collections::BTreeMap<DroneId, f64> = std::collections::BTreeMap::new();
     let mut pending: Vec<DroneId> = Vec::new();
     let mut last_call: Option<f64> = None;
+    // An answer on its way: the step it takes effect and the answer.
+    let mut queued: Option<(u32, Response)> = None;
     // The simulation runs at least until every plan has been flown to its end.
     let mut plans_until = 0u32;
     let last_step = show.n_steps() as u32 - 1;
@@ -444,16 +464,27 @@ pub fn evaluate<W: Write>(
         detected.sort();
         pending.extend_from_slice(&newly);
         let due = last_call.is_none_or(|t| fleet.time() - t >= cfg.replan_interval - 1e-9);
+        // The answer that takes effect now (the pipeline is free for the next call) …
+        let mut landed: Vec<Response> = Vec::new();
+        if queued.as_ref().is_some_and(|(at, _)| fleet.step_index() >= *at)
+            && let Some((_, r)) = queued.take()
+        {
+            landed.push(r);
+        }
+        let plan_from = fleet.step_index() + latency_steps;
         let incident = Incident {
             show,
             grid: &grid,
             step: fleet.step_index(),
+            plan_from,
             telemetry: &frames,
             newly_detected: &pending,
             detected: &detected,
             truth: &fleet,
         };
-        let call = due && (!pending.is_empty() || (!detected.is_empty() && strategy.stale(&incident)));
+        let call = due
+            && queued.is_none()
+            && (!pending.is_empty() || (!detected.is_empty() && strategy.stale(&incident)));
         if call {
             last_call = Some(fleet.time());
             let started = Instant::now();
@@ -465,6 +496,15 @@ pub fn evaluate<W: Write>(
             out.compute_time_s += elapsed;
             out.responses += 1;
             out.response_ms.push(elapsed * 1e3);
+            queued = Some((plan_from, response));
+        }
+        // … and the one of this call, without latency.
+        if queued.as_ref().is_some_and(|(at, _)| fleet.step_index() >= *at)
+            && let Some((_, r)) = queued.take()
+        {
+            landed.push(r);
+        }
+        for response in landed {
             hit_probability.extend(response.hit_probability);
             if let Some(t) = response.t_end {
                 t_end_at = Some(t_end_at.map_or(t, |r| r.max(t)));
@@ -537,13 +577,14 @@ pub fn evaluate<W: Write>(
                 .flatten()
                 .any(|t| now >= t && recovered_at.is_none_or(|r| r < t))
         };
-        if pending.is_empty() && due(recovered_at) {
+        if pending.is_empty() && queued.is_none() && due(recovered_at) {
             recovered_at = Some(now);
             first_recovery.get_or_insert(now);
             let incident = Incident {
                 show,
                 grid: &grid,
                 step: now,
+                plan_from: now,
                 telemetry: &frames,
                 newly_detected: &[],
                 detected: &detected,
@@ -654,7 +695,11 @@ pub fn evaluate<W: Write>(
             .into_iter()
             .flatten()
             .any(|t| recovered_at.is_none_or(|r| r < t));
-        if fleet.incident_in_progress() || fleet.step_index() < plans_until || recovery_due {
+        if fleet.incident_in_progress()
+            || fleet.step_index() < plans_until
+            || recovery_due
+            || queued.is_some()
+        {
             quiet_since = None;
         } else {
             let t = fleet.time();

@@ -37,6 +37,16 @@ fn drop_onto_with(offset: f64, strategy: &mut dyn Strategy) -> showguard_sim::ev
 
 /// Drone A hovers `height` m above drone B (offset sideways by `offset`), then drops.
 fn drop_from(height: f64, offset: f64, strategy: &mut dyn Strategy) -> showguard_sim::evaluate::Outcome {
+    drop_from_with(height, offset, strategy, |_| {}).unwrap()
+}
+
+/// [`drop_from`] with the evaluation's configuration changed by `tweak`.
+fn drop_from_with(
+    height: f64,
+    offset: f64,
+    strategy: &mut dyn Strategy,
+    tweak: impl Fn(&mut EvalConfig),
+) -> Result<showguard_sim::evaluate::Outcome, showguard_sim::SimError> {
     let stage = Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 100.0]).unwrap();
     let a = hover("A", Point3::new(0.0, 0.0, 50.0 + height));
     let b = hover("B", Point3::new(offset, 0.0, 50.0));
@@ -66,11 +76,12 @@ fn drop_from(height: f64, offset: f64, strategy: &mut dyn Strategy) -> showguard
         },
         ..SimParams::default()
     };
-    let cfg = EvalConfig {
+    let mut cfg = EvalConfig {
         params,
         ..EvalConfig::default()
     };
-    evaluate::<std::io::Sink>(&scenario, strategy, &cfg, None).unwrap()
+    tweak(&mut cfg);
+    evaluate::<std::io::Sink>(&scenario, strategy, &cfg, None)
 }
 
 #[test]
@@ -247,6 +258,75 @@ fn a_stale_strategy_is_called_again_without_new_detections() {
         assert_eq!(w[1].1, 0);
         assert!(w[1].0 - w[0].0 >= 10, "{:?}", stale.calls);
     }
+}
+
+/// Always stale: plans drone B to hover where its show has it when the answer takes
+/// effect, and records each call's `(step, plan_from)`.
+struct Replanner {
+    calls: Vec<(u32, u32)>,
+}
+
+impl Strategy for Replanner {
+    fn name(&self) -> &str {
+        "replanner"
+    }
+
+    fn stale(&mut self, _incident: &Incident<'_>) -> bool {
+        true
+    }
+
+    fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
+        self.calls.push((incident.step, incident.plan_from));
+        let at = incident.show.drones()[1]
+            .trajectory
+            .at_clamped(incident.plan_from);
+        Ok(Response {
+            plan: Some(showguard_shared::plan::FormationPlan {
+                plans: vec![showguard_shared::plan::DronePlan {
+                    drone: DroneId(1),
+                    trajectory: Trajectory::new(incident.plan_from, vec![at; 30]).unwrap(),
+                }],
+            }),
+            ..Response::default()
+        })
+    }
+}
+
+#[test]
+fn with_a_latency_plans_start_later_and_the_next_call_waits_for_the_answer() {
+    let mut late = Replanner { calls: Vec::new() };
+    let o = drop_from_with(3.0, 3.0, &mut late, |c| {
+        c.latency_s = 0.5;
+        c.replan_interval = 0.0;
+    })
+    .unwrap();
+    assert!(late.calls.len() > 3, "{:?}", late.calls);
+    assert_eq!(o.responses, late.calls.len());
+    // The answer takes effect 5 steps (0.5 s) after the call, and the next call comes
+    // when it has.
+    assert!(
+        late.calls.iter().all(|&(step, from)| from == step + 5),
+        "{:?}",
+        late.calls
+    );
+    assert!(
+        late.calls.windows(2).all(|w| w[1].0 == w[0].1),
+        "{:?}",
+        late.calls
+    );
+    // Without latency: at once, and called again at the next step.
+    let mut prompt = Replanner { calls: Vec::new() };
+    drop_from_with(3.0, 3.0, &mut prompt, |c| c.replan_interval = 0.0).unwrap();
+    assert_eq!(prompt.calls[0].0, late.calls[0].0, "the same detection");
+    assert!(prompt.calls.iter().all(|&(step, from)| from == step));
+    assert!(
+        prompt.calls.windows(2).all(|w| w[1].0 == w[0].0 + 1),
+        "{:?}",
+        prompt.calls
+    );
+    // A negative latency is refused, by name.
+    let e = drop_from_with(3.0, 3.0, &mut DoNothing, |c| c.latency_s = -1.0).unwrap_err();
+    assert!(e.to_string().contains("latency -1 s"), "{e}");
 }
 
 /// Answers with an early recovery step and a later `t_end`; records its recoveries.

@@ -81,6 +81,11 @@ pub enum EvalCmd {
         /// Minimum time between two calls of a strategy, s (detections wait meanwhile).
         #[arg(long, default_value_t = 1.0)]
         replan_interval: f64,
+        /// How long after a call its answer takes effect, s: plans start that much after
+        /// the telemetry they are made from, and the next call waits for the answer
+        /// (e.g. the pipeline's measured p99; 0 applies answers at once, optimistic).
+        #[arg(long, default_value_t = 0.0)]
+        latency_s: f64,
         /// Comma-separated strategies (default: all seven).
         #[arg(long, value_delimiter = ',')]
         strategies: Option<Vec<String>>,
@@ -135,6 +140,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
             strategies,
             recovery,
             replan_interval,
+            latency_s,
             jobs,
             out,
             resume,
@@ -142,6 +148,9 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
         } => {
             if !(replan_interval.is_finite() && replan_interval >= 0.0) {
                 anyhow::bail!("--replan-interval {replan_interval}: expected seconds ≥ 0");
+            }
+            if !(latency_s.is_finite() && latency_s >= 0.0) {
+                anyhow::bail!("--latency-s {latency_s}: expected seconds ≥ 0");
             }
             use showguard_supervisor::eval_strategies::{self as es, Layouts};
             let mut c = cfg.clone();
@@ -168,6 +177,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
                 seed,
                 layouts: if cluster { Layouts::Clustered } else { layouts },
                 replan_interval,
+                latency_s,
                 jobs: jobs
                     .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
                     .max(1),

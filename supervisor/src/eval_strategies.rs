@@ -78,6 +78,9 @@ pub struct RunParams {
     pub strategies: Vec<String>,
     /// Minimum time between two calls of a strategy, s.
     pub replan_interval: f64,
+    /// How long after a call its answer takes effect, s
+    /// ([`EvalConfig::latency_s`](showguard_sim::evaluate::EvalConfig::latency_s)).
+    pub latency_s: f64,
     /// Scenarios flown side by side (each worker has its own strategies; the report does
     /// not depend on it, the timings do: workers share the cores).
     pub jobs: usize,
@@ -181,7 +184,7 @@ pub struct Acceptance {
     pub learned_all_valid_no_conflicts: bool,
 }
 
-/// The report. JSON: `{"drones", "scenarios", "seed", "fallen", "layouts",
+/// The report. JSON: `{"drones", "scenarios", "seed", "fallen", "layouts", "latency_s",
 /// "strategies": [StrategySummary…], "acceptance"}`.
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
@@ -195,6 +198,8 @@ pub struct Report {
     pub fallen: [usize; 2],
     /// Layouts.
     pub layouts: Layouts,
+    /// How long after a call its answer took effect, s.
+    pub latency_s: f64,
     /// Per strategy.
     pub strategies: Vec<StrategySummary>,
     /// The acceptance check (when do-nothing, learned and oracle all ran).
@@ -257,6 +262,9 @@ pub struct RunIdentity {
     pub layouts: Layouts,
     /// Minimum time between two strategy calls, s.
     pub replan_interval: f64,
+    /// Answer latency, s (absent in the files of builds before it: 0).
+    #[serde(default)]
+    pub latency_s: f64,
 }
 
 /// 64-bit FNV-1a over `words`.
@@ -296,6 +304,7 @@ impl RunIdentity {
             fallen: [run.fallen.0, run.fallen.1],
             layouts: run.layouts,
             replan_interval: run.replan_interval,
+            latency_s: run.latency_s,
         })
     }
 
@@ -312,6 +321,7 @@ impl RunIdentity {
                 "replan interval",
                 self.replan_interval.to_bits() != other.replan_interval.to_bits(),
             ),
+            ("latency", self.latency_s.to_bits() != other.latency_s.to_bits()),
         ]
         .into_iter()
         .find_map(|(name, d)| d.then_some(name))
@@ -474,6 +484,7 @@ pub fn run(
         grid: cfg.grid,
         body: cfg.drone,
         replan_interval: run.replan_interval,
+        latency_s: run.latency_s,
         reaction_s: showguard_sim::evaluate::reaction_time(&cfg.drone, cfg.limits.max_accel),
         ..EvalConfig::default()
     };
@@ -645,6 +656,7 @@ fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {
         seed: run.seed,
         fallen: [run.fallen.0, run.fallen.1],
         layouts: run.layouts,
+        latency_s: run.latency_s,
         strategies: out,
         acceptance,
         rows,
@@ -659,8 +671,14 @@ impl Report {
     /// The markdown table (also the readable output).
     pub fn markdown(&self) -> String {
         let mut s = format!(
-            "# Strategies: {} scenarios, {} drones, {}–{} failing ({:?} layouts), seed {}\n\n",
-            self.scenarios, self.drones, self.fallen[0], self.fallen[1], self.layouts, self.seed
+            "# Strategies: {} scenarios, {} drones, {}–{} failing ({:?} layouts), seed {}, answers taking effect {} s after each call\n\n",
+            self.scenarios,
+            self.drones,
+            self.fallen[0],
+            self.fallen[1],
+            self.layouts,
+            self.seed,
+            self.latency_s
         );
         s.push_str(
             "| strategy | secondary hits | vs do-nothing | by undetected drones | on planned drones | within reaction time | plan too late | cascades | expected hits | valid | parked | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max |\n\

@@ -372,7 +372,9 @@ impl Strategy for PipelineStrategy {
         new.sort();
         new.dedup();
         let grid = incident.grid;
-        let t0 = incident.step;
+        // Plans start where the answer takes effect (the evaluation's latency after the
+        // telemetry this call sees).
+        let t0 = incident.plan_from;
         let started = std::time::Instant::now();
         let sets = if new.is_empty() {
             Vec::new()
