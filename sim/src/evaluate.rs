@@ -304,6 +304,11 @@ impl<W: Write> Trace<W> {
     }
 }
 
+/// The held answer, if it takes effect at step `now`.
+fn take_due(queued: &mut Option<(u32, Response)>, now: u32) -> Option<Response> {
+    queued.take_if(|(at, _)| now >= *at).map(|(_, r)| r)
+}
+
 /// Flies `scenario` with `strategy` and counts the outcome; `trace` receives every step.
 pub fn evaluate<W: Write>(
     scenario: &Scenario,
@@ -465,12 +470,7 @@ pub fn evaluate<W: Write>(
         pending.extend_from_slice(&newly);
         let due = last_call.is_none_or(|t| fleet.time() - t >= cfg.replan_interval - 1e-9);
         // The answer that takes effect now (the pipeline is free for the next call) …
-        let mut landed: Vec<Response> = Vec::new();
-        if queued.as_ref().is_some_and(|(at, _)| fleet.step_index() >= *at)
-            && let Some((_, r)) = queued.take()
-        {
-            landed.push(r);
-        }
+        let mut landed: Vec<Response> = take_due(&mut queued, fleet.step_index()).into_iter().collect();
         let plan_from = fleet.step_index() + latency_steps;
         let incident = Incident {
             show,
@@ -499,11 +499,7 @@ pub fn evaluate<W: Write>(
             queued = Some((plan_from, response));
         }
         // … and the one of this call, without latency.
-        if queued.as_ref().is_some_and(|(at, _)| fleet.step_index() >= *at)
-            && let Some((_, r)) = queued.take()
-        {
-            landed.push(r);
-        }
+        landed.extend(take_due(&mut queued, fleet.step_index()));
         for response in landed {
             hit_probability.extend(response.hit_probability);
             if let Some(t) = response.t_end {
