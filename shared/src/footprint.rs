@@ -234,46 +234,75 @@ fn covers(
     dist2_segment_box_fast(a, d, lo, &hi) <= r2
 }
 
-/// Whether the in-grid cell `(i, j, k)` is among the cells [`capsule_cells_ijk`] reports
-/// for the segment `a → b` and `radius` (the same test, for one cell).
-pub fn capsule_covers(
-    grid: &Grid,
-    a: &Point3<f64>,
-    b: &Point3<f64>,
-    radius: f64,
-    i: u32,
-    j: u32,
-    k: u32,
-) -> bool {
-    let Some(r) = capsule_range(grid, a, b, radius) else {
-        return false;
-    };
-    if !(r[0].0..=r[0].1).contains(&i) || !(r[1].0..=r[1].1).contains(&j) || !(r[2].0..=r[2].1).contains(&k) {
-        return false;
+/// The cell test of one capsule ([`covers`] with its segment's figures worked out once).
+struct CapsuleTest {
+    a: Point3<f64>,
+    d: Vector3<f64>,
+    dd: f64,
+    e: f64,
+    r2: f64,
+    outer2: f64,
+    half: Vector3<f64>,
+}
+
+impl CapsuleTest {
+    fn new(grid: &Grid, a: &Point3<f64>, b: &Point3<f64>, radius: f64) -> Self {
+        let d = b - a;
+        let e = grid.spec().cell;
+        // Centre-distance bounds (squared): surely in within the radius, surely out beyond
+        // it plus half the cell diagonal (with a margin for rounding).
+        let outer = radius + 0.5 * 3f64.sqrt() * e + 1e-9;
+        Self {
+            a: *a,
+            d,
+            dd: d.norm_squared(),
+            e,
+            r2: radius * radius,
+            outer2: outer * outer,
+            half: Vector3::repeat(0.5 * e),
+        }
     }
-    let d = b - a;
-    let dd = d.norm_squared();
+
+    /// Whether the capsule covers the cell with min corner `lo`.
+    #[inline]
+    fn covers(&self, lo: &Point3<f64>) -> bool {
+        covers(
+            &self.a,
+            &self.d,
+            self.dd,
+            self.dd == 0.0,
+            lo,
+            self.e,
+            self.r2,
+            self.r2,
+            self.outer2,
+            &self.half,
+        )
+    }
+}
+
+/// Calls `f(i, j, k, min corner)` for the cells of `range` in grid key order (k, then j,
+/// then i) until it returns true; whether it did.
+#[inline]
+fn any_cell(
+    grid: &Grid,
+    range: &[(u32, u32); 3],
+    mut f: impl FnMut(u32, u32, u32, &Point3<f64>) -> bool,
+) -> bool {
     let e = grid.spec().cell;
     let origin = grid.stage().min();
-    let r2 = radius * radius;
-    let outer = radius + 0.5 * 3f64.sqrt() * e + 1e-9;
-    let lo = Point3::new(
-        origin.x + f64::from(i) * e,
-        origin.y + f64::from(j) * e,
-        origin.z + f64::from(k) * e,
-    );
-    covers(
-        a,
-        &d,
-        dd,
-        dd == 0.0,
-        &lo,
-        e,
-        r2,
-        r2,
-        outer * outer,
-        &Vector3::repeat(0.5 * e),
-    )
+    for k in range[2].0..=range[2].1 {
+        let z = origin.z + f64::from(k) * e;
+        for j in range[1].0..=range[1].1 {
+            let y = origin.y + f64::from(j) * e;
+            for i in range[0].0..=range[0].1 {
+                if f(i, j, k, &Point3::new(origin.x + f64::from(i) * e, y, z)) {
+                    return true;
+                }
+            }
+        }
+    }
+    false
 }
 
 /// Calls `f(i, j, k)` for every in-grid cell within `radius` of the segment from `a` to
@@ -291,32 +320,16 @@ pub fn capsule_cells_ijk(
     radius: f64,
     mut f: impl FnMut(u32, u32, u32),
 ) {
-    let d = b - a;
-    let r2 = radius * radius;
     let Some(range) = capsule_range(grid, a, b, radius) else {
         return;
     };
-    let sphere = d.norm_squared() == 0.0;
-    let dd = d.norm_squared();
-    let e = grid.spec().cell;
-    let origin = grid.stage().min();
-    let half = Vector3::repeat(0.5 * e);
-    // Centre-distance bounds (squared): surely in, surely out (with a margin for rounding).
-    let inner2 = r2;
-    let outer = radius + 0.5 * 3f64.sqrt() * e + 1e-9;
-    let outer2 = outer * outer;
-    for k in range[2].0..=range[2].1 {
-        let z = origin.z + f64::from(k) * e;
-        for j in range[1].0..=range[1].1 {
-            let y = origin.y + f64::from(j) * e;
-            for i in range[0].0..=range[0].1 {
-                let lo = Point3::new(origin.x + f64::from(i) * e, y, z);
-                if covers(a, &d, dd, sphere, &lo, e, r2, inner2, outer2, &half) {
-                    f(i, j, k);
-                }
-            }
+    let test = CapsuleTest::new(grid, a, b, radius);
+    any_cell(grid, &range, |i, j, k, lo| {
+        if test.covers(lo) {
+            f(i, j, k);
         }
-    }
+        false
+    });
 }
 
 /// Whether the capsules of `radius` about the segments `a1 → b1` and `a2 → b2` share an
@@ -339,29 +352,11 @@ pub fn capsules_share_cell(
     if range.iter().any(|(lo, hi)| lo > hi) {
         return false;
     }
-    let e = grid.spec().cell;
-    let origin = grid.stage().min();
-    let half = Vector3::repeat(0.5 * e);
-    let rr = radius * radius;
-    let outer = radius + 0.5 * 3f64.sqrt() * e + 1e-9;
-    let outer2 = outer * outer;
-    let (d1, d2) = (b1 - a1, b2 - a2);
-    let (dd1, dd2) = (d1.norm_squared(), d2.norm_squared());
-    for k in range[2].0..=range[2].1 {
-        let z = origin.z + f64::from(k) * e;
-        for j in range[1].0..=range[1].1 {
-            let y = origin.y + f64::from(j) * e;
-            for i in range[0].0..=range[0].1 {
-                let lo = Point3::new(origin.x + f64::from(i) * e, y, z);
-                if covers(a1, &d1, dd1, dd1 == 0.0, &lo, e, rr, rr, outer2, &half)
-                    && covers(a2, &d2, dd2, dd2 == 0.0, &lo, e, rr, rr, outer2, &half)
-                {
-                    return true;
-                }
-            }
-        }
-    }
-    false
+    let (t1, t2) = (
+        CapsuleTest::new(grid, a1, b1, radius),
+        CapsuleTest::new(grid, a2, b2, radius),
+    );
+    any_cell(grid, &range, |_, _, _, lo| t1.covers(lo) && t2.covers(lo))
 }
 
 /// Appends to `out` the keys of the cells within `radius` of the segment from `a` to `b`
