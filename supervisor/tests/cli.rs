@@ -270,6 +270,26 @@ fn sim_dataset_writes_a_file_that_info_reads() {
     assert!(stderr(&o).contains("version 7"), "{}", stderr(&o));
 }
 
+/// The header and the rows of a `results.csv` whose strategy `keep` accepts, without
+/// `plan_ms_max`, the only column that depends on the machine.
+fn csv_without_timing(csv: &str, keep: impl Fn(&str) -> bool) -> Vec<String> {
+    let header: Vec<&str> = csv.lines().next().expect("header").split(',').collect();
+    let col = |name: &str| header.iter().position(|c| *c == name).expect(name);
+    let (timing, strategy) = (col("plan_ms_max"), col("strategy"));
+    csv.lines()
+        .enumerate()
+        .filter(|(i, l)| *i == 0 || l.split(',').nth(strategy).is_some_and(&keep))
+        .map(|(_, l)| {
+            l.split(',')
+                .enumerate()
+                .filter(|(i, _)| *i != timing)
+                .map(|(_, c)| c)
+                .collect::<Vec<_>>()
+                .join(",")
+        })
+        .collect()
+}
+
 #[test]
 fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
     let dir = tempfile::tempdir().unwrap();
@@ -389,30 +409,8 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
             assert_eq!(a[key], b[key], "{} {key}", a["strategy"]);
         }
     }
-    // Without plan_ms_max, the only column that depends on the machine, and only the rows
-    // of the strategies flown again.
-    let comparable = |csv: &str| -> Vec<String> {
-        let header: Vec<&str> = csv.lines().next().expect("header").split(',').collect();
-        let col = |name: &str| header.iter().position(|c| *c == name).expect(name);
-        let (timing, strategy) = (col("plan_ms_max"), col("strategy"));
-        csv.lines()
-            .enumerate()
-            .filter(|(i, l)| {
-                *i == 0
-                    || l.split(',')
-                        .nth(strategy)
-                        .is_some_and(|s| again_strategies.contains(&s))
-            })
-            .map(|(_, l)| {
-                l.split(',')
-                    .enumerate()
-                    .filter(|(i, _)| *i != timing)
-                    .map(|(_, c)| c)
-                    .collect::<Vec<_>>()
-                    .join(",")
-            })
-            .collect()
-    };
+    // Only the rows of the strategies flown again.
+    let comparable = |csv: &str| csv_without_timing(csv, |s| again_strategies.contains(&s));
     let csv1 = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let (side_by_side, one_by_one) = (comparable(&csv), comparable(&csv1));
     assert_eq!(one_by_one.len(), 1 + 2 * again_strategies.len());
@@ -473,20 +471,7 @@ fn an_interrupted_eval_resumes_with_the_flights_it_kept() {
         "the cut-short flight is flown again"
     );
     // The same report, but for the planning times (the machine's).
-    let no_timing = |csv: &str| -> Vec<String> {
-        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
-        let timing = header.iter().position(|c| *c == "plan_ms_max").unwrap();
-        csv.lines()
-            .map(|l| {
-                l.split(',')
-                    .enumerate()
-                    .filter(|(i, _)| *i != timing)
-                    .map(|(_, c)| c)
-                    .collect::<Vec<_>>()
-                    .join(",")
-            })
-            .collect()
-    };
+    let no_timing = |csv: &str| csv_without_timing(csv, |_| true);
     let read = |d: &Path| std::fs::read_to_string(d.join("results.csv")).unwrap();
     assert_eq!(no_timing(&read(&full)), no_timing(&read(&part)));
     // Another seed's flights are not this run's; a broken line is named.
