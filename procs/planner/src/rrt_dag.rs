@@ -368,6 +368,8 @@ struct Dag {
 
 /// Hashes a [`state_key`]: its words, multiplied and rotated in (the keys are the DAG's
 /// own states, not an adversary's: SipHash bought nothing and cost a tenth of the growth).
+/// Not [`crate::risk::KeyHasher`]: that one mixes a single integer key, and seven words
+/// would go through its byte-by-byte fallback.
 #[derive(Debug, Default, Clone, Copy)]
 struct StateHasher(u64);
 
