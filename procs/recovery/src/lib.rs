@@ -586,6 +586,40 @@ pub fn lit_from(plan: &Trajectory, slot: &Trajectory, tol: f64) -> Option<u32> {
 /// acceleration limit for the few metres of a shared cell).
 const INHERITED_STEPS: u32 = 10;
 
+/// The inherited-conflict rule ([`RecoveryPlan::inherited`]) for one plan, checked step by
+/// step from `start`: a conflict at `start`, and the same pair's during the next
+/// [`INHERITED_STEPS`], each only where the drone's motion without the plan meets someone
+/// too.
+struct Inherited {
+    start: u32,
+    at_start: Vec<DroneId>,
+}
+
+impl Inherited {
+    fn new(start: u32) -> Self {
+        Self {
+            start,
+            at_start: Vec::new(),
+        }
+    }
+
+    /// Whether the conflict with `other` during `step` is inherited; `default_meets` says
+    /// whether the drone's motion without the plan meets someone during `step`.
+    fn forgives(&mut self, step: u32, other: DroneId, default_meets: impl FnOnce() -> bool) -> bool {
+        if step == self.start {
+            let yes = default_meets();
+            if yes {
+                self.at_start.push(other);
+            }
+            yes
+        } else {
+            step <= self.start.saturating_add(INHERITED_STEPS)
+                && self.at_start.contains(&other)
+                && default_meets()
+        }
+    }
+}
+
 /// The merge's tables are `[idle, fixed, obstacles, pending, keep]`; the first three
 /// hold non-show motion (asked along the slot after the rendezvous too).
 const SLOT_TABLES: usize = 3;
@@ -630,11 +664,10 @@ fn new_conflict(
 ) -> Option<(u32, DroneId)> {
     let query = |s: u32| conflict_with(tables, me, at, s).map(|o| (s, o));
     let forgiving_end = start.saturating_add(INHERITED_STEPS);
-    let mut at_start: Vec<DroneId> = Vec::new();
+    let mut inherited = Inherited::new(start);
     for s in from..=to.min(forgiving_end) {
         match query(s) {
-            Some((step, other)) if step == start && default_meets(step) => at_start.push(other),
-            Some((_, other)) if at_start.contains(&other) && default_meets(s) => {}
+            Some((step, other)) if inherited.forgives(step, other, || default_meets(step)) => {}
             found @ Some(_) => return found,
             None => {}
         }
@@ -1429,7 +1462,7 @@ fn choose_idles(
             // separate, is inherited (see `RecoveryPlan::inherited`), where hovering on
             // would meet someone too.
             let mut from = start;
-            let mut at_start: Vec<DroneId> = Vec::new();
+            let mut inherited = Inherited::new(start);
             let hit = loop {
                 let Some(ahead) = option.window(from, option.end_step()) else {
                     break None;
@@ -1439,11 +1472,7 @@ fn choose_idles(
                     .or_else(|| others.first_conflict(h.id, &ahead))
                     .or_else(|| undecided_hover(h.id, &ahead, &decided));
                 match hit {
-                    Some((step, other)) if step == start && idle_meets(step) => at_start.push(other),
-                    Some((step, other))
-                        if step <= start + INHERITED_STEPS
-                            && at_start.contains(&other)
-                            && idle_meets(step) => {}
+                    Some((step, other)) if inherited.forgives(step, other, || idle_meets(step)) => {}
                     found => break found,
                 }
                 from = hit.map_or(from, |(step, _)| step + 1);
@@ -1611,7 +1640,7 @@ fn verify(
                      assigned: bool|
      -> Option<(u32, DroneId)> {
         let mut from = start;
-        let mut at_start: Vec<DroneId> = Vec::new();
+        let mut rule = Inherited::new(start);
         let n = if assigned { 2 } else { 1 };
         let default_meets =
             |s: u32| conflict_at(&[keep, &rest, obstacles][..n + 1], me, default, s).is_some();
@@ -1631,16 +1660,10 @@ fn verify(
                 )
             });
             match found {
-                Some((step, other)) if step == start && default_meets(step) => {
-                    inherited.push(collision(me, other, traj, step));
-                    at_start.push(other);
-                    from = step + 1;
-                }
-                Some((step, other))
-                    if step <= start + INHERITED_STEPS
-                        && at_start.contains(&other)
-                        && default_meets(step) =>
-                {
+                Some((step, other)) if rule.forgives(step, other, || default_meets(step)) => {
+                    if step == start {
+                        inherited.push(collision(me, other, traj, step));
+                    }
                     from = step + 1;
                 }
                 found => return found,
