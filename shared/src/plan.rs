@@ -40,6 +40,20 @@ pub enum PlanConflict {
         /// The position error.
         source: GridError,
     },
+    /// A drone left where it is meets the show path of a vacant slot: whichever drone
+    /// takes the slot over would hit it (the recovery's idle parked drones).
+    #[error(
+        "drone {drone} meets the show path of vacant slot {slot} in cell ({}, {}, {}) at step {}",
+        tile.cell.i, tile.cell.j, tile.cell.k, tile.step
+    )]
+    OnVacantSlot {
+        /// The drone in the way.
+        drone: DroneId,
+        /// The slot (the show drone it belonged to).
+        slot: DroneId,
+        /// The earliest shared tile.
+        tile: Tile,
+    },
     /// A drone has two plans.
     #[error("drone {0} has more than one plan")]
     DuplicateDrone(DroneId),

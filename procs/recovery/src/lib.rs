@@ -1076,8 +1076,20 @@ fn merge_with(
             .enumerate()
             .find_map(|(c, x)| x.as_ref().filter(|_| !taken.contains(&c)))
     {
+        // A vacant slot's path: a pair of drones once the slot is taken over.
+        let c = match *c {
+            PlanConflict::OnVacantSlot { drone, slot, tile } => accepted
+                .iter()
+                .find(|a| input.vacancies[a.row] == slot)
+                .map_or(c.clone(), |a| PlanConflict::Collision {
+                    a: input.hidden[a.col].id,
+                    b: drone,
+                    tile,
+                }),
+            _ => c.clone(),
+        };
         tracing::warn!("an idle parked drone meets a show trajectory: {c}");
-        collision = Err((c.clone(), None));
+        collision = Err((c, None));
     }
     let collision = collision.map(|_| ()).map_err(|(c, _)| c);
     tracing::debug!(ms = clock.elapsed().as_secs_f64() * 1e3, "verified");
@@ -1491,9 +1503,13 @@ fn choose_idles(
             Some(t) => idles[c] = t,
             None => {
                 if let Some((step, other)) = first_hit {
-                    let other = named(other);
                     let at = h.idle.at_clamped(step);
                     unresolved[c] = Some(match input.grid.cell_of(&at) {
+                        Ok(cell) if named(other) != other => PlanConflict::OnVacantSlot {
+                            drone: h.id,
+                            slot: named(other),
+                            tile: Tile { cell, step },
+                        },
                         Ok(cell) => PlanConflict::Collision {
                             a: other,
                             b: h.id,
@@ -2097,6 +2113,13 @@ mod tests {
             idles[c] != input.hidden[c].idle || unresolved[c].is_some(),
             "it hovers on its own slot's path"
         );
+        // Said as what it is: the path of a vacant slot, not a drone meeting itself.
+        if let Some(u) = &unresolved[c] {
+            assert!(
+                matches!(u, PlanConflict::OnVacantSlot { drone, slot, .. } if *drone == me && *slot == me),
+                "{u}"
+            );
+        }
         if idles[c] != input.hidden[c].idle {
             for s in start..=slot.end_step() {
                 if let (Some(p), Some(q)) = (idles[c].at(s), slot.at(s)) {
