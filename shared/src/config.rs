@@ -153,10 +153,24 @@ pub struct Config {
     pub pipeline: PipelineConfig,
     /// The telemetry stage's MAVLink intake and failure detectors.
     pub telemetry: TelemetryConfig,
+    /// The fusion stage's hit zone.
+    pub fusion: FusionConfig,
     /// The planner stage's RRT-DAG and merge.
     pub planner: PlannerConfig,
     /// The recovery stage's assignment and transits.
     pub recovery: RecoveryConfig,
+}
+
+/// The fusion stage: which tiles make the hit zone (and so who moves).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct FusionConfig {
+    /// Tiles with combined `Pr` above this are in the hit zone: the drones in it at `t0`
+    /// are evacuated, those whose show path enters it before `t_end` detoured, and the
+    /// parking space keeps out of it. 0 (the default) moves a drone for any rollout that
+    /// may meet it; above 0 keeps more of the show flying at the price of more hits (the
+    /// planners still weigh every tile's risk). In `[0, 1)`.
+    pub hit_threshold: f64,
 }
 
 /// The recovery stage: which assignment, and the transits' budget.
@@ -578,6 +592,15 @@ impl Config {
                 reason: "must be between 0 and 1 metre",
             });
         }
+        let th = self.fusion.hit_threshold;
+        if !(th.is_finite() && (0.0..1.0).contains(&th)) {
+            return Err(ConfigError::Invalid {
+                origin: origin.into(),
+                key: "fusion.hit_threshold",
+                value: th.to_string(),
+                reason: "must be at least 0 and below 1 (a probability)",
+            });
+        }
         let rc = &self.recovery;
         let recovery_bad = |key: &'static str, value: String, reason: &'static str| ConfigError::Invalid {
             origin: origin.into(),
@@ -836,5 +859,13 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("stage.min"), "{e}");
+        for bad in ["1.0", "-0.1", "nan"] {
+            let e = Config::from_toml(&format!("[fusion]\nhit_threshold = {bad}\n"), "d.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("fusion.hit_threshold") && e.contains("d.toml"), "{e}");
+        }
+        let c = Config::from_toml("[fusion]\nhit_threshold = 0.02\n", "d.toml").unwrap();
+        assert_eq!(c.fusion.hit_threshold, 0.02);
     }
 }

@@ -113,7 +113,7 @@ impl StrategyParams {
             rollouts: cfg.pipeline.rollouts,
             horizon: (cfg.pipeline.horizon_s / cfg.grid.dt).ceil() as usize,
             neighbour_radius: cfg.pipeline.neighbour_radius,
-            fusion: FusionParams::default(),
+            fusion: showguard_fusion::stage::params_of(cfg),
             rrt: RrtDagPlanner::from_config(cfg),
             straight: StraightLine {
                 limits,
@@ -592,5 +592,21 @@ impl Strategy for PipelineStrategy {
                 .map(|a| (a.slot, a.hidden, a.rendezvous_step))
                 .collect(),
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_strategies_fuse_with_the_configured_hit_threshold_and_altitude_band() {
+        let mut cfg = Config::default();
+        cfg.limits.min_altitude = 35.0;
+        cfg.limits.max_altitude = 80.0;
+        cfg.fusion.hit_threshold = 0.02;
+        let p = StrategyParams::from_config(&cfg);
+        assert_eq!(p.fusion.parking_band, [35.0, 80.0]);
+        assert_eq!(p.fusion.hit_threshold, 0.02);
     }
 }

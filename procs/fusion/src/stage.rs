@@ -17,15 +17,21 @@ use showguard_shared::showfile::pipeline_show;
 use std::collections::BTreeMap;
 use std::time::Duration;
 
+/// The fusion parameters of the config: `fusion.hit_threshold`, and the show's altitude
+/// limits as the parking band.
+pub fn params_of(cfg: &Config) -> FusionParams {
+    FusionParams {
+        hit_threshold: cfg.fusion.hit_threshold,
+        parking_band: [cfg.limits.min_altitude, cfg.limits.max_altitude],
+    }
+}
+
 /// Runs the stage until SIGTERM.
 pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut rt = Runtime::new("fusion")?;
     let show = pipeline_show(cfg).map_err(|e| rt.fail(e))?;
     let grid = Grid::new(*show.stage(), cfg.grid).map_err(|e| rt.fail(e))?;
-    let params = FusionParams {
-        parking_band: [cfg.limits.min_altitude, cfg.limits.max_altitude],
-        ..FusionParams::default()
-    };
+    let params = params_of(cfg);
     let input = rt
         .bus()
         .subscriber::<RolloutHeader, RolloutPoint>(topic::ROLLOUTS)?;

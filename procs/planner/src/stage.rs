@@ -27,8 +27,10 @@ use showguard_shared::show::DroneId;
 use showguard_shared::showfile::pipeline_show;
 use std::time::Duration;
 
-/// Rebuilds the fusion result from an occupancy message.
-pub fn fusion_of(h: &OccupancyHeader, items: &[OccupancyItem]) -> Result<Fusion, String> {
+/// Rebuilds the fusion result from an occupancy message; the hit zone is every tile with
+/// `Pr` above `hit_threshold` (`fusion.hit_threshold`, as the fusion stage drew the
+/// parking space with).
+pub fn fusion_of(h: &OccupancyHeader, items: &[OccupancyItem], hit_threshold: f64) -> Result<Fusion, String> {
     let mut combined = Occupancy::new();
     let mut blocked = Space::new();
     for it in items {
@@ -43,7 +45,7 @@ pub fn fusion_of(h: &OccupancyHeader, items: &[OccupancyItem]) -> Result<Fusion,
             k => return Err(format!("unknown occupancy item kind {k}")),
         }
     }
-    let hit_zone = combined.zone_above(0.0);
+    let hit_zone = combined.zone_above(hit_threshold);
     Ok(Fusion {
         t0: h.t0_step,
         t_end: h.t_end_step,
@@ -112,7 +114,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                                 h.incident_id, h.grid, tag
                             )));
                         }
-                        let fusion = fusion_of(&h, &items)
+                        let fusion = fusion_of(&h, &items, cfg.fusion.hit_threshold)
                             .map_err(|m| rt.fail(format!("incident {}: {m}", h.incident_id)))?;
                         let nf = (h.n_fallen as usize).min(MAX_FALLEN);
                         let failed: Vec<DroneId> = h.fallen[..nf].iter().map(|&d| DroneId(d)).collect();
