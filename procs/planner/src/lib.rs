@@ -239,6 +239,77 @@ pub fn shell_cells(grid: &Grid, c: Cell, r: i64, stride: i64) -> impl Iterator<I
     })
 }
 
+/// The cells a body covers when it sits at a cell's centre, as offsets from that cell:
+/// the parking searches test thousands of lattice cells, and [`parks_at`] would compute
+/// the same sphere for each.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ParkStencil {
+    /// Offsets, the cell itself first (the cheapest rejection); `None` when the grid is
+    /// too small to hold a whole stencil around a cell, and every test is [`parks_at`].
+    offsets: Option<Vec<[i64; 3]>>,
+}
+
+impl ParkStencil {
+    /// The stencil of `body` on `grid`, read off the sphere at the centre of the grid's
+    /// middle cell (the cells' geometry is the same everywhere).
+    pub fn new(grid: &Grid, body: &Body) -> Self {
+        let dims = grid.dims();
+        let reach = (body.radius / grid.spec().cell).ceil() as i64 + 1;
+        let mid = dims.map(|d| i64::from(d / 2));
+        if (0..3).any(|a| mid[a] < reach || mid[a] + reach >= i64::from(dims[a])) {
+            return Self { offsets: None };
+        }
+        let c = Cell {
+            i: mid[0] as u32,
+            j: mid[1] as u32,
+            k: mid[2] as u32,
+        };
+        let mut cells = Vec::new();
+        sphere_cells(grid, &grid.cell_center(c), body.radius, &mut cells);
+        let mut offsets: Vec<[i64; 3]> = cells
+            .iter()
+            .map(|&k| {
+                let q = grid.cell(k);
+                [
+                    i64::from(q.i) - mid[0],
+                    i64::from(q.j) - mid[1],
+                    i64::from(q.k) - mid[2],
+                ]
+            })
+            .collect();
+        offsets.sort_by_key(|o| o.iter().map(|x| x.abs()).sum::<i64>());
+        Self {
+            offsets: Some(offsets),
+        }
+    }
+
+    /// Whether a body at the centre of `c` lies wholly in the parking space: the same
+    /// answer as [`parks_at`] there (cells outside the grid are skipped, as there).
+    pub fn parks_at_cell(&self, grid: &Grid, body: &Body, parking: &ParkingSpace, c: Cell) -> bool {
+        let Some(offsets) = &self.offsets else {
+            return parks_at(grid, body, parking, &grid.cell_center(c));
+        };
+        let [nx, ny, nz] = grid.dims().map(i64::from);
+        let mut any = false;
+        for o in offsets {
+            let (i, j, k) = (
+                i64::from(c.i) + o[0],
+                i64::from(c.j) + o[1],
+                i64::from(c.k) + o[2],
+            );
+            if !((0..nx).contains(&i) && (0..ny).contains(&j) && (0..nz).contains(&k)) {
+                continue;
+            }
+            any = true;
+            let key = showguard_shared::grid::CellKey((i + nx * (j + ny * k)) as u32);
+            if !parking.contains(grid, key) {
+                return false;
+            }
+        }
+        any
+    }
+}
+
 /// Whether a body at `p` lies wholly in the parking space.
 pub fn parks_at(grid: &Grid, body: &Body, parking: &ParkingSpace, p: &Point3<f64>) -> bool {
     if grid.cell_of(p).is_err() {
@@ -395,6 +466,45 @@ pub fn brake_trajectory(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(24))]
+        /// The stencil answers as the sphere test at every cell, borders included, for
+        /// bodies from under a cell to several cells wide.
+        #[test]
+        fn the_park_stencil_agrees_with_the_sphere_test(
+            radius in 0.05f64..1.6,
+            seed in 0u64..1000,
+            band in 0u32..4,
+        ) {
+            use rand::{RngExt, SeedableRng};
+            let grid = Grid::new(
+                showguard_shared::grid::Stage::new([-4.0, -3.0, 0.0], [4.0, 3.0, 5.0]).unwrap(),
+                showguard_shared::grid::GridSpec { cell: 0.5, dt: 0.1 },
+            )
+            .unwrap();
+            let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(seed);
+            let n = grid.n_cells() as u32;
+            let blocked: Vec<u32> = (0..n).filter(|_| rng.random::<f64>() < 0.08).collect();
+            let nz = grid.dims()[2];
+            let parking = ParkingSpace::new(
+                band,
+                nz - 1 - band,
+                showguard_shared::occupancy::Space::from_unsorted(blocked),
+            );
+            let body = Body::of_radius(radius);
+            let stencil = ParkStencil::new(&grid, &body);
+            for key in 0..n {
+                let c = grid.cell(showguard_shared::grid::CellKey(key));
+                proptest::prop_assert_eq!(
+                    stencil.parks_at_cell(&grid, &body, &parking, c),
+                    parks_at(&grid, &body, &parking, &grid.cell_center(c)),
+                    "cell {:?}",
+                    c
+                );
+            }
+        }
+    }
 
     #[test]
     fn braking_stays_within_the_limits_and_comes_to_rest() {

@@ -37,7 +37,7 @@
 
 use crate::reservation::Reservations;
 use crate::risk::RiskField;
-use crate::{MotionLimits, parks_at, shell_cells};
+use crate::{MotionLimits, ParkStencil, parks_at, shell_cells};
 use nalgebra::{Point3, Vector3};
 use rand::rngs::ChaCha8Rng;
 use rand::{RngExt, SeedableRng};
@@ -314,6 +314,7 @@ impl Scene<'_> {
         // Scan shells of a 2-cell lattice: parking cells come in large free regions.
         let stride = 2i64;
         let max_r = ((reach / e) as i64 / stride).max(1);
+        let stencil = ParkStencil::new(g, self.body);
         let mut out: Vec<(f64, Point3<f64>)> = Vec::new();
         for r in 0..=max_r {
             // Shell r holds nothing closer than (r - 1) lattice steps: stop once the n
@@ -326,12 +327,14 @@ impl Scene<'_> {
                 }
             }
             for cell in shell_cells(g, c, r, stride) {
+                if !stencil.parks_at_cell(g, self.body, self.parking, cell) {
+                    continue;
+                }
                 let q = g.cell_center(cell);
-                if parks_at(g, self.body, self.parking, &q)
-                    && self
-                        .reserved
-                        .iter()
-                        .all(|r| r.spacing_ok(&q, self.limits.parking_spacing))
+                if self
+                    .reserved
+                    .iter()
+                    .all(|r| r.spacing_ok(&q, self.limits.parking_spacing))
                 {
                     out.push(((q - start).norm(), q));
                 }
