@@ -469,6 +469,47 @@ mod tests {
         }
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 32, ..Default::default() })]
+
+        /// A table grown window by window (the steps after the last window added, then
+        /// sealed) answers every query as the table built over the whole window at once.
+        #[test]
+        fn a_table_grown_by_windows_answers_as_one_built_at_once(
+            ends in proptest::collection::vec((-8.0f64..8.0, -8.0f64..8.0, 6.0f64..14.0, -2.0f64..2.0, -2.0f64..2.0), 30..60),
+            cut in 0u32..10,
+            q in (-8.0f64..8.0, -8.0f64..8.0, 6.0f64..14.0, -2.0f64..2.0, -2.0f64..2.0),
+        ) {
+            let g = grid();
+            let body = Body::default();
+            let traj = |&(ax, ay, az, dx, dy): &(f64, f64, f64, f64, f64)| {
+                line(Point3::new(ax, ay, az), Point3::new(ax + dx, ay + dy, az + 0.5), 10)
+            };
+            let trajs: Vec<Trajectory> = ends.iter().map(traj).collect();
+            let (mut whole, mut grown) = (Reservations::new(&g, &body), Reservations::new(&g, &body));
+            for (i, t) in trajs.iter().enumerate() {
+                whole.reserve(DroneId(i as u32 + 10), t, 0, 10);
+                grown.reserve(DroneId(i as u32 + 10), t, 0, cut);
+            }
+            whole.seal();
+            grown.seal();
+            for (i, t) in trajs.iter().enumerate() {
+                grown.reserve(DroneId(i as u32 + 10), t, cut + 1, 10);
+            }
+            grown.seal();
+            let mine = traj(&q);
+            for s in 0..=10 {
+                let a = mine.at(s).unwrap();
+                let b = mine.at(s + 1).unwrap_or(a);
+                proptest::prop_assert_eq!(
+                    grown.conflicts(DroneId(1), s, &a, &b),
+                    whole.conflicts(DroneId(1), s, &a, &b),
+                    "step {}", s
+                );
+            }
+        }
+    }
+
     #[test]
     fn own_reservations_and_spacing() {
         let g = grid();

@@ -955,13 +955,25 @@ fn merge_with(
             .max(latest.saturating_add(retime))
             .saturating_add(1)
             .max(hazards_end);
-        if keep_table.as_ref().is_none_or(|(end, _)| *end < window_end) {
-            let mut k = Reservations::for_plans(input.grid, &input.body);
-            for p in &input.keep_flying {
-                reserve(&mut k, p.drone, &p.trajectory, start, window_end);
+        match keep_table.as_mut() {
+            None => {
+                let mut k = Reservations::for_plans(input.grid, &input.body);
+                for p in &input.keep_flying {
+                    reserve(&mut k, p.drone, &p.trajectory, start, window_end);
+                }
+                k.seal();
+                keep_table = Some((window_end, k));
             }
-            k.seal();
-            keep_table = Some((window_end, k));
+            // A longer window: only its new steps are added (and indexed); the table is
+            // the one a build over the whole window would give.
+            Some((end, k)) if *end < window_end => {
+                for p in &input.keep_flying {
+                    reserve(k, p.drone, &p.trajectory, *end + 1, window_end);
+                }
+                k.seal();
+                *end = window_end;
+            }
+            Some(_) => {}
         }
         let Some((_, keep)) = keep_table.as_ref() else {
             break;
