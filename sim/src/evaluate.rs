@@ -396,15 +396,57 @@ pub fn evaluate<W: Write>(
     let mut plans_until = 0u32;
     let last_step = show.n_steps() as u32 - 1;
     let mut quiet_since: Option<f64> = None;
+    let mut off_path: std::collections::BTreeSet<usize> = std::collections::BTreeSet::new();
     while fleet.step_index() < last_step {
         let ev = fleet.advance();
         out.secondary_hits += ev.secondary_hits.len();
         out.active_conflicts += ev.active_conflicts.len();
+        if tracing::enabled!(tracing::Level::TRACE) {
+            for (i, st) in fleet.states().iter().enumerate() {
+                if !matches!(fleet.status()[i], Status::Active) || off_path.contains(&i) {
+                    continue;
+                }
+                let d = DroneId(i as u32);
+                let traj = commanded
+                    .get(&d)
+                    .map(|(t, _)| t)
+                    .filter(|t| fleet.step_index() >= t.start_step())
+                    .unwrap_or(&show.drones()[i].trajectory);
+                let off = (st.p - traj.at_clamped(fleet.step_index())).norm();
+                if off > 1.0 {
+                    off_path.insert(i);
+                    tracing::trace!(
+                        strategy = strategy.name(),
+                        step = fleet.step_index(),
+                        drone = i,
+                        on = commanded.get(&d).map_or("show".to_string(), |(t, _)| format!(
+                            "plan {}..{}",
+                            t.start_step(),
+                            t.end_step()
+                        )),
+                        off_m = off,
+                        speed = st.v.norm(),
+                        "active drone off its commanded path"
+                    );
+                }
+            }
+        }
         for c in &ev.active_conflicts {
             let state = |d: DroneId| {
                 commanded.get(&d).map_or("show".to_string(), |(t, _)| {
                     format!("plan {}..{}", t.start_step(), t.end_step())
                 })
+            };
+            // How far each is from where its commanded trajectory puts it (a drone
+            // knocked off its path, or one chasing a jump in its reference, shows here).
+            let off = |d: DroneId| {
+                let here = fleet.states()[d.0 as usize].p;
+                let traj = commanded
+                    .get(&d)
+                    .map(|(t, _)| t)
+                    .filter(|t| fleet.step_index() >= t.start_step())
+                    .unwrap_or(&show.drones()[d.0 as usize].trajectory);
+                (here - traj.at_clamped(fleet.step_index())).norm()
             };
             tracing::debug!(
                 strategy = strategy.name(),
@@ -413,6 +455,8 @@ pub fn evaluate<W: Write>(
                 b = c.b.0,
                 a_on = state(c.a),
                 b_on = state(c.b),
+                a_off_m = off(c.a),
+                b_off_m = off(c.b),
                 distance = c.distance,
                 "active-active conflict"
             );

@@ -87,7 +87,15 @@ pub struct Fleet {
     show: Arc<Show>,
     params: SimParams,
     body_radius: f64,
+    /// The wind's gusts.
     rng: ChaCha8Rng,
+    /// The scenario's seed: each failing drone draws from its own stream of it.
+    seed: u64,
+    /// Per drone, from its failure on: its own random stream (the failure's guidance),
+    /// so that the wind and every other drone's fall are the same whatever else fails:
+    /// strategies are compared on the same wind and the same falls (common random
+    /// numbers), not on streams shifted by the cascades one of them let happen.
+    failure_rng: Vec<Option<ChaCha8Rng>>,
     wind: Wind,
     step: u32,
     states: Vec<BodyState>,
@@ -117,6 +125,12 @@ impl Clone for Fleet {
             params: self.params,
             body_radius: self.body_radius,
             rng: fork_rng(&self.rng),
+            seed: self.seed,
+            failure_rng: self
+                .failure_rng
+                .iter()
+                .map(|r| r.as_ref().map(fork_rng))
+                .collect(),
             wind: self.wind.clone(),
             step: self.step,
             states: self.states.clone(),
@@ -128,6 +142,13 @@ impl Clone for Fleet {
             conflict_pairs: self.conflict_pairs.clone(),
         }
     }
+}
+
+/// Drone `i`'s failure stream of the scenario `seed` (stream 0 is the wind's).
+fn failure_stream(seed: u64, i: usize) -> ChaCha8Rng {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    r.set_stream(1 + i as u64);
+    r
 }
 
 fn min_distance_during_step(a0: &Point3<f64>, a1: &Point3<f64>, b0: &Point3<f64>, b1: &Point3<f64>) -> f64 {
@@ -173,6 +194,8 @@ impl Fleet {
             params,
             body_radius,
             rng,
+            seed,
+            failure_rng: (0..n).map(|_| None).collect(),
             wind,
             step,
             states,
@@ -293,7 +316,8 @@ impl Fleet {
                         }
                     }
                     Status::Failed { guidance, .. } => {
-                        guidance.step(&mut st, &w, &self.params, ts, h, &mut self.rng);
+                        let rng = self.failure_rng[i].get_or_insert_with(|| failure_stream(self.seed, i));
+                        guidance.step(&mut st, &w, &self.params, ts, h, rng);
                         if st.p.z <= 0.0 {
                             st.p.z = 0.0;
                             st.v = Vector3::zeros();
@@ -317,7 +341,8 @@ impl Fleet {
             return;
         }
         let home = self.show.drones()[i].home();
-        let guidance = Guidance::new(mode, &self.states[i], home, &self.params, &mut self.rng);
+        let rng = self.failure_rng[i].get_or_insert_with(|| failure_stream(self.seed, i));
+        let guidance = Guidance::new(mode, &self.states[i], home, &self.params, rng);
         self.status[i] = Status::Failed {
             guidance: Box::new(guidance),
             onset,
@@ -410,13 +435,8 @@ impl Fleet {
                 && guidance.mode() != FailureMode::Drop
             {
                 let home = self.show.drones()[i].home();
-                **guidance = Guidance::new(
-                    FailureMode::Drop,
-                    &self.states[i],
-                    home,
-                    &self.params,
-                    &mut self.rng,
-                );
+                let rng = self.failure_rng[i].get_or_insert_with(|| failure_stream(self.seed, i));
+                **guidance = Guidance::new(FailureMode::Drop, &self.states[i], home, &self.params, rng);
             }
         }
     }

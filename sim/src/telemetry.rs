@@ -44,7 +44,10 @@ pub struct Telemetry {
     history: VecDeque<Vec<BodyState>>,
     detect_at: Vec<Option<f64>>,
     detected: Vec<bool>,
+    /// Pose noise (the same number of draws every frame).
     rng: ChaCha8Rng,
+    /// Seed of the per-drone detection-delay streams.
+    seed: u64,
     dt: f64,
 }
 
@@ -59,6 +62,7 @@ impl Telemetry {
             detect_at: vec![None; n],
             detected: vec![false; n],
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x7e1e_3e7f),
+            seed: seed ^ 0x0de1_a7ed,
             dt,
         }
     }
@@ -81,8 +85,12 @@ impl Telemetry {
                 _ => None,
             };
             if let (Some(onset), None) = (onset, self.detect_at[i]) {
+                // Each drone's delay from its own stream: the pose noise of every frame
+                // stays the same however many drones fail (see `Fleet`'s streams).
                 let d = if hi > lo {
-                    self.rng.random_range(lo..hi)
+                    let mut r = ChaCha8Rng::seed_from_u64(self.seed);
+                    r.set_stream(1 + i as u64);
+                    r.random_range(lo..hi)
                 } else {
                     lo
                 };

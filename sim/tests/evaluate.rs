@@ -500,3 +500,53 @@ fn a_later_plan_takes_over_from_its_first_step() {
     }
     assert!((fleet.states()[0].p - Point3::new(3.0, 2.0, 50.0)).norm() < 0.3);
 }
+
+/// The wind and a failing drone's fall do not depend on what else fails: strategies are
+/// compared on the same weather and the same falls (common random numbers), however many
+/// cascades one of them lets happen.
+#[test]
+fn the_wind_and_each_fall_are_the_same_whatever_else_fails() {
+    let stage = Stage::new([-100.0, -100.0, 0.0], [100.0, 100.0, 100.0]).unwrap();
+    let drones: Vec<Drone> = [(-40.0, 0.0), (0.0, 0.0), (40.0, 0.0), (0.0, 40.0)]
+        .iter()
+        .enumerate()
+        .map(|(i, &(x, y))| Drone {
+            id: DroneId(i as u32),
+            ..hover(&format!("d{i}"), Point3::new(x, y, 60.0))
+        })
+        .collect();
+    let show = Arc::new(Show::new("four", 0.1, stage, drones).unwrap());
+    let fail = |d: u32, mode: FailureMode| ScheduledFailure {
+        drone: DroneId(d),
+        onset: 1.0,
+        mode,
+    };
+    let one = vec![fail(0, FailureMode::Drop)];
+    let two = vec![
+        fail(0, FailureMode::Drop),
+        fail(2, FailureMode::Land { gps: false }),
+    ];
+    let fly = |schedule: Vec<ScheduledFailure>| {
+        let mut fleet =
+            showguard_sim::fleet::Fleet::new(show.clone(), SimParams::default(), 0.3, schedule, 0.0, 7);
+        (0..40)
+            .map(|_| {
+                fleet.advance();
+                (
+                    fleet.wind(),
+                    fleet.states()[0].p,
+                    fleet.states()[1].p,
+                    fleet.states()[3].p,
+                )
+            })
+            .collect::<Vec<_>>()
+    };
+    let (a, b) = (fly(one), fly(two));
+    assert!(a.iter().any(|x| x.0.norm() > 0.0), "the wind blows");
+    for (step, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert_eq!(
+            x, y,
+            "step {step}: wind, the fall of #0 and the hover of #1 and #3"
+        );
+    }
+}
