@@ -361,6 +361,10 @@ pub struct OccupancyHeader {
     /// ns: the sum over hops of (receipt − upstream publication), so that stage compute and
     /// transport are told apart.
     pub transit_ns: u64,
+    /// The hit zone is the tiles with `Pr` above this (`fusion.hit_threshold` of the fusion
+    /// stage that drew the parking space): the planner rebuilds the zone from the message
+    /// alone, whatever its own configuration says.
+    pub hit_threshold: f64,
 }
 
 impl Default for OccupancyHeader {
@@ -383,6 +387,7 @@ impl Default for OccupancyHeader {
             stamp_ns: 0,
             detected_ns: 0,
             transit_ns: 0,
+            hit_threshold: 0.0,
         }
     }
 }

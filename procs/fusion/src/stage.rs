@@ -120,6 +120,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         fallen: h.fallen,
                         detected_ns: h.detected_ns,
                         transit_ns,
+                        hit_threshold: params.hit_threshold,
                         ..OccupancyHeader::default()
                     };
                     // Written in place in the shared-memory sample: tiles sorted by key, then

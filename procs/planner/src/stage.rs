@@ -28,9 +28,13 @@ use showguard_shared::showfile::pipeline_show;
 use std::time::Duration;
 
 /// Rebuilds the fusion result from an occupancy message; the hit zone is every tile with
-/// `Pr` above `hit_threshold` (`fusion.hit_threshold`, as the fusion stage drew the
-/// parking space with).
-pub fn fusion_of(h: &OccupancyHeader, items: &[OccupancyItem], hit_threshold: f64) -> Result<Fusion, String> {
+/// `Pr` above the message's `hit_threshold` (the one the fusion stage drew the parking
+/// space with).
+pub fn fusion_of(h: &OccupancyHeader, items: &[OccupancyItem]) -> Result<Fusion, String> {
+    let hit_threshold = h.hit_threshold;
+    if !(hit_threshold.is_finite() && (0.0..1.0).contains(&hit_threshold)) {
+        return Err(format!("hit_threshold {hit_threshold} is not in [0, 1)"));
+    }
     let mut combined = Occupancy::new();
     let mut blocked = Space::new();
     for it in items {
@@ -114,7 +118,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                                 h.incident_id, h.grid, tag
                             )));
                         }
-                        let fusion = fusion_of(&h, &items, cfg.fusion.hit_threshold)
+                        let fusion = fusion_of(&h, &items)
                             .map_err(|m| rt.fail(format!("incident {}: {m}", h.incident_id)))?;
                         let nf = (h.n_fallen as usize).min(MAX_FALLEN);
                         let failed: Vec<DroneId> = h.fallen[..nf].iter().map(|&d| DroneId(d)).collect();
@@ -207,4 +211,44 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             Ok(())
         },
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tile(key: u64, pr: f32) -> OccupancyItem {
+        OccupancyItem {
+            key,
+            pr,
+            kind: OccupancyItem::TILE,
+        }
+    }
+
+    /// The hit zone comes from the message's threshold, and a threshold out of range is
+    /// refused by name.
+    #[test]
+    fn the_hit_zone_is_drawn_with_the_threshold_the_message_carries() {
+        let items = [tile(10, 0.01), tile(11, 0.3), tile(12, 0.9)];
+        let at = |th: f64| OccupancyHeader {
+            hit_threshold: th,
+            ..OccupancyHeader::default()
+        };
+        let zone = |th: f64| -> Vec<u64> {
+            fusion_of(&at(th), &items)
+                .unwrap()
+                .hit_zone
+                .as_slice()
+                .iter()
+                .map(|t| t.0)
+                .collect()
+        };
+        assert_eq!(zone(0.0), vec![10, 11, 12]);
+        assert_eq!(zone(0.05), vec![11, 12]);
+        assert_eq!(zone(0.5), vec![12]);
+        for bad in [1.0, -0.1, f64::NAN] {
+            let e = fusion_of(&at(bad), &items).unwrap_err();
+            assert!(e.contains("hit_threshold"), "{e}");
+        }
+    }
 }
