@@ -401,53 +401,45 @@ pub fn evaluate<W: Write>(
         let ev = fleet.advance();
         out.secondary_hits += ev.secondary_hits.len();
         out.active_conflicts += ev.active_conflicts.len();
+        // What each drone flies ("show" or its plan's span), and how far it is from where
+        // that trajectory puts it now (a drone knocked off its path, or one chasing a jump
+        // in its reference, shows here).
+        let state = |d: DroneId| {
+            commanded.get(&d).map_or("show".to_string(), |(t, _)| {
+                format!("plan {}..{}", t.start_step(), t.end_step())
+            })
+        };
+        let off = |d: DroneId| {
+            let traj = commanded
+                .get(&d)
+                .map(|(t, _)| t)
+                .filter(|t| fleet.step_index() >= t.start_step())
+                .unwrap_or(&show.drones()[d.0 as usize].trajectory);
+            (fleet.states()[d.0 as usize].p - traj.at_clamped(fleet.step_index())).norm()
+        };
         if tracing::enabled!(tracing::Level::TRACE) {
             for (i, st) in fleet.states().iter().enumerate() {
+                let d = DroneId(i as u32);
                 if !matches!(fleet.status()[i], Status::Active) || off_path.contains(&i) {
                     continue;
                 }
-                let d = DroneId(i as u32);
-                let traj = commanded
-                    .get(&d)
-                    .map(|(t, _)| t)
-                    .filter(|t| fleet.step_index() >= t.start_step())
-                    .unwrap_or(&show.drones()[i].trajectory);
-                let off = (st.p - traj.at_clamped(fleet.step_index())).norm();
-                if off > 1.0 {
-                    off_path.insert(i);
-                    tracing::trace!(
-                        strategy = strategy.name(),
-                        step = fleet.step_index(),
-                        drone = i,
-                        on = commanded.get(&d).map_or("show".to_string(), |(t, _)| format!(
-                            "plan {}..{}",
-                            t.start_step(),
-                            t.end_step()
-                        )),
-                        off_m = off,
-                        speed = st.v.norm(),
-                        "active drone off its commanded path"
-                    );
+                let off_m = off(d);
+                if off_m <= 1.0 {
+                    continue;
                 }
+                off_path.insert(i);
+                tracing::trace!(
+                    strategy = strategy.name(),
+                    step = fleet.step_index(),
+                    drone = i,
+                    on = state(d),
+                    off_m,
+                    speed = st.v.norm(),
+                    "active drone off its commanded path"
+                );
             }
         }
         for c in &ev.active_conflicts {
-            let state = |d: DroneId| {
-                commanded.get(&d).map_or("show".to_string(), |(t, _)| {
-                    format!("plan {}..{}", t.start_step(), t.end_step())
-                })
-            };
-            // How far each is from where its commanded trajectory puts it (a drone
-            // knocked off its path, or one chasing a jump in its reference, shows here).
-            let off = |d: DroneId| {
-                let here = fleet.states()[d.0 as usize].p;
-                let traj = commanded
-                    .get(&d)
-                    .map(|(t, _)| t)
-                    .filter(|t| fleet.step_index() >= t.start_step())
-                    .unwrap_or(&show.drones()[d.0 as usize].trajectory);
-                (here - traj.at_clamped(fleet.step_index())).norm()
-            };
             tracing::debug!(
                 strategy = strategy.name(),
                 step = fleet.step_index(),

@@ -144,11 +144,14 @@ impl Clone for Fleet {
     }
 }
 
-/// Drone `i`'s failure stream of the scenario `seed` (stream 0 is the wind's).
-fn failure_stream(seed: u64, i: usize) -> ChaCha8Rng {
-    let mut r = ChaCha8Rng::seed_from_u64(seed);
-    r.set_stream(1 + i as u64);
-    r
+/// Drone `i`'s failure stream of the scenario `seed` (stream 0 is the wind's), started on
+/// first use.
+fn failure_stream(streams: &mut [Option<ChaCha8Rng>], seed: u64, i: usize) -> &mut ChaCha8Rng {
+    streams[i].get_or_insert_with(|| {
+        let mut r = ChaCha8Rng::seed_from_u64(seed);
+        r.set_stream(1 + i as u64);
+        r
+    })
 }
 
 fn min_distance_during_step(a0: &Point3<f64>, a1: &Point3<f64>, b0: &Point3<f64>, b1: &Point3<f64>) -> f64 {
@@ -316,7 +319,7 @@ impl Fleet {
                         }
                     }
                     Status::Failed { guidance, .. } => {
-                        let rng = self.failure_rng[i].get_or_insert_with(|| failure_stream(self.seed, i));
+                        let rng = failure_stream(&mut self.failure_rng, self.seed, i);
                         guidance.step(&mut st, &w, &self.params, ts, h, rng);
                         if st.p.z <= 0.0 {
                             st.p.z = 0.0;
@@ -341,7 +344,7 @@ impl Fleet {
             return;
         }
         let home = self.show.drones()[i].home();
-        let rng = self.failure_rng[i].get_or_insert_with(|| failure_stream(self.seed, i));
+        let rng = failure_stream(&mut self.failure_rng, self.seed, i);
         let guidance = Guidance::new(mode, &self.states[i], home, &self.params, rng);
         self.status[i] = Status::Failed {
             guidance: Box::new(guidance),
@@ -435,7 +438,7 @@ impl Fleet {
                 && guidance.mode() != FailureMode::Drop
             {
                 let home = self.show.drones()[i].home();
-                let rng = self.failure_rng[i].get_or_insert_with(|| failure_stream(self.seed, i));
+                let rng = failure_stream(&mut self.failure_rng, self.seed, i);
                 **guidance = Guidance::new(FailureMode::Drop, &self.states[i], home, &self.params, rng);
             }
         }

@@ -372,6 +372,15 @@ mod tests {
         .unwrap()
     }
 
+    /// A 10-step line from `(ax, ay, az)` moving `(dx, dy, 0.5)`: the proptests' drones.
+    fn short_line(&(ax, ay, az, dx, dy): &(f64, f64, f64, f64, f64)) -> Trajectory {
+        line(
+            Point3::new(ax, ay, az),
+            Point3::new(ax + dx, ay + dy, az + 0.5),
+            10,
+        )
+    }
+
     fn line(from: Point3<f64>, to: Point3<f64>, steps: u32) -> Trajectory {
         let pts = (0..=steps)
             .map(|s| from + (to - from) * (f64::from(s) / f64::from(steps)))
@@ -439,10 +448,7 @@ mod tests {
         ) {
             let g = grid();
             let body = Body::default();
-            let traj = |&(ax, ay, az, dx, dy): &(f64, f64, f64, f64, f64)| {
-                line(Point3::new(ax, ay, az), Point3::new(ax + dx, ay + dy, az + 0.5), 10)
-            };
-            let trajs: Vec<Trajectory> = ends.iter().map(traj).collect();
+            let trajs: Vec<Trajectory> = ends.iter().map(short_line).collect();
             let mut r = Reservations::new(&g, &body);
             let split = trajs.len() - late.min(trajs.len());
             for (i, t) in trajs[..split].iter().enumerate() {
@@ -453,7 +459,7 @@ mod tests {
                 r.reserve(DroneId(i as u32 + 10), t, 0, 10);
             }
             r.seal();
-            let mine = traj(&q);
+            let mine = short_line(&q);
             let table = r.trajectory_conflicts(DroneId(1), &mine, 0).is_some();
             let check = trajs.iter().enumerate().any(|(i, t)| {
                 FormationPlan {
@@ -482,10 +488,7 @@ mod tests {
         ) {
             let g = grid();
             let body = Body::default();
-            let traj = |&(ax, ay, az, dx, dy): &(f64, f64, f64, f64, f64)| {
-                line(Point3::new(ax, ay, az), Point3::new(ax + dx, ay + dy, az + 0.5), 10)
-            };
-            let trajs: Vec<Trajectory> = ends.iter().map(traj).collect();
+            let trajs: Vec<Trajectory> = ends.iter().map(short_line).collect();
             let (mut whole, mut grown) = (Reservations::new(&g, &body), Reservations::new(&g, &body));
             for (i, t) in trajs.iter().enumerate() {
                 whole.reserve(DroneId(i as u32 + 10), t, 0, 10);
@@ -497,7 +500,7 @@ mod tests {
                 grown.reserve(DroneId(i as u32 + 10), t, cut + 1, 10);
             }
             grown.seal();
-            let mine = traj(&q);
+            let mine = short_line(&q);
             for s in 0..=10 {
                 let a = mine.at(s).unwrap();
                 let b = mine.at(s + 1).unwrap_or(a);
