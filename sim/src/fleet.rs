@@ -144,14 +144,17 @@ impl Clone for Fleet {
     }
 }
 
-/// Drone `i`'s failure stream of the scenario `seed` (stream 0 is the wind's), started on
-/// first use.
+/// Drone `i`'s own stream of `seed` (stream 0 is left to the shared draws: the wind's, or
+/// the telemetry's pose noise).
+pub(crate) fn drone_stream(seed: u64, i: usize) -> ChaCha8Rng {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    r.set_stream(1 + i as u64);
+    r
+}
+
+/// Drone `i`'s failure stream of the scenario `seed`, started on first use.
 fn failure_stream(streams: &mut [Option<ChaCha8Rng>], seed: u64, i: usize) -> &mut ChaCha8Rng {
-    streams[i].get_or_insert_with(|| {
-        let mut r = ChaCha8Rng::seed_from_u64(seed);
-        r.set_stream(1 + i as u64);
-        r
-    })
+    streams[i].get_or_insert_with(|| drone_stream(seed, i))
 }
 
 fn min_distance_during_step(a0: &Point3<f64>, a1: &Point3<f64>, b0: &Point3<f64>, b1: &Point3<f64>) -> f64 {

@@ -88,9 +88,7 @@ impl Telemetry {
                 // Each drone's delay from its own stream: the pose noise of every frame
                 // stays the same however many drones fail (see `Fleet`'s streams).
                 let d = if hi > lo {
-                    let mut r = ChaCha8Rng::seed_from_u64(self.seed);
-                    r.set_stream(1 + i as u64);
-                    r.random_range(lo..hi)
+                    crate::fleet::drone_stream(self.seed, i).random_range(lo..hi)
                 } else {
                     lo
                 };
