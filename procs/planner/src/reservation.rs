@@ -372,6 +372,17 @@ mod tests {
         .unwrap()
     }
 
+    /// The start `(ax, ay, az)` and sideways move `(dx, dy)` of a [`short_line`].
+    fn line_end() -> impl proptest::strategy::Strategy<Value = (f64, f64, f64, f64, f64)> {
+        (
+            -8.0f64..8.0,
+            -8.0f64..8.0,
+            6.0f64..14.0,
+            -2.0f64..2.0,
+            -2.0f64..2.0,
+        )
+    }
+
     /// A 10-step line from `(ax, ay, az)` moving `(dx, dy, 0.5)`: the proptests' drones.
     fn short_line(&(ax, ay, az, dx, dy): &(f64, f64, f64, f64, f64)) -> Trajectory {
         line(
@@ -442,9 +453,9 @@ mod tests {
         /// collision check says.
         #[test]
         fn bucketed_conflicts_agree_with_the_collision_check(
-            ends in proptest::collection::vec((-8.0f64..8.0, -8.0f64..8.0, 6.0f64..14.0, -2.0f64..2.0, -2.0f64..2.0), 30..60),
+            ends in proptest::collection::vec(line_end(), 30..60),
             late in 1usize..6,
-            q in (-8.0f64..8.0, -8.0f64..8.0, 6.0f64..14.0, -2.0f64..2.0, -2.0f64..2.0),
+            q in line_end(),
         ) {
             let g = grid();
             let body = Body::default();
@@ -473,18 +484,14 @@ mod tests {
             });
             proptest::prop_assert_eq!(table, check);
         }
-    }
-
-    proptest::proptest! {
-        #![proptest_config(proptest::prelude::ProptestConfig { cases: 32, ..Default::default() })]
 
         /// A table grown window by window (the steps after the last window added, then
         /// sealed) answers every query as the table built over the whole window at once.
         #[test]
         fn a_table_grown_by_windows_answers_as_one_built_at_once(
-            ends in proptest::collection::vec((-8.0f64..8.0, -8.0f64..8.0, 6.0f64..14.0, -2.0f64..2.0, -2.0f64..2.0), 30..60),
+            ends in proptest::collection::vec(line_end(), 30..60),
             cut in 0u32..10,
-            q in (-8.0f64..8.0, -8.0f64..8.0, 6.0f64..14.0, -2.0f64..2.0, -2.0f64..2.0),
+            q in line_end(),
         ) {
             let g = grid();
             let body = Body::default();
