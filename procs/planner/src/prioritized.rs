@@ -172,7 +172,7 @@ impl RrtDagPlanner {
         seed: u64,
     ) -> Result<PlanOutcome, PlanError> {
         let clock = std::time::Instant::now();
-        let risk = RiskField::new(grid, body, &fusion.combined);
+        let risk = RiskField::new_on(grid, body, &fusion.combined, self.threads);
         let t_risk = clock.elapsed();
         // The hit zone is usually every tile with Pr > 0: then the risk field's blocks
         // are the zone's.
@@ -203,6 +203,7 @@ impl RrtDagPlanner {
         // The drones that keep flying, over the whole planning window and the hold margin
         // after it.
         let mut base = Reservations::for_plans(grid, body);
+        base.reserve_capacity(fusion.t0, hold_until, show.drones().len());
         for d in show.drones() {
             if failed.contains(&d.id) || movers.iter().any(|(id, _)| *id == d.id) {
                 continue;
@@ -215,7 +216,7 @@ impl RrtDagPlanner {
                 base.park(d.id, at);
             }
         }
-        base.seal();
+        base.seal_on(self.threads);
         let t_base = clock.elapsed();
         // Priority: the risk each mover runs if nothing is done.
         let dt = grid.spec().dt;

@@ -37,6 +37,9 @@ pub const WIRE_MARGIN: f64 = 1e-3;
 /// Steps with at most this many segments are scanned without a bucket index.
 const LINEAR: usize = 24;
 
+/// Tables with fewer new segments than this are sealed on one thread.
+const PAR_MIN_SEGMENTS: usize = 20_000;
+
 /// The segments of one step and, once sealed, their bucket index.
 #[derive(Debug, Clone, Default)]
 struct StepIndex {
@@ -167,22 +170,48 @@ impl Reservations {
         self.parked.iter().all(|(_, q)| (q - p).norm() >= spacing)
     }
 
+    /// Makes room for `n` more segments at each step of `from..=to` (a table about to
+    /// take `n` trajectories over those steps grows each step once, not by doubling).
+    pub fn reserve_capacity(&mut self, from: u32, to: u32, n: usize) {
+        if from > to {
+            return;
+        }
+        self.slot(from);
+        self.slot(to);
+        let lo = (from - self.first_step) as usize;
+        let hi = (to - self.first_step) as usize;
+        for idx in &mut self.steps[lo..=hi] {
+            idx.segs.reserve(n);
+        }
+    }
+
     /// Indexes the steps reserved since the last call; call after reserving and before
     /// querying.
     pub fn seal(&mut self) {
+        self.seal_on(1);
+    }
+
+    /// [`seal`](Self::seal) on up to `threads` threads (the steps are indexed
+    /// independently; a table with few new segments is indexed on this one).
+    pub fn seal_on(&mut self, threads: usize) {
+        self.seal_parts(threads, PAR_MIN_SEGMENTS);
+    }
+
+    /// [`seal_on`](Self::seal_on) with its threshold: on one thread below `min_new` new
+    /// segments.
+    fn seal_parts(&mut self, threads: usize, min_new: usize) {
         let m = self.grid.stage().min();
         let bucket = self.bucket;
-        let bucket_of = |p: &Point3<f64>| [0, 1, 2].map(|a| floor_i64((p[a] - m[a]) / bucket));
-        for idx in &mut self.steps {
+        let seal_step = move |idx: &mut StepIndex| {
             if idx.sealed {
-                continue;
+                return;
             }
             idx.sealed = true;
             let loose = idx.segs.len() - idx.tail;
             if idx.segs.len() <= LINEAR || (!idx.order.is_empty() && loose <= LINEAR) {
-                continue;
+                return;
             }
-            idx.buckets.clear();
+            let bucket_of = |p: &Point3<f64>| [0, 1, 2].map(|a| floor_i64((p[a] - m[a]) / bucket));
             let mut keyed: Vec<(u64, u32)> = idx
                 .segs
                 .iter()
@@ -190,6 +219,7 @@ impl Reservations {
                 .map(|(i, s)| (Self::key(bucket_of(&nalgebra::center(&s.a, &s.b))), i as u32))
                 .collect();
             keyed.sort_unstable();
+            idx.buckets.clear();
             let mut start = 0usize;
             while start < keyed.len() {
                 let key = keyed[start].0;
@@ -200,9 +230,26 @@ impl Reservations {
                 idx.buckets.insert(key, (start as u32, end as u32));
                 start = end;
             }
-            idx.order = keyed.into_iter().map(|(_, i)| i).collect();
+            idx.order.clear();
+            idx.order.extend(keyed.iter().map(|&(_, i)| i));
             idx.tail = idx.segs.len();
+        };
+        let new: usize = self
+            .steps
+            .iter()
+            .filter(|s| !s.sealed)
+            .map(|s| s.segs.len() - s.tail)
+            .sum();
+        if threads <= 1 || new < min_new {
+            self.steps.iter_mut().for_each(seal_step);
+            return;
         }
+        let per = self.steps.len().div_ceil(threads);
+        std::thread::scope(|s| {
+            for chunk in self.steps.chunks_mut(per.max(1)) {
+                s.spawn(move || chunk.iter_mut().for_each(seal_step));
+            }
+        });
     }
 
     /// The grid of the table.
@@ -486,7 +533,8 @@ mod tests {
         }
 
         /// A table grown window by window (the steps after the last window added, then
-        /// sealed) answers every query as the table built over the whole window at once.
+        /// sealed), and one sealed on two threads, answer every query as the table built
+        /// over the whole window at once.
         #[test]
         fn a_table_grown_by_windows_answers_as_one_built_at_once(
             ends in proptest::collection::vec(line_end(), 30..60),
@@ -497,12 +545,17 @@ mod tests {
             let body = Body::default();
             let trajs: Vec<Trajectory> = ends.iter().map(short_line).collect();
             let (mut whole, mut grown) = (Reservations::new(&g, &body), Reservations::new(&g, &body));
+            // The whole table once more, room made first and sealed on two threads.
+            let mut par = Reservations::new(&g, &body);
+            par.reserve_capacity(0, 10, trajs.len());
             for (i, t) in trajs.iter().enumerate() {
                 whole.reserve(DroneId(i as u32 + 10), t, 0, 10);
                 grown.reserve(DroneId(i as u32 + 10), t, 0, cut);
+                par.reserve(DroneId(i as u32 + 10), t, 0, 10);
             }
             whole.seal();
             grown.seal();
+            par.seal_parts(2, 0);
             for (i, t) in trajs.iter().enumerate() {
                 grown.reserve(DroneId(i as u32 + 10), t, cut + 1, 10);
             }
@@ -511,11 +564,9 @@ mod tests {
             for s in 0..=10 {
                 let a = mine.at(s).unwrap();
                 let b = mine.at(s + 1).unwrap_or(a);
-                proptest::prop_assert_eq!(
-                    grown.conflicts(DroneId(1), s, &a, &b),
-                    whole.conflicts(DroneId(1), s, &a, &b),
-                    "step {}", s
-                );
+                let want = whole.conflicts(DroneId(1), s, &a, &b);
+                proptest::prop_assert_eq!(grown.conflicts(DroneId(1), s, &a, &b), want, "step {}", s);
+                proptest::prop_assert_eq!(par.conflicts(DroneId(1), s, &a, &b), want, "step {} (two threads)", s);
             }
         }
     }

@@ -47,9 +47,9 @@ const BLOCK: usize = (BX * BY * BZ) as usize;
 /// Sorted tiles with values, stored block-sparse: per step, dense blocks of 4×4×2 cells
 /// found through an index of block rows over that step's bounding box of cells (per row of
 /// blocks along x, the span of its stored blocks). A lookup is a few array reads (no
-/// hashing); building it reads the sorted tiles three times (box, row spans, values),
-/// without a division per tile, and a step that repeats the step before (fallen drones at
-/// rest) shares its blocks.
+/// hashing); building it reads the sorted tiles four times (box, row spans, block numbers,
+/// values), without a division per tile, on one thread per part of the steps, and a step
+/// that repeats the step before (fallen drones at rest) shares its blocks.
 #[derive(Debug, Clone)]
 pub struct TileBlocks {
     grid: Grid,
@@ -59,10 +59,10 @@ pub struct TileBlocks {
     /// Per step from `first_step`: the step (from `first_step`) whose blocks it uses.
     rep: Vec<u32>,
     /// Per step from `first_step`: the cells' box, `None` when the step holds nothing.
-    boxes: Vec<Option<([u32; 3], [u32; 3])>>,
+    boxes: Vec<Option<Bounds>>,
     /// Per step from `first_step`: where its block rows start in `rows`, its box's first
     /// block and the box's extent in blocks along y and z.
-    index_at: Vec<(usize, [u32; 3], [u32; 2])>,
+    index_at: Vec<Layout>,
     /// Per step, one row per (y, z) block of its box: the first x block of the row's
     /// stored span, the span's length and where its entries start in `index`.
     rows: Vec<(u32, u32, u32)>,
@@ -92,19 +92,76 @@ fn step_cells<T>(
     }
 }
 
+/// A step's box of stored cells: lowest and highest (i, j, k).
+type Bounds = ([u32; 3], [u32; 3]);
+
+/// Where a step's block rows start in `rows`, its box's first block and the box's extent
+/// in blocks along y and z.
+type Layout = (usize, [u32; 3], [u32; 2]);
+
+/// The row, within its step, of the blocks holding the cells at `(j, k)`.
+fn row_of(b_lo: [u32; 3], ext: [u32; 2], j: u32, k: u32) -> usize {
+    (j / BY - b_lo[1]) as usize + ext[0] as usize * (k / BZ - b_lo[2]) as usize
+}
+
+/// `v` cut at the ascending indices `at`: one slice before the first, one between each two,
+/// one after the last.
+fn split_at_all<'v, X>(v: &'v mut [X], at: &[usize]) -> Vec<&'v mut [X]> {
+    let mut out = Vec::with_capacity(at.len() + 1);
+    let (mut rest, mut done) = (v, 0usize);
+    for &i in at {
+        let (a, b) = rest.split_at_mut(i - done);
+        out.push(a);
+        rest = b;
+        done = i;
+    }
+    out.push(rest);
+    out
+}
+
+/// Occupancies with fewer tiles than this are put in blocks on one thread.
+const PAR_MIN_TILES: usize = 100_000;
+
+/// The blocks of a contiguous range of steps, built on one thread: block rows, their
+/// entries and block numbers local to the part (offset when the parts are joined).
+#[derive(Debug, Default)]
+struct Part {
+    rows: Vec<(u32, u32, u32)>,
+    index: Vec<u32>,
+    blocks: u32,
+}
+
 impl TileBlocks {
     /// The tiles of an occupancy (sorted by key) with their probabilities.
     pub fn of_occupancy(grid: &Grid, occ: &Occupancy) -> Self {
-        Self::build(grid, occ.as_slice(), |x| x.0.0, |x| x.1)
+        Self::of_occupancy_on(grid, occ, 1)
+    }
+
+    /// [`of_occupancy`](Self::of_occupancy) on up to `threads` threads (large occupancies
+    /// only; the result is the same).
+    pub fn of_occupancy_on(grid: &Grid, occ: &Occupancy, threads: usize) -> Self {
+        let items = occ.as_slice();
+        let parts = if items.len() < PAR_MIN_TILES { 1 } else { threads };
+        Self::build(grid, items, |x| x.0.0, |x| x.1, parts)
     }
 
     /// The tiles of a zone, each with value 1.
     pub fn of_zone(grid: &Grid, zone: &showguard_shared::occupancy::Zone) -> Self {
-        Self::build(grid, zone.as_slice(), |x| x.0, |_| 1.0)
+        Self::build(grid, zone.as_slice(), |x| x.0, |_| 1.0, 1)
     }
 
-    fn build<T>(grid: &Grid, items: &[T], key: impl Fn(&T) -> u64, val: impl Fn(&T) -> f64) -> Self {
-        let [nx, ny, _] = grid.dims();
+    /// Puts sorted tiles in blocks: the steps are cut into `parts` contiguous parts, each
+    /// on its own thread (of about as many tiles each); each part lays out its block rows and numbers its
+    /// blocks, the values are allocated once for all of them (zeroed, no growth), and each
+    /// part writes its values into its own slice. Blocks are numbered in tile order as on
+    /// one thread, so the result does not depend on `parts`.
+    fn build<T: Sync>(
+        grid: &Grid,
+        items: &[T],
+        key: impl Fn(&T) -> u64 + Sync,
+        val: impl Fn(&T) -> f64 + Sync,
+        parts: usize,
+    ) -> Self {
         let n_cells = grid.n_cells();
         let mut out = Self {
             grid: *grid,
@@ -135,37 +192,169 @@ impl TileBlocks {
             runs.push((step, i, j));
             i = j;
         }
-        let Some(&(first, _, _)) = runs.first() else {
+        let (Some(&(first, _, _)), Some(&(last, _, _))) = (runs.first(), runs.last()) else {
             return out;
         };
         out.first_step = first;
-        let span = (runs[runs.len() - 1].0 - first) as usize + 1;
+        let span = (last - first) as usize + 1;
         out.rep = (0..span as u32).collect();
         out.boxes = vec![None; span];
         out.index_at = vec![(0, [0; 3], [0; 2]); span];
-        let mut prev: Option<(u32, usize, usize)> = None;
-        for &(step, a, b) in &runs {
-            let si = (step - first) as usize;
-            // The same cells and values as the step before: share its blocks.
-            if let Some((ps, pa, pb)) = prev
-                && ps + 1 == step
-                && pb - pa == b - a
-                && items[pa..pb]
-                    .iter()
-                    .zip(&items[a..b])
-                    .all(|(x, y)| key(x) + n_cells == key(y) && val(x).to_bits() == val(y).to_bits())
+        // The parts: runs cut where the tiles before reach the next share.
+        let (key, val) = (&key, &val);
+        let n_parts = parts.clamp(1, runs.len());
+        // A part never starts at a step that repeats the one before (which shares that
+        // step's blocks), so the parts lay out what one thread would.
+        let mut cuts = vec![0usize];
+        for (r, &(_, a, _)) in runs.iter().enumerate().skip(1) {
+            if cuts.len() < n_parts
+                && a * n_parts >= items.len() * cuts.len()
+                && !Self::repeats(items, key, val, n_cells, runs[r - 1], runs[r])
             {
-                out.rep[si] = out.rep[si - 1];
-                out.boxes[si] = out.boxes[si - 1];
+                cuts.push(r);
+            }
+        }
+        cuts.push(runs.len());
+        let part_runs: Vec<&[(u32, usize, usize)]> = cuts.windows(2).map(|w| &runs[w[0]..w[1]]).collect();
+        // Each part's share of the per-step arrays, from its first step to the next part's.
+        let firsts: Vec<usize> = part_runs
+            .iter()
+            .skip(1)
+            .map(|r| (r[0].0 - first) as usize)
+            .collect();
+        let layout = |runs: &[(u32, usize, usize)],
+                      rep: &mut [u32],
+                      boxes: &mut [Option<Bounds>],
+                      at: &mut [Layout]| {
+            let base = (runs[0].0 - first) as usize;
+            Self::lay_out(grid, items, key, val, runs, base, rep, boxes, at)
+        };
+        let parts: Vec<Part> = {
+            let (reps, boxes, ats) = (
+                split_at_all(&mut out.rep, &firsts),
+                split_at_all(&mut out.boxes, &firsts),
+                split_at_all(&mut out.index_at, &firsts),
+            );
+            let jobs = part_runs.iter().zip(reps).zip(boxes).zip(ats);
+            if part_runs.len() == 1 {
+                jobs.map(|(((r, rep), bx), at)| layout(r, rep, bx, at)).collect()
+            } else {
+                std::thread::scope(|s| {
+                    let hs: Vec<_> = jobs
+                        .map(|(((r, rep), bx), at)| s.spawn(move || layout(r, rep, bx, at)))
+                        .collect();
+                    hs.into_iter()
+                        .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                        .collect()
+                })
+            }
+        };
+        // One allocation for every value; each part fills its own blocks.
+        let total: usize = parts.iter().map(|p| p.blocks as usize).sum();
+        out.values = vec![0.0; total * BLOCK];
+        {
+            let mut slices = Vec::with_capacity(parts.len());
+            let mut rest = out.values.as_mut_slice();
+            for p in &parts {
+                let (mine, tail) = rest.split_at_mut(p.blocks as usize * BLOCK);
+                slices.push(mine);
+                rest = tail;
+            }
+            let (rep, index_at) = (&out.rep, &out.index_at);
+            let fill = |runs: &[(u32, usize, usize)], part: &Part, values: &mut [f64]| {
+                Self::fill(grid, items, key, val, runs, first, rep, index_at, part, values);
+            };
+            let jobs = part_runs.iter().zip(&parts).zip(slices);
+            if part_runs.len() == 1 {
+                jobs.for_each(|((r, p), v)| fill(r, p, v));
+            } else {
+                std::thread::scope(|s| {
+                    for ((r, p), v) in jobs {
+                        s.spawn(move || fill(r, p, v));
+                    }
+                });
+            }
+        }
+        // Join the parts: their rows, entries and block numbers follow the parts before.
+        let (mut row_off, mut index_off, mut block_off) = (0usize, 0u32, 0u32);
+        for (r, p) in part_runs.iter().zip(parts) {
+            let lo = (r[0].0 - first) as usize;
+            let hi = (r[r.len() - 1].0 - first) as usize;
+            for si in lo..=hi {
+                if out.rep[si] as usize == si && out.boxes[si].is_some() {
+                    out.index_at[si].0 += row_off;
+                }
+            }
+            out.rows.extend(p.rows.iter().map(|&(x, len, off)| {
+                if x == u32::MAX {
+                    (x, len, off)
+                } else {
+                    (x, len, off + index_off)
+                }
+            }));
+            out.index.extend(
+                p.index
+                    .iter()
+                    .map(|&b| if b == u32::MAX { b } else { b + block_off }),
+            );
+            row_off += p.rows.len();
+            index_off += p.index.len() as u32;
+            block_off += p.blocks;
+        }
+        out
+    }
+
+    /// Whether the step run `b` holds the cells and values of `a`, one step on.
+    fn repeats<T>(
+        items: &[T],
+        key: &impl Fn(&T) -> u64,
+        val: &impl Fn(&T) -> f64,
+        n_cells: u64,
+        (sa, a0, a1): (u32, usize, usize),
+        (sb, b0, b1): (u32, usize, usize),
+    ) -> bool {
+        sa + 1 == sb
+            && a1 - a0 == b1 - b0
+            && items[a0..a1]
+                .iter()
+                .zip(&items[b0..b1])
+                .all(|(x, y)| key(x) + n_cells == key(y) && val(x).to_bits() == val(y).to_bits())
+    }
+
+    /// Lays out the blocks of `runs` (their steps' arrays from step index `base` on):
+    /// repeated steps, boxes, block rows and block numbers, without values.
+    #[allow(clippy::too_many_arguments)]
+    fn lay_out<T>(
+        grid: &Grid,
+        items: &[T],
+        key: &impl Fn(&T) -> u64,
+        val: &impl Fn(&T) -> f64,
+        runs: &[(u32, usize, usize)],
+        base_si: usize,
+        rep: &mut [u32],
+        boxes: &mut [Option<Bounds>],
+        index_at: &mut [Layout],
+    ) -> Part {
+        let [nx, ny, _] = grid.dims();
+        let n_cells = grid.n_cells();
+        let mut part = Part::default();
+        let mut prev: Option<(u32, usize, usize)> = None;
+        for &(step, a, b) in runs {
+            let si = (step - runs[0].0) as usize;
+            // The same cells and values as the step before: share its blocks.
+            if prev.is_some_and(|p| Self::repeats(items, key, val, n_cells, p, (step, a, b))) {
+                rep[si] = rep[si - 1];
+                boxes[si] = boxes[si - 1];
                 prev = Some((step, a, b));
                 continue;
             }
             prev = Some((step, a, b));
+            rep[si] = (base_si + si) as u32;
             let base = n_cells * u64::from(step);
             let run = &items[a..b];
             // First pass: the box of the step's stored cells.
-            let mut bbox: Option<([u32; 3], [u32; 3])> = None;
-            step_cells(run, &key, base, nx, ny, |it, i, j, k| {
+            let mut bbox: Option<Bounds> = None;
+            step_cells(run, key, base, nx, ny, |it, i, j, k| {
                 if val(it) == 0.0 {
                     return;
                 }
@@ -179,22 +368,20 @@ impl TileBlocks {
                     None => bbox = Some(([i, j, k], [i, j, k])),
                 }
             });
-            out.boxes[si] = bbox;
+            boxes[si] = bbox;
             let Some((lo, hi)) = bbox else { continue };
-            // Second pass: each block row's span of x blocks; third pass: the values.
+            // Second pass: each block row's span of x blocks; third pass: block numbers.
             let b_lo = [lo[0] / BX, lo[1] / BY, lo[2] / BZ];
             let ext = [hi[1] / BY - b_lo[1] + 1, hi[2] / BZ - b_lo[2] + 1];
-            let row_of =
-                |j: u32, k: u32| (j / BY - b_lo[1]) as usize + ext[0] as usize * (k / BZ - b_lo[2]) as usize;
-            let first_row = out.rows.len();
-            out.rows
+            let first_row = part.rows.len();
+            part.rows
                 .resize(first_row + ext[0] as usize * ext[1] as usize, (u32::MAX, 0, 0));
-            let rows = &mut out.rows[first_row..];
-            step_cells(run, &key, base, nx, ny, |it, i, j, k| {
+            let rows = &mut part.rows[first_row..];
+            step_cells(run, key, base, nx, ny, |it, i, j, k| {
                 if val(it) == 0.0 {
                     return;
                 }
-                let r = &mut rows[row_of(j, k)];
+                let r = &mut rows[row_of(b_lo, ext, j, k)];
                 let x = i / BX;
                 if r.0 == u32::MAX {
                     *r = (x, 1, 0);
@@ -206,29 +393,68 @@ impl TileBlocks {
             });
             for r in rows.iter_mut() {
                 if r.0 != u32::MAX {
-                    r.2 = out.index.len() as u32;
-                    out.index.resize(out.index.len() + r.1 as usize, u32::MAX);
+                    r.2 = part.index.len() as u32;
+                    part.index.resize(part.index.len() + r.1 as usize, u32::MAX);
                 }
             }
-            out.index_at[si] = (first_row, b_lo, ext);
-            let (index, values) = (&mut out.index, &mut out.values);
-            step_cells(run, &key, base, nx, ny, |it, i, j, k| {
-                let v = val(it);
-                if v == 0.0 {
+            index_at[si] = (first_row, b_lo, ext);
+            let (index, blocks) = (&mut part.index, &mut part.blocks);
+            step_cells(run, key, base, nx, ny, |it, i, j, k| {
+                if val(it) == 0.0 {
                     return;
                 }
-                let r = rows[row_of(j, k)];
+                let r = rows[row_of(b_lo, ext, j, k)];
                 let slot = (r.2 + (i / BX - r.0)) as usize;
-                let mut idx = index[slot];
-                if idx == u32::MAX {
-                    idx = (values.len() / BLOCK) as u32;
-                    index[slot] = idx;
-                    values.resize(values.len() + BLOCK, 0.0);
+                if index[slot] == u32::MAX {
+                    index[slot] = *blocks;
+                    *blocks += 1;
                 }
-                values[idx as usize * BLOCK + Self::offset(i, j, k)] = v;
             });
         }
-        out
+        part
+    }
+
+    /// Writes the values of `runs` into `values`, the blocks [`lay_out`](Self::lay_out)
+    /// numbered for `part`.
+    #[allow(clippy::too_many_arguments)]
+    fn fill<T>(
+        grid: &Grid,
+        items: &[T],
+        key: &impl Fn(&T) -> u64,
+        val: &impl Fn(&T) -> f64,
+        runs: &[(u32, usize, usize)],
+        first: u32,
+        rep: &[u32],
+        index_at: &[Layout],
+        part: &Part,
+        values: &mut [f64],
+    ) {
+        let [nx, ny, _] = grid.dims();
+        let n_cells = grid.n_cells();
+        for &(step, a, b) in runs {
+            let si = (step - first) as usize;
+            if rep[si] as usize != si {
+                continue;
+            }
+            let (first_row, b_lo, ext) = index_at[si];
+            let rows = &part.rows[first_row..];
+            step_cells(
+                &items[a..b],
+                key,
+                n_cells * u64::from(step),
+                nx,
+                ny,
+                |it, i, j, k| {
+                    let v = val(it);
+                    if v == 0.0 {
+                        return;
+                    }
+                    let r = rows[row_of(b_lo, ext, j, k)];
+                    let idx = part.index[(r.2 + (i / BX - r.0)) as usize] as usize;
+                    values[idx * BLOCK + Self::offset(i, j, k)] = v;
+                },
+            );
+        }
     }
 
     /// Index of the block holding cell `(i, j, k)` at `step` in `values`, if stored.
@@ -325,10 +551,15 @@ pub struct RiskField {
 impl RiskField {
     /// The field of `combined` for bodies of `body.radius`.
     pub fn new(grid: &Grid, body: &Body, combined: &Occupancy) -> Self {
+        Self::new_on(grid, body, combined, 1)
+    }
+
+    /// [`new`](Self::new), its blocks built on up to `threads` threads.
+    pub fn new_on(grid: &Grid, body: &Body, combined: &Occupancy, threads: usize) -> Self {
         Self {
             grid: *grid,
             radius: body.radius,
-            pr: TileBlocks::of_occupancy(grid, combined),
+            pr: TileBlocks::of_occupancy_on(grid, combined, threads),
         }
     }
 
@@ -438,7 +669,8 @@ mod tests {
     proptest::proptest! {
         /// Every cell of every step reads back what the occupancy holds, whatever the
         /// order of the lookups through one shared cache (steps that repeat the step before
-        /// share blocks; blocks straddle the boxes' edges).
+        /// share blocks; blocks straddle the boxes' edges), and the steps cut into parts
+        /// built on threads of their own make the same blocks.
         #[test]
         fn blocks_read_back_the_occupancy(
             tiles in proptest::collection::vec((0u32..9, 0u32..10, 0u32..6, 0u32..4, 1u32..=4), 0..80),
@@ -461,6 +693,16 @@ mod tests {
                 }
             }
             let blocks = TileBlocks::of_occupancy(&grid, &occ);
+            // Cut into parts built on threads of their own: the same blocks.
+            for parts in [2, 3] {
+                let split = TileBlocks::build(&grid, occ.as_slice(), |x| x.0.0, |x| x.1, parts);
+                proptest::prop_assert_eq!(&split.values, &blocks.values, "{} parts", parts);
+                proptest::prop_assert_eq!(&split.index, &blocks.index);
+                proptest::prop_assert_eq!(&split.rows, &blocks.rows);
+                proptest::prop_assert_eq!(&split.rep, &blocks.rep);
+                proptest::prop_assert_eq!(&split.boxes, &blocks.boxes);
+                proptest::prop_assert_eq!(&split.index_at, &blocks.index_at);
+            }
             let [nx, ny, nz] = grid.dims();
             let all: Vec<(u32, u32, u32, u32)> = (0..8)
                 .flat_map(|s| (0..nz).flat_map(move |k| (0..ny).flat_map(move |j| (0..nx).map(move |i| (s, i, j, k)))))
