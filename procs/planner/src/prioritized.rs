@@ -86,6 +86,31 @@ impl Default for RrtDagPlanner {
     }
 }
 
+/// The table of the accepted plans (each parked at its goal) and of the unplaced movers
+/// flying on as commanded.
+fn refixed(
+    base: &Reservations,
+    accepted: &[DronePath],
+    unplaced: &[DroneId],
+    show: &Show,
+    t0: u32,
+    park_by: u32,
+    hold_until: u32,
+) -> Reservations {
+    let mut fixed = base.empty_like();
+    for p in accepted {
+        fixed.reserve(p.drone, &p.trajectory, t0, park_by);
+        fixed.park(p.drone, p.goal);
+    }
+    for &u in unplaced {
+        if let Some(du) = show.drone(u) {
+            fixed.reserve(u, &du.trajectory, t0, hold_until);
+        }
+    }
+    fixed.seal();
+    fixed
+}
+
 /// FNV-style mix of the incident seed, the drone and the attempt: each drone's DAG has its
 /// own random stream, so the result does not depend on thread scheduling.
 fn drone_seed(seed: u64, drone: DroneId, attempt: u32) -> u64 {
@@ -252,16 +277,25 @@ impl RrtDagPlanner {
             hold_until,
         };
         let batch = self.batch.max(1);
+        // Drones that gave way once to a mover boxing them in.
+        let mut yielded: std::collections::HashSet<DroneId> = std::collections::HashSet::new();
         // Time in the parallel DAG rounds, and their number (for the debug log).
         let (mut t_round, mut rounds) = (std::time::Duration::ZERO, 0usize);
         while !pending.is_empty() {
             // Where the movers still to be planned are during their first action: a
             // drone planned earlier must leave them room to start (each one's own entry
             // is ignored when it is planned).
+            // A drone that was boxed in by another mover is held where its command has
+            // it until it is planned, so that the one planned before it goes around.
             let mut starts = base.empty_like();
             for &(id, _) in &pending {
                 if let Some(d) = show.drone(id) {
-                    starts.reserve(id, &d.trajectory, fusion.t0, fusion.t0 + m);
+                    let until = if yielded.contains(&id) {
+                        hold_until
+                    } else {
+                        fusion.t0 + m
+                    };
+                    starts.reserve(id, &d.trajectory, fusion.t0, until);
                 }
             }
             starts.seal();
@@ -276,8 +310,41 @@ impl RrtDagPlanner {
             t_round += c1.elapsed();
             rounds += 1;
             let mut again = Vec::new();
+            let mut promoted: Vec<DroneId> = Vec::new();
+            // Drones that gave way: planned in a later round than the one they gave way to.
+            let mut deferred: Vec<(DroneId, u32)> = Vec::new();
             for ((id, attempt), path) in pending[..take].iter().copied().zip(results) {
                 match path {
+                    // Boxed in by another mover, once per drone: by one still to be
+                    // planned (its first action, which the table holds for it, sweeps
+                    // where this one stands) or by a plan accepted earlier (through where
+                    // this one stands, just after its first action, which is all the
+                    // table held for it), that one is planned (again) first, around this
+                    // one held where it is, and this one after it.
+                    Err(Unreached::NoParkingVertex { refused, .. })
+                        if refused.blocker.is_some_and(|(b, n)| {
+                            2 * n >= refused.reserved
+                                && b != id
+                                && (pending.iter().any(|(p, _)| *p == b)
+                                    || accepted.iter().any(|p| p.drone == b))
+                        }) && yielded.insert(id) =>
+                    {
+                        let Some((b, _)) = refused.blocker else { continue };
+                        if let Some(i) = accepted.iter().position(|p| p.drone == b) {
+                            tracing::debug!(drone = %id, blocker = %b, "boxed in by an accepted plan: it is made again around this one first");
+                            accepted.remove(i);
+                            fixed =
+                                refixed(&base, &accepted, &unplaced, show, fusion.t0, park_by, hold_until);
+                            again.push((b, 0));
+                            deferred.push((id, attempt));
+                        } else {
+                            tracing::debug!(drone = %id, blocker = %b, "boxed in by a mover still to be planned: that one goes first");
+                            if pending[take..].iter().any(|(p, _)| *p == b) && !promoted.contains(&b) {
+                                promoted.push(b);
+                            }
+                            deferred.push((id, attempt));
+                        }
+                    }
                     Err(_) if attempt + 1 < self.max_attempts => again.push((id, attempt + 1)),
                     Err(why) => {
                         // Who blocks its first action (a conflict it starts in).
@@ -354,17 +421,8 @@ impl RrtDagPlanner {
                                 });
                             accepted = keep;
                             again.extend(back.iter().map(|p| (p.drone, 0)));
-                            fixed = base.empty_like();
-                            for p in &accepted {
-                                fixed.reserve(p.drone, &p.trajectory, fusion.t0, park_by);
-                                fixed.park(p.drone, p.goal);
-                            }
-                            for &u in &unplaced {
-                                if let Some(du) = show.drone(u) {
-                                    fixed.reserve(u, &du.trajectory, fusion.t0, hold_until);
-                                }
-                            }
-                            fixed.seal();
+                            fixed =
+                                refixed(&base, &accepted, &unplaced, show, fusion.t0, park_by, hold_until);
                         }
                     }
                     Ok(p) => {
@@ -378,9 +436,23 @@ impl RrtDagPlanner {
                     }
                 }
             }
-            // Re-planned drones go first: they keep their priority, failures gain some.
-            again.extend_from_slice(&pending[take..]);
-            pending = again;
+            // Re-planned drones go first: they keep their priority, failures gain some;
+            // the movers that box one in go before them.
+            let mut next: Vec<(DroneId, u32)> = pending[take..]
+                .iter()
+                .copied()
+                .filter(|(p, _)| promoted.contains(p))
+                .collect();
+            next.append(&mut again);
+            next.extend(
+                pending[take..]
+                    .iter()
+                    .copied()
+                    .filter(|(p, _)| !promoted.contains(p)),
+            );
+            let at = batch.min(next.len());
+            next.splice(at..at, deferred);
+            pending = next;
         }
         unplaced.retain(|d| !kept.contains(d));
         // The fallbacks: accepted paths that rest outside the parking space.

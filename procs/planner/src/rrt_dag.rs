@@ -222,8 +222,19 @@ impl Scene<'_> {
         pts: &[Point3<f64>],
         buf: &mut Vec<showguard_shared::grid::CellKey>,
     ) -> Option<f64> {
+        self.edge_weight_or_why(me, step, pts, buf).ok()
+    }
+
+    /// [`edge_weight`](Self::edge_weight), or why the edge is refused.
+    fn edge_weight_or_why(
+        &self,
+        me: DroneId,
+        step: u32,
+        pts: &[Point3<f64>],
+        buf: &mut Vec<showguard_shared::grid::CellKey>,
+    ) -> Result<f64, Refusal> {
         if pts.iter().any(|p| !self.grid.stage().contains(p)) {
-            return None;
+            return Err(Refusal::OffStage);
         }
         // A certain tile (Pr = 1: every rollout sweeps it) weighs CERTAIN_TILE, not +∞: a
         // drone a fall is predicted onto within its braking distance cannot avoid one any
@@ -234,11 +245,18 @@ impl Scene<'_> {
         for (k, pair) in pts.windows(2).enumerate() {
             let s = step + k as u32;
             w += self.risk.segment_cost_capped(s, &pair[0], &pair[1], buf, certain);
-            if !w.is_finite() || self.conflicts(me, s, &pair[0], &pair[1]) {
-                return None;
+            if !w.is_finite() {
+                return Err(Refusal::Certain);
+            }
+            if let Some(other) = self
+                .reserved
+                .iter()
+                .find_map(|r| r.conflicts(me, s, &pair[0], &pair[1]))
+            {
+                return Err(Refusal::Reserved(other));
             }
         }
-        Some(w)
+        Ok(w)
     }
 
     /// Whether a drone at rest at `p` from `step` may hover there until the deadline.
@@ -347,6 +365,68 @@ impl Scene<'_> {
 }
 
 /// The DAG under construction.
+/// Why an action was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Refusal {
+    /// A sample leaves the stage.
+    OffStage,
+    /// It sweeps a tile of infinite weight.
+    Certain,
+    /// It meets this drone's reserved body.
+    Reserved(DroneId),
+    /// No action within the speed and acceleration limits leads there.
+    Infeasible,
+}
+
+/// The actions a DAG's growth refused, by reason: what a drone that reached no parking
+/// vertex reports.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Refusals {
+    /// Actions that met a reserved body.
+    pub reserved: usize,
+    /// The drone whose reserved body they met most often, and how often.
+    pub blocker: Option<(DroneId, usize)>,
+    /// Actions that left the stage.
+    pub off_stage: usize,
+    /// Actions beyond the speed or acceleration limits.
+    pub infeasible: usize,
+    /// Actions through a tile of infinite weight.
+    pub certain: usize,
+}
+
+impl Refusals {
+    /// Counts `why`; `by_owner` tallies the reserved bodies met.
+    fn count(&mut self, why: Refusal, by_owner: &mut crate::risk::KeyMap<DroneId, usize>) {
+        match why {
+            Refusal::OffStage => self.off_stage += 1,
+            Refusal::Certain => self.certain += 1,
+            Refusal::Infeasible => self.infeasible += 1,
+            Refusal::Reserved(d) => {
+                self.reserved += 1;
+                let n = by_owner.entry(d).or_default();
+                *n += 1;
+                if self.blocker.is_none_or(|(b, m)| *n > m || (*n == m && d < b)) {
+                    self.blocker = Some((d, *n));
+                }
+            }
+        }
+    }
+}
+
+impl std::fmt::Display for Refusals {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "actions refused: {} meet a reserved body", self.reserved)?;
+        if let Some((d, n)) = self.blocker {
+            write!(f, " ({n} of them {d}'s)")?;
+        }
+        write!(
+            f,
+            ", {} leave the stage, {} beyond the limits, {} through a certain tile",
+            self.off_stage, self.infeasible, self.certain
+        )
+    }
+}
+
 struct Dag {
     vs: Vec<Vertex>,
     /// Positions and indices of the vertices that can still grow (not on the last layer),
@@ -367,6 +447,10 @@ struct Dag {
     no_hover: Vec<bool>,
     /// A parking vertex whose bound is within the stop cost: growth ends.
     done: bool,
+    /// The actions refused so far.
+    refused: Refusals,
+    /// How often each reserved body refused an action.
+    blockers: crate::risk::KeyMap<DroneId, usize>,
 }
 
 /// Hashes a [`state_key`]: its words, multiplied and rotated in (the keys are the DAG's
@@ -425,12 +509,24 @@ struct Grow<'s, 'a> {
 }
 
 impl Dag {
+    /// The weight of the edge through `pts` from `step`, counting a refusal.
+    fn weigh(&mut self, g: &Grow<'_, '_>, step: u32, pts: &[Point3<f64>]) -> Option<f64> {
+        g.scene
+            .edge_weight_or_why(g.drone, step, pts, &mut self.buf)
+            .map_err(|why| self.refused.count(why, &mut self.blockers))
+            .ok()
+    }
+
     /// Adds the state `(q, qv)` one layer after vertex `from` when the edge is feasible and
     /// free, then the extra DAG edges into it; returns its index.
     fn try_add(&mut self, g: &Grow<'_, '_>, from: usize, q: Point3<f64>, qv: Vector3<f64>) -> Option<usize> {
         let lim = g.scene.limits;
         let (p, v, layer) = (self.vs[from].p, self.vs[from].v, self.vs[from].layer + 1);
-        if layer as usize >= self.by_layer.len() || !feasible(&p, &v, &q, &qv, g.t, lim) {
+        if layer as usize >= self.by_layer.len() {
+            return None;
+        }
+        if !feasible(&p, &v, &q, &qv, g.t, lim) {
+            self.refused.count(Refusal::Infeasible, &mut self.blockers);
             return None;
         }
         let step = g.scene.t0 + (layer - 1) * g.m;
@@ -439,7 +535,7 @@ impl Dag {
             // A state already grown: one more edge into it, if this one is new.
             if !self.vs[id].preds.iter().any(|&(f, _)| f == from) {
                 let pts = edge_points(&self.vs[from], &self.vs[id], g.m, g.dt);
-                let w = g.scene.edge_weight(g.drone, step, &pts, &mut self.buf)?;
+                let w = self.weigh(g, step, &pts)?;
                 self.vs[id].preds.push((from, w));
                 self.edges += 1;
                 self.bound[id] = self.bound[id].min(self.bound[from] + w);
@@ -454,7 +550,7 @@ impl Dag {
             preds: Vec::new(),
         };
         let pts = edge_points(&self.vs[from], &cand, g.m, g.dt);
-        let w = g.scene.edge_weight(g.drone, step, &pts, &mut self.buf)?;
+        let w = self.weigh(g, step, &pts)?;
         let id = self.vs.len();
         self.vs.push(cand);
         self.states.insert(key, id);
@@ -572,12 +668,14 @@ pub enum Unreached {
     #[error("no feasible first action")]
     Stuck,
     /// The DAG grew but no vertex of it can park.
-    #[error("no parking vertex reached ({vertices} vertices, {rest} at rest)")]
+    #[error("no parking vertex reached ({vertices} vertices, {rest} at rest; {refused})")]
     NoParkingVertex {
         /// Vertices grown.
         vertices: usize,
         /// Of which at rest.
         rest: usize,
+        /// The actions the growth refused.
+        refused: Refusals,
     },
 }
 
@@ -625,6 +723,8 @@ pub fn plan_drone(
         bound: vec![0.0],
         no_hover: Vec::new(),
         done: false,
+        refused: Refusals::default(),
+        blockers: crate::risk::KeyMap::default(),
     };
     dag.by_layer[0].push(0);
     let ctx = Grow {
@@ -754,6 +854,7 @@ pub fn plan_drone(
         by_layer,
         edges,
         no_hover,
+        refused,
         ..
     } = dag;
     // Shortest paths: one pass of relaxation in topological (layer) order.
@@ -803,6 +904,7 @@ pub fn plan_drone(
         return Err(Unreached::NoParkingVertex {
             vertices: vs.len(),
             rest,
+            refused,
         });
     };
     let mut chain = vec![goal];
