@@ -86,6 +86,28 @@ impl Default for RrtDagPlanner {
     }
 }
 
+/// The order of the merge's next rounds: the movers that box one in (`first`: taken back
+/// from the accepted plans, or promoted from `rest`) first, then the re-planned ones
+/// (`again`: they keep their priority, failures gain some), then the rest; the drones that
+/// gave way (`deferred`) after the first round of `batch`, so that they are planned
+/// against the plans they gave way to.
+fn next_pending(
+    rest: &[(DroneId, u32)],
+    again: Vec<(DroneId, u32)>,
+    first: &[DroneId],
+    taken_back: Vec<(DroneId, u32)>,
+    deferred: Vec<(DroneId, u32)>,
+    batch: usize,
+) -> Vec<(DroneId, u32)> {
+    let mut next = taken_back;
+    next.extend(rest.iter().copied().filter(|(p, _)| first.contains(p)));
+    next.extend(again);
+    next.extend(rest.iter().copied().filter(|(p, _)| !first.contains(p)));
+    let at = batch.min(next.len());
+    next.splice(at..at, deferred);
+    next
+}
+
 /// The table of the accepted plans (each parked at its goal) and of the unplaced movers
 /// flying on as commanded.
 fn refixed(
@@ -313,6 +335,8 @@ impl RrtDagPlanner {
             let mut promoted: Vec<DroneId> = Vec::new();
             // Drones that gave way: planned in a later round than the one they gave way to.
             let mut deferred: Vec<(DroneId, u32)> = Vec::new();
+            // Accepted plans taken back from those that boxed a drone in.
+            let mut taken_back: Vec<(DroneId, u32)> = Vec::new();
             for ((id, attempt), path) in pending[..take].iter().copied().zip(results) {
                 match path {
                     // Boxed in by another mover, once per drone: by one still to be
@@ -335,7 +359,7 @@ impl RrtDagPlanner {
                             accepted.remove(i);
                             fixed =
                                 refixed(&base, &accepted, &unplaced, show, fusion.t0, park_by, hold_until);
-                            again.push((b, 0));
+                            taken_back.push((b, 0));
                             deferred.push((id, attempt));
                         } else {
                             tracing::debug!(drone = %id, blocker = %b, "boxed in by a mover still to be planned: that one goes first");
@@ -436,23 +460,7 @@ impl RrtDagPlanner {
                     }
                 }
             }
-            // Re-planned drones go first: they keep their priority, failures gain some;
-            // the movers that box one in go before them.
-            let mut next: Vec<(DroneId, u32)> = pending[take..]
-                .iter()
-                .copied()
-                .filter(|(p, _)| promoted.contains(p))
-                .collect();
-            next.append(&mut again);
-            next.extend(
-                pending[take..]
-                    .iter()
-                    .copied()
-                    .filter(|(p, _)| !promoted.contains(p)),
-            );
-            let at = batch.min(next.len());
-            next.splice(at..at, deferred);
-            pending = next;
+            pending = next_pending(&pending[take..], again, &promoted, taken_back, deferred, batch);
         }
         unplaced.retain(|d| !kept.contains(d));
         // The fallbacks: accepted paths that rest outside the parking space.
@@ -615,4 +623,37 @@ pub fn verify(plan: &FormationPlan, base: &Reservations, from: u32) -> Result<()
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ids(v: &[(DroneId, u32)]) -> Vec<u32> {
+        v.iter().map(|(d, _)| d.0).collect()
+    }
+
+    #[test]
+    fn a_drone_that_gave_way_comes_after_the_round_of_the_one_it_gave_way_to() {
+        let d = |i: u32| (DroneId(i), 0);
+        // #5 boxed #1 in and was still to be planned; #2 is planned again.
+        let next = next_pending(
+            &[d(3), d(4), d(5), d(6)],
+            vec![d(2)],
+            &[DroneId(5)],
+            vec![],
+            vec![(DroneId(1), 2)],
+            2,
+        );
+        assert_eq!(ids(&next), [5, 2, 1, 3, 4, 6]);
+        // The attempt of the drone that gave way is kept.
+        assert_eq!(next[2], (DroneId(1), 2));
+        // #7's accepted plan boxed #1 in and was taken back: #7 goes first, before the
+        // drones planned again, and #1 after that round.
+        let next = next_pending(&[d(3)], vec![d(8), d(9)], &[], vec![d(7)], vec![d(1)], 2);
+        assert_eq!(ids(&next), [7, 8, 1, 9, 3]);
+        // Nothing moved: the order stands.
+        let next = next_pending(&[d(3), d(4)], vec![d(2)], &[], vec![], vec![], 2);
+        assert_eq!(ids(&next), [2, 3, 4]);
+    }
 }
