@@ -16,7 +16,12 @@
 //! then, in priority order, a plan that does not meet the plans accepted earlier in the
 //! batch is accepted, and the others are planned again first in the next batch against the
 //! grown table. A batch always accepts its first planned drone, so the merge ends, and
-//! the work stays close to one DAG per drone. A drone whose DAG reaches no parking vertex is re-planned with a
+//! the work stays close to one DAG per drone. A drone whose DAG reaches no parking vertex
+//! because another mover boxes it in (most of its refused actions meet that one's body: a
+//! mover still to be planned whose first action sweeps its spot, or a plan accepted earlier
+//! through its spot just after its own first action) gives way, once: that mover is planned
+//! (again) first, against this drone held on its command, and this drone in a later round.
+//! Otherwise a drone whose DAG reaches no parking vertex is re-planned with a
 //! doubled vertex budget and moved to the front of the order, at most `max_attempts` times.
 //! On its last attempt, if no vertex can park in the parking space, it parks at the DAG's
 //! rest vertex anywhere whose path and hover until the deadline cost least (free of the
@@ -306,9 +311,9 @@ impl RrtDagPlanner {
         while !pending.is_empty() {
             // Where the movers still to be planned are during their first action: a
             // drone planned earlier must leave them room to start (each one's own entry
-            // is ignored when it is planned).
-            // A drone that was boxed in by another mover is held where its command has
-            // it until it is planned, so that the one planned before it goes around.
+            // is ignored when it is planned). One that gave way to another mover is held
+            // on its command until it is planned, so that the one planned before it goes
+            // around it.
             let mut starts = base.empty_like();
             for &(id, _) in &pending {
                 if let Some(d) = show.drone(id) {

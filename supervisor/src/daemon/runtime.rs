@@ -151,6 +151,10 @@ impl RuntimeDir {
     }
 }
 
+/// How long [`PidLock::acquire`] waits for the lock of a supervisor whose process is
+/// already dead (a killed one, its files not closed yet) before it reports it running.
+const STALE_LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// Ownership of a runtime directory: the locked pid file. Dropping it (or dying) releases
 /// the lock; [`PidLock::release`] also removes the file.
 #[derive(Debug)]
@@ -178,17 +182,33 @@ impl PidLock {
                 .mode(0o600)
                 .open(&path)
                 .map_err(io("opening"))?;
-            let mut file = match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
-                Ok(f) => f,
-                Err((mut file, Errno::EWOULDBLOCK)) => {
-                    let mut text = String::new();
-                    let _ = file.read_to_string(&mut text);
-                    return Err(RuntimeError::AlreadyRunning {
-                        pid: text.trim().parse().unwrap_or(0),
-                        dir: rt.path().to_path_buf(),
-                    });
+            // A supervisor that was just killed holds the lock until the kernel has
+            // closed its files, after its last thread is gone — which can come after its
+            // stages, killed by its death, are gone: while the recorded pid is dead or a
+            // zombie, the lock is about to be free.
+            let deadline = std::time::Instant::now() + STALE_LOCK_WAIT;
+            let mut file = file;
+            let mut file = loop {
+                match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
+                    Ok(f) => break f,
+                    Err((mut f, Errno::EWOULDBLOCK)) => {
+                        let mut text = String::new();
+                        let _ = f.rewind();
+                        let _ = f.read_to_string(&mut text);
+                        let pid: u32 = text.trim().parse().unwrap_or(0);
+                        let dead = i32::try_from(pid).is_ok_and(|p| p > 0 && !process_lives(p));
+                        if dead && std::time::Instant::now() < deadline {
+                            std::thread::sleep(std::time::Duration::from_millis(5));
+                            file = f;
+                            continue;
+                        }
+                        return Err(RuntimeError::AlreadyRunning {
+                            pid,
+                            dir: rt.path().to_path_buf(),
+                        });
+                    }
+                    Err((_, errno)) => return Err(io("locking")(std::io::Error::from(errno))),
                 }
-                Err((_, errno)) => return Err(io("locking")(std::io::Error::from(errno))),
             };
             let same = match (file.metadata(), std::fs::metadata(&path)) {
                 (Ok(a), Ok(b)) => a.ino() == b.ino() && a.dev() == b.dev(),
@@ -320,6 +340,38 @@ mod tests {
         assert!(!rt.pid_path().exists());
         let again = PidLock::acquire(&rt).unwrap();
         again.release();
+    }
+
+    #[test]
+    fn the_lock_of_a_supervisor_whose_process_ended_is_waited_for() {
+        let tmp = tempfile::tempdir().unwrap();
+        let rt = RuntimeDir::at(tmp.path().join("rt"));
+        rt.create().unwrap();
+        // A killed supervisor: its pid has ended, its lock is not released yet (held here
+        // by another open file description, released 100 ms later).
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let dead = child.id();
+        child.wait().unwrap();
+        let held = PidLock::acquire(&rt).unwrap();
+        std::fs::write(rt.pid_path(), format!("{dead}\n")).unwrap();
+        let t0 = std::time::Instant::now();
+        let waiter = std::thread::spawn({
+            let rt = RuntimeDir::at(rt.path().to_path_buf());
+            move || PidLock::acquire(&rt)
+        });
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        drop(held);
+        let lock = waiter.join().unwrap().unwrap();
+        assert!(t0.elapsed() >= std::time::Duration::from_millis(100));
+        assert_eq!(rt.recorded_pid(), Some(std::process::id()));
+        // A live owner is reported at once.
+        let t1 = std::time::Instant::now();
+        match PidLock::acquire(&rt) {
+            Err(RuntimeError::AlreadyRunning { pid, .. }) => assert_eq!(pid, std::process::id()),
+            other => panic!("{other:?}"),
+        }
+        assert!(t1.elapsed() < STALE_LOCK_WAIT);
+        lock.release();
     }
 
     #[test]
