@@ -131,218 +131,45 @@ struct Part {
     blocks: u32,
 }
 
-impl TileBlocks {
-    /// The tiles of an occupancy (sorted by key) with their probabilities.
-    pub fn of_occupancy(grid: &Grid, occ: &Occupancy) -> Self {
-        Self::of_occupancy_on(grid, occ, 1)
-    }
+/// The sorted tiles [`TileBlocks::build`] reads: items with their tile keys and values.
+struct Tiles<'a, T, K, V> {
+    grid: &'a Grid,
+    items: &'a [T],
+    key: K,
+    val: V,
+}
 
-    /// [`of_occupancy`](Self::of_occupancy) on up to `threads` threads (large occupancies
-    /// only; the result is the same).
-    pub fn of_occupancy_on(grid: &Grid, occ: &Occupancy, threads: usize) -> Self {
-        let items = occ.as_slice();
-        let parts = if items.len() < PAR_MIN_TILES { 1 } else { threads };
-        Self::build(grid, items, |x| x.0.0, |x| x.1, parts)
-    }
-
-    /// The tiles of a zone, each with value 1.
-    pub fn of_zone(grid: &Grid, zone: &showguard_shared::occupancy::Zone) -> Self {
-        Self::build(grid, zone.as_slice(), |x| x.0, |_| 1.0, 1)
-    }
-
-    /// Puts sorted tiles in blocks: the steps are cut into `parts` contiguous parts, each
-    /// on its own thread (of about as many tiles each); each part lays out its block rows and numbers its
-    /// blocks, the values are allocated once for all of them (zeroed, no growth), and each
-    /// part writes its values into its own slice. Blocks are numbered in tile order as on
-    /// one thread, so the result does not depend on `parts`.
-    fn build<T: Sync>(
-        grid: &Grid,
-        items: &[T],
-        key: impl Fn(&T) -> u64 + Sync,
-        val: impl Fn(&T) -> f64 + Sync,
-        parts: usize,
-    ) -> Self {
-        let n_cells = grid.n_cells();
-        let mut out = Self {
-            grid: *grid,
-            values: Vec::new(),
-            first_step: 0,
-            rep: Vec::new(),
-            boxes: Vec::new(),
-            index_at: Vec::new(),
-            rows: Vec::new(),
-            index: Vec::new(),
-        };
-        // Step runs: (step, start, end) of `items`, keys strictly increasing.
-        let mut runs: Vec<(u32, usize, usize)> = Vec::new();
-        let mut i = 0;
-        while i < items.len() {
-            let k0 = key(&items[i]);
-            let step = (k0 / n_cells) as u32;
-            let next = n_cells * (u64::from(step) + 1);
-            let mut j = i + 1;
-            while j < items.len() && key(&items[j]) < next && key(&items[j]) > key(&items[j - 1]) {
-                j += 1;
-            }
-            if runs.last().is_some_and(|r| r.0 >= step) {
-                // Not sorted: keep what is consistent, drop the rest.
-                i = j;
-                continue;
-            }
-            runs.push((step, i, j));
-            i = j;
-        }
-        let (Some(&(first, _, _)), Some(&(last, _, _))) = (runs.first(), runs.last()) else {
-            return out;
-        };
-        out.first_step = first;
-        let span = (last - first) as usize + 1;
-        out.rep = (0..span as u32).collect();
-        out.boxes = vec![None; span];
-        out.index_at = vec![(0, [0; 3], [0; 2]); span];
-        // The parts: runs cut where the tiles before reach the next share.
-        let (key, val) = (&key, &val);
-        let n_parts = parts.clamp(1, runs.len());
-        // A part never starts at a step that repeats the one before (which shares that
-        // step's blocks), so the parts lay out what one thread would.
-        let mut cuts = vec![0usize];
-        for (r, &(_, a, _)) in runs.iter().enumerate().skip(1) {
-            if cuts.len() < n_parts
-                && a * n_parts >= items.len() * cuts.len()
-                && !Self::repeats(items, key, val, n_cells, runs[r - 1], runs[r])
-            {
-                cuts.push(r);
-            }
-        }
-        cuts.push(runs.len());
-        let part_runs: Vec<&[(u32, usize, usize)]> = cuts.windows(2).map(|w| &runs[w[0]..w[1]]).collect();
-        // Each part's share of the per-step arrays, from its first step to the next part's.
-        let firsts: Vec<usize> = part_runs
-            .iter()
-            .skip(1)
-            .map(|r| (r[0].0 - first) as usize)
-            .collect();
-        let layout = |runs: &[(u32, usize, usize)],
-                      rep: &mut [u32],
-                      boxes: &mut [Option<Bounds>],
-                      at: &mut [Layout]| {
-            let base = (runs[0].0 - first) as usize;
-            Self::lay_out(grid, items, key, val, runs, base, rep, boxes, at)
-        };
-        let parts: Vec<Part> = {
-            let (reps, boxes, ats) = (
-                split_at_all(&mut out.rep, &firsts),
-                split_at_all(&mut out.boxes, &firsts),
-                split_at_all(&mut out.index_at, &firsts),
-            );
-            let jobs = part_runs.iter().zip(reps).zip(boxes).zip(ats);
-            if part_runs.len() == 1 {
-                jobs.map(|(((r, rep), bx), at)| layout(r, rep, bx, at)).collect()
-            } else {
-                std::thread::scope(|s| {
-                    let hs: Vec<_> = jobs
-                        .map(|(((r, rep), bx), at)| s.spawn(move || layout(r, rep, bx, at)))
-                        .collect();
-                    hs.into_iter()
-                        .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-                        .collect()
-                })
-            }
-        };
-        // One allocation for every value; each part fills its own blocks.
-        let total: usize = parts.iter().map(|p| p.blocks as usize).sum();
-        out.values = vec![0.0; total * BLOCK];
-        {
-            let mut slices = Vec::with_capacity(parts.len());
-            let mut rest = out.values.as_mut_slice();
-            for p in &parts {
-                let (mine, tail) = rest.split_at_mut(p.blocks as usize * BLOCK);
-                slices.push(mine);
-                rest = tail;
-            }
-            let (rep, index_at) = (&out.rep, &out.index_at);
-            let fill = |runs: &[(u32, usize, usize)], part: &Part, values: &mut [f64]| {
-                Self::fill(grid, items, key, val, runs, first, rep, index_at, part, values);
-            };
-            let jobs = part_runs.iter().zip(&parts).zip(slices);
-            if part_runs.len() == 1 {
-                jobs.for_each(|((r, p), v)| fill(r, p, v));
-            } else {
-                std::thread::scope(|s| {
-                    for ((r, p), v) in jobs {
-                        s.spawn(move || fill(r, p, v));
-                    }
-                });
-            }
-        }
-        // Join the parts: their rows, entries and block numbers follow the parts before.
-        let (mut row_off, mut index_off, mut block_off) = (0usize, 0u32, 0u32);
-        for (r, p) in part_runs.iter().zip(parts) {
-            let lo = (r[0].0 - first) as usize;
-            let hi = (r[r.len() - 1].0 - first) as usize;
-            for si in lo..=hi {
-                if out.rep[si] as usize == si && out.boxes[si].is_some() {
-                    out.index_at[si].0 += row_off;
-                }
-            }
-            out.rows.extend(p.rows.iter().map(|&(x, len, off)| {
-                if x == u32::MAX {
-                    (x, len, off)
-                } else {
-                    (x, len, off + index_off)
-                }
-            }));
-            out.index.extend(
-                p.index
-                    .iter()
-                    .map(|&b| if b == u32::MAX { b } else { b + block_off }),
-            );
-            row_off += p.rows.len();
-            index_off += p.index.len() as u32;
-            block_off += p.blocks;
-        }
-        out
-    }
-
+impl<T, K: Fn(&T) -> u64, V: Fn(&T) -> f64> Tiles<'_, T, K, V> {
     /// Whether the step run `b` holds the cells and values of `a`, one step on.
-    fn repeats<T>(
-        items: &[T],
-        key: &impl Fn(&T) -> u64,
-        val: &impl Fn(&T) -> f64,
-        n_cells: u64,
-        (sa, a0, a1): (u32, usize, usize),
-        (sb, b0, b1): (u32, usize, usize),
-    ) -> bool {
+    fn repeats(&self, (sa, a0, a1): (u32, usize, usize), (sb, b0, b1): (u32, usize, usize)) -> bool {
+        let (key, val, n_cells) = (&self.key, &self.val, self.grid.n_cells());
         sa + 1 == sb
             && a1 - a0 == b1 - b0
-            && items[a0..a1]
+            && self.items[a0..a1]
                 .iter()
-                .zip(&items[b0..b1])
+                .zip(&self.items[b0..b1])
                 .all(|(x, y)| key(x) + n_cells == key(y) && val(x).to_bits() == val(y).to_bits())
     }
 
     /// Lays out the blocks of `runs` (their steps' arrays from step index `base` on):
     /// repeated steps, boxes, block rows and block numbers, without values.
-    #[allow(clippy::too_many_arguments)]
-    fn lay_out<T>(
-        grid: &Grid,
-        items: &[T],
-        key: &impl Fn(&T) -> u64,
-        val: &impl Fn(&T) -> f64,
+    fn lay_out(
+        &self,
         runs: &[(u32, usize, usize)],
         base_si: usize,
         rep: &mut [u32],
         boxes: &mut [Option<Bounds>],
         index_at: &mut [Layout],
     ) -> Part {
-        let [nx, ny, _] = grid.dims();
-        let n_cells = grid.n_cells();
+        let (items, key, val) = (self.items, &self.key, &self.val);
+        let [nx, ny, _] = self.grid.dims();
+        let n_cells = self.grid.n_cells();
         let mut part = Part::default();
         let mut prev: Option<(u32, usize, usize)> = None;
         for &(step, a, b) in runs {
             let si = (step - runs[0].0) as usize;
             // The same cells and values as the step before: share its blocks.
-            if prev.is_some_and(|p| Self::repeats(items, key, val, n_cells, p, (step, a, b))) {
+            if prev.is_some_and(|p| self.repeats(p, (step, a, b))) {
                 rep[si] = rep[si - 1];
                 boxes[si] = boxes[si - 1];
                 prev = Some((step, a, b));
@@ -416,12 +243,8 @@ impl TileBlocks {
 
     /// Writes the values of `runs` into `values`, the blocks [`lay_out`](Self::lay_out)
     /// numbered for `part`.
-    #[allow(clippy::too_many_arguments)]
-    fn fill<T>(
-        grid: &Grid,
-        items: &[T],
-        key: &impl Fn(&T) -> u64,
-        val: &impl Fn(&T) -> f64,
+    fn fill(
+        &self,
         runs: &[(u32, usize, usize)],
         first: u32,
         rep: &[u32],
@@ -429,8 +252,9 @@ impl TileBlocks {
         part: &Part,
         values: &mut [f64],
     ) {
-        let [nx, ny, _] = grid.dims();
-        let n_cells = grid.n_cells();
+        let (items, key, val) = (self.items, &self.key, &self.val);
+        let [nx, ny, _] = self.grid.dims();
+        let n_cells = self.grid.n_cells();
         for &(step, a, b) in runs {
             let si = (step - first) as usize;
             if rep[si] as usize != si {
@@ -451,10 +275,189 @@ impl TileBlocks {
                     }
                     let r = rows[row_of(b_lo, ext, j, k)];
                     let idx = part.index[(r.2 + (i / BX - r.0)) as usize] as usize;
-                    values[idx * BLOCK + Self::offset(i, j, k)] = v;
+                    values[idx * BLOCK + TileBlocks::offset(i, j, k)] = v;
                 },
             );
         }
+    }
+}
+
+impl TileBlocks {
+    /// The tiles of an occupancy (sorted by key) with their probabilities.
+    pub fn of_occupancy(grid: &Grid, occ: &Occupancy) -> Self {
+        Self::of_occupancy_on(grid, occ, 1)
+    }
+
+    /// [`of_occupancy`](Self::of_occupancy) on up to `threads` threads (large occupancies
+    /// only; the result is the same).
+    pub fn of_occupancy_on(grid: &Grid, occ: &Occupancy, threads: usize) -> Self {
+        let items = occ.as_slice();
+        let parts = if items.len() < PAR_MIN_TILES { 1 } else { threads };
+        Self::build(grid, items, |x| x.0.0, |x| x.1, parts)
+    }
+
+    /// The tiles of a zone, each with value 1.
+    pub fn of_zone(grid: &Grid, zone: &showguard_shared::occupancy::Zone) -> Self {
+        Self::build(grid, zone.as_slice(), |x| x.0, |_| 1.0, 1)
+    }
+
+    /// Puts sorted tiles in blocks: the steps are cut into `parts` contiguous parts, each
+    /// on its own thread (of about as many tiles each); each part lays out its block rows and numbers its
+    /// blocks, the values are allocated once for all of them (zeroed, no growth), and each
+    /// part writes its values into its own slice. Blocks are numbered in tile order as on
+    /// one thread, so the result does not depend on `parts`.
+    fn build<T: Sync>(
+        grid: &Grid,
+        items: &[T],
+        key: impl Fn(&T) -> u64 + Sync,
+        val: impl Fn(&T) -> f64 + Sync,
+        parts: usize,
+    ) -> Self {
+        let n_cells = grid.n_cells();
+        let mut out = Self {
+            grid: *grid,
+            values: Vec::new(),
+            first_step: 0,
+            rep: Vec::new(),
+            boxes: Vec::new(),
+            index_at: Vec::new(),
+            rows: Vec::new(),
+            index: Vec::new(),
+        };
+        // Step runs: (step, start, end) of `items`, keys strictly increasing.
+        let mut runs: Vec<(u32, usize, usize)> = Vec::new();
+        let mut i = 0;
+        while i < items.len() {
+            let k0 = key(&items[i]);
+            let step = (k0 / n_cells) as u32;
+            let next = n_cells * (u64::from(step) + 1);
+            let mut j = i + 1;
+            while j < items.len() && key(&items[j]) < next && key(&items[j]) > key(&items[j - 1]) {
+                j += 1;
+            }
+            if runs.last().is_some_and(|r| r.0 >= step) {
+                // Not sorted: keep what is consistent, drop the rest.
+                i = j;
+                continue;
+            }
+            runs.push((step, i, j));
+            i = j;
+        }
+        let (Some(&(first, _, _)), Some(&(last, _, _))) = (runs.first(), runs.last()) else {
+            return out;
+        };
+        out.first_step = first;
+        let span = (last - first) as usize + 1;
+        out.rep = (0..span as u32).collect();
+        out.boxes = vec![None; span];
+        out.index_at = vec![(0, [0; 3], [0; 2]); span];
+        // The parts: runs cut where the tiles before reach the next share.
+        let tiles = Tiles {
+            grid,
+            items,
+            key,
+            val,
+        };
+        let n_parts = parts.clamp(1, runs.len());
+        // A part never starts at a step that repeats the one before (which shares that
+        // step's blocks), so the parts lay out what one thread would.
+        let mut cuts = vec![0usize];
+        for (r, &(_, a, _)) in runs.iter().enumerate().skip(1) {
+            if cuts.len() < n_parts
+                && a * n_parts >= items.len() * cuts.len()
+                && !tiles.repeats(runs[r - 1], runs[r])
+            {
+                cuts.push(r);
+            }
+        }
+        cuts.push(runs.len());
+        let part_runs: Vec<&[(u32, usize, usize)]> = cuts.windows(2).map(|w| &runs[w[0]..w[1]]).collect();
+        // Each part's share of the per-step arrays, from its first step to the next part's.
+        let firsts: Vec<usize> = part_runs
+            .iter()
+            .skip(1)
+            .map(|r| (r[0].0 - first) as usize)
+            .collect();
+        let layout = |runs: &[(u32, usize, usize)],
+                      rep: &mut [u32],
+                      boxes: &mut [Option<Bounds>],
+                      at: &mut [Layout]| {
+            let base = (runs[0].0 - first) as usize;
+            tiles.lay_out(runs, base, rep, boxes, at)
+        };
+        let parts: Vec<Part> = {
+            let (reps, boxes, ats) = (
+                split_at_all(&mut out.rep, &firsts),
+                split_at_all(&mut out.boxes, &firsts),
+                split_at_all(&mut out.index_at, &firsts),
+            );
+            let jobs = part_runs.iter().zip(reps).zip(boxes).zip(ats);
+            if part_runs.len() == 1 {
+                jobs.map(|(((r, rep), bx), at)| layout(r, rep, bx, at)).collect()
+            } else {
+                std::thread::scope(|s| {
+                    let hs: Vec<_> = jobs
+                        .map(|(((r, rep), bx), at)| s.spawn(move || layout(r, rep, bx, at)))
+                        .collect();
+                    hs.into_iter()
+                        .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                        .collect()
+                })
+            }
+        };
+        // One allocation for every value; each part fills its own blocks.
+        let total: usize = parts.iter().map(|p| p.blocks as usize).sum();
+        out.values = vec![0.0; total * BLOCK];
+        {
+            let mut slices = Vec::with_capacity(parts.len());
+            let mut rest = out.values.as_mut_slice();
+            for p in &parts {
+                let (mine, tail) = rest.split_at_mut(p.blocks as usize * BLOCK);
+                slices.push(mine);
+                rest = tail;
+            }
+            let (rep, index_at) = (&out.rep, &out.index_at);
+            let fill = |runs: &[(u32, usize, usize)], part: &Part, values: &mut [f64]| {
+                tiles.fill(runs, first, rep, index_at, part, values);
+            };
+            let jobs = part_runs.iter().zip(&parts).zip(slices);
+            if part_runs.len() == 1 {
+                jobs.for_each(|((r, p), v)| fill(r, p, v));
+            } else {
+                std::thread::scope(|s| {
+                    for ((r, p), v) in jobs {
+                        s.spawn(move || fill(r, p, v));
+                    }
+                });
+            }
+        }
+        // Join the parts: their rows, entries and block numbers follow the parts before.
+        let (mut row_off, mut index_off, mut block_off) = (0usize, 0u32, 0u32);
+        for (r, p) in part_runs.iter().zip(parts) {
+            let lo = (r[0].0 - first) as usize;
+            let hi = (r[r.len() - 1].0 - first) as usize;
+            for si in lo..=hi {
+                if out.rep[si] as usize == si && out.boxes[si].is_some() {
+                    out.index_at[si].0 += row_off;
+                }
+            }
+            out.rows.extend(p.rows.iter().map(|&(x, len, off)| {
+                if x == u32::MAX {
+                    (x, len, off)
+                } else {
+                    (x, len, off + index_off)
+                }
+            }));
+            out.index.extend(
+                p.index
+                    .iter()
+                    .map(|&b| if b == u32::MAX { b } else { b + block_off }),
+            );
+            row_off += p.rows.len();
+            index_off += p.index.len() as u32;
+            block_off += p.blocks;
+        }
+        out
     }
 
     /// Index of the block holding cell `(i, j, k)` at `step` in `values`, if stored.

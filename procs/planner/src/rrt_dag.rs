@@ -213,20 +213,9 @@ impl Scene<'_> {
             .any(|r| r.conflicts(me, step, a, b).is_some())
     }
 
-    /// Weight of the edge through `pts` starting at `step`, or `None` when it leaves the
-    /// stage, meets a reserved body or enters a tile with `Pr = 1`.
+    /// Weight of the edge through `pts` starting at `step`, or why it is refused: it
+    /// leaves the stage, meets a reserved body or enters a tile with `Pr = 1`.
     fn edge_weight(
-        &self,
-        me: DroneId,
-        step: u32,
-        pts: &[Point3<f64>],
-        buf: &mut Vec<showguard_shared::grid::CellKey>,
-    ) -> Option<f64> {
-        self.edge_weight_or_why(me, step, pts, buf).ok()
-    }
-
-    /// [`edge_weight`](Self::edge_weight), or why the edge is refused.
-    fn edge_weight_or_why(
         &self,
         me: DroneId,
         step: u32,
@@ -286,7 +275,7 @@ impl Scene<'_> {
         let pts = trajectory.points();
         let goal = *pts.last()?;
         let mut buf = Vec::new();
-        let cost = self.edge_weight(drone, self.t0, pts, &mut buf)?
+        let cost = self.edge_weight(drone, self.t0, pts, &mut buf).ok()?
             + self.rest_cost(drone, &goal, trajectory.end_step())?;
         if cost >= CERTAIN_TILE {
             return None;
@@ -512,7 +501,7 @@ impl Dag {
     /// The weight of the edge through `pts` from `step`, counting a refusal.
     fn weigh(&mut self, g: &Grow<'_, '_>, step: u32, pts: &[Point3<f64>]) -> Option<f64> {
         g.scene
-            .edge_weight_or_why(g.drone, step, pts, &mut self.buf)
+            .edge_weight(g.drone, step, pts, &mut self.buf)
             .map_err(|why| self.refused.count(why, &mut self.blockers))
             .ok()
     }
@@ -573,7 +562,7 @@ impl Dag {
                 continue;
             }
             let pts = edge_points(&self.vs[o], &self.vs[id], g.m, g.dt);
-            if let Some(w) = g.scene.edge_weight(g.drone, step, &pts, &mut self.buf) {
+            if let Ok(w) = g.scene.edge_weight(g.drone, step, &pts, &mut self.buf) {
                 self.vs[id].preds.push((o, w));
                 self.edges += 1;
                 self.bound[id] = self.bound[id].min(self.bound[o] + w);
