@@ -174,7 +174,7 @@ impl PidLock {
         // A loser of a race with a supervisor that is just removing its pid file may lock
         // the unlinked inode; check the path still names the locked file, retry if not.
         for _ in 0..5 {
-            let file = OpenOptions::new()
+            let mut file = OpenOptions::new()
                 .read(true)
                 .write(true)
                 .create(true)
@@ -187,7 +187,6 @@ impl PidLock {
             // stages, killed by its death, are gone: while the recorded pid is dead or a
             // zombie, the lock is about to be free.
             let deadline = std::time::Instant::now() + STALE_LOCK_WAIT;
-            let mut file = file;
             let mut file = loop {
                 match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
                     Ok(f) => break f,
