@@ -234,13 +234,17 @@ impl Reservations {
             idx.order.extend(keyed.iter().map(|&(_, i)| i));
             idx.tail = idx.segs.len();
         };
-        let new: usize = self
-            .steps
-            .iter()
-            .filter(|s| !s.sealed)
-            .map(|s| s.segs.len() - s.tail)
-            .sum();
-        if threads <= 1 || new < min_new {
+        // One thread (every seal after a plan is fixed) counts nothing.
+        let few = || {
+            let new: usize = self
+                .steps
+                .iter()
+                .filter(|s| !s.sealed)
+                .map(|s| s.segs.len() - s.tail)
+                .sum();
+            new < min_new
+        };
+        if threads <= 1 || few() {
             self.steps.iter_mut().for_each(seal_step);
             return;
         }
