@@ -301,10 +301,10 @@ impl TileBlocks {
         Self::build(grid, zone.as_slice(), |x| x.0, |_| 1.0, 1)
     }
 
-    /// Puts sorted tiles in blocks: the steps are cut into `parts` contiguous parts, each
-    /// on its own thread (of about as many tiles each); each part lays out its block rows and numbers its
-    /// blocks, the values are allocated once for all of them (zeroed, no growth), and each
-    /// part writes its values into its own slice. Blocks are numbered in tile order as on
+    /// Puts sorted tiles in blocks: the steps are cut into `parts` contiguous parts of
+    /// about as many tiles each, each on its own thread; each part lays out its block rows
+    /// and numbers its blocks, the values are allocated once for all of them (zeroed, no
+    /// growth), and each part writes its values into its own slice. Blocks are numbered in tile order as on
     /// one thread, so the result does not depend on `parts`.
     fn build<T: Sync>(
         grid: &Grid,
@@ -351,7 +351,6 @@ impl TileBlocks {
         out.rep = (0..span as u32).collect();
         out.boxes = vec![None; span];
         out.index_at = vec![(0, [0; 3], [0; 2]); span];
-        // The parts: runs cut where the tiles before reach the next share.
         let tiles = Tiles {
             grid,
             items,
@@ -359,8 +358,9 @@ impl TileBlocks {
             val,
         };
         let n_parts = parts.clamp(1, runs.len());
-        // A part never starts at a step that repeats the one before (which shares that
-        // step's blocks), so the parts lay out what one thread would.
+        // The parts: runs cut where the tiles before reach the next share. A part never
+        // starts at a step that repeats the one before (which shares that step's blocks),
+        // so the parts lay out what one thread would.
         let mut cuts = vec![0usize];
         for (r, &(_, a, _)) in runs.iter().enumerate().skip(1) {
             if cuts.len() < n_parts

@@ -207,10 +207,10 @@ fn edge_points(a: &Vertex, b: &Vertex, m: u32, dt: f64) -> Vec<Point3<f64>> {
 }
 
 impl Scene<'_> {
-    fn conflicts(&self, me: DroneId, step: u32, a: &Point3<f64>, b: &Point3<f64>) -> bool {
-        self.reserved
-            .iter()
-            .any(|r| r.conflicts(me, step, a, b).is_some())
+    /// The first other drone whose reserved body a body sweeping `a → b` during `step`
+    /// meets, if any.
+    fn conflicts(&self, me: DroneId, step: u32, a: &Point3<f64>, b: &Point3<f64>) -> Option<DroneId> {
+        self.reserved.iter().find_map(|r| r.conflicts(me, step, a, b))
     }
 
     /// Weight of the edge through `pts` starting at `step`, or why it is refused: it
@@ -237,11 +237,7 @@ impl Scene<'_> {
             if !w.is_finite() {
                 return Err(Refusal::Certain);
             }
-            if let Some(other) = self
-                .reserved
-                .iter()
-                .find_map(|r| r.conflicts(me, s, &pair[0], &pair[1]))
-            {
+            if let Some(other) = self.conflicts(me, s, &pair[0], &pair[1]) {
                 return Err(Refusal::Reserved(other));
             }
         }
@@ -259,7 +255,7 @@ impl Scene<'_> {
         self.reserved
             .iter()
             .all(|r| r.spacing_ok(p, self.limits.parking_spacing))
-            && (step..=self.hold_until.max(self.park_by)).all(|s| !self.conflicts(me, s, p, p))
+            && (step..=self.hold_until.max(self.park_by)).all(|s| self.conflicts(me, s, p, p).is_none())
     }
 
     /// The fallback of a mover whose DAG reached no parking vertex: it brakes at the
