@@ -189,6 +189,13 @@ pub struct RecoveryConfig {
     /// last planning time, if longer) after the fleet snapshot it is made from (covers
     /// planning and transport).
     pub lead_s: f64,
+    /// Top horizontal speed of a transit, m/s (capped by `limits.max_speed_xy`). A transit
+    /// is the longest fast flight of the show, often into the wind: at the show's own top
+    /// speed a drone flying one into a headwind runs out of tilt and falls behind its plan.
+    /// The default leaves the simulated airframe of `sim/CALIBRATION.md` (top level
+    /// airspeed √(g tan 35° / k) ≈ 10.6 m/s) room for a 4 m/s headwind and the
+    /// controller's corrections.
+    pub transit_speed_xy: f64,
 }
 
 impl Default for RecoveryConfig {
@@ -198,6 +205,7 @@ impl Default for RecoveryConfig {
             max_transit_s: 60.0,
             retime_s: 3.0,
             lead_s: 1.0,
+            transit_speed_xy: 5.0,
         }
     }
 }
@@ -628,6 +636,13 @@ impl Config {
                 ));
             }
         }
+        if !(rc.transit_speed_xy.is_finite() && rc.transit_speed_xy > 0.0) {
+            return Err(recovery_bad(
+                "recovery.transit_speed_xy",
+                rc.transit_speed_xy.to_string(),
+                "must be a speed above 0 m/s",
+            ));
+        }
         if !matches!(p.source.as_str(), "sim" | "mavlink") {
             return Err(ConfigError::Invalid {
                 origin: origin.into(),
@@ -867,5 +882,11 @@ mod tests {
         }
         let c = Config::from_toml("[fusion]\nhit_threshold = 0.02\n", "d.toml").unwrap();
         assert_eq!(c.fusion.hit_threshold, 0.02);
+        for bad in ["0.0", "-2.0", "inf"] {
+            let e = Config::from_toml(&format!("[recovery]\ntransit_speed_xy = {bad}\n"), "e.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("recovery.transit_speed_xy") && e.contains("e.toml"), "{e}");
+        }
     }
 }

@@ -475,6 +475,7 @@ fn run_group(g: Group, exe: &Path, cfg: &Config, sizes: &Sizes, bar: &ProgressBa
                 let params = showguard_recovery::bench::BenchParams {
                     seed,
                     repeats: (*repeats).max(1),
+                    limits: showguard_recovery::stage::transit_limits(cfg),
                     ..showguard_recovery::bench::BenchParams::default()
                 };
                 let report = showguard_recovery::bench::bench(&params)

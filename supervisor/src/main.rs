@@ -691,6 +691,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 let params = showguard_recovery::bench::BenchParams {
                     seed,
                     repeats: repeats.max(1),
+                    limits: showguard_recovery::stage::transit_limits(&cfg),
                     ..showguard_recovery::bench::BenchParams::default()
                 };
                 let report = showguard_recovery::bench::bench(&params)?;

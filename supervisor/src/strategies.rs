@@ -103,6 +103,8 @@ pub struct StrategyParams {
     pub body: Body,
     /// Recovery after `t_end` (`[recovery]`).
     pub recovery: showguard_recovery::RecoveryParams,
+    /// Limits of the recovery transits (the show's, slower horizontally).
+    pub transit_limits: MotionLimits,
 }
 
 impl StrategyParams {
@@ -121,6 +123,7 @@ impl StrategyParams {
             },
             body: cfg.drone,
             recovery: showguard_recovery::stage::params_of(cfg),
+            transit_limits: showguard_recovery::stage::transit_limits(cfg),
         }
     }
 }
@@ -555,7 +558,7 @@ impl Strategy for PipelineStrategy {
             show,
             incident.grid,
             self.params.body,
-            self.params.rrt.limits,
+            self.params.transit_limits,
             now,
             now,
             incident.detected,

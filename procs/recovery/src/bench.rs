@@ -34,6 +34,8 @@ pub struct BenchParams {
     pub seed: u64,
     /// Plans per method.
     pub repeats: usize,
+    /// Limits of the transits (the config's: [`transit_limits`](crate::stage::transit_limits)).
+    pub limits: MotionLimits,
 }
 
 impl Default for BenchParams {
@@ -46,6 +48,7 @@ impl Default for BenchParams {
             parked: 25,
             seed: 1,
             repeats: 20,
+            limits: crate::stage::transit_limits(&showguard_shared::Config::default()),
         }
     }
 }
@@ -189,7 +192,7 @@ pub fn bench(params: &BenchParams) -> Result<BenchReport, RecoveryError> {
         &show,
         &grid,
         Body::default(),
-        MotionLimits::default(),
+        params.limits,
         t_end,
         t_end,
         &fallen,

@@ -86,6 +86,14 @@ pub fn params_of(cfg: &Config) -> RecoveryParams {
     }
 }
 
+/// The limits of the transits: the show's, with the horizontal speed capped at
+/// `recovery.transit_speed_xy`.
+pub fn transit_limits(cfg: &Config) -> MotionLimits {
+    let mut limits = MotionLimits::from(&cfg.limits);
+    limits.max_speed_xy = limits.max_speed_xy.min(cfg.recovery.transit_speed_xy);
+    limits
+}
+
 /// Builds the input of a recovery planned at `start` for an incident that ended at
 /// `t_end`: `fallen` from the plan header, the fleet's statuses, the drones parked and
 /// those that took over slots before.
@@ -118,7 +126,7 @@ fn input_of<'a>(
         show,
         grid,
         cfg.drone,
-        MotionLimits::from(&cfg.limits),
+        transit_limits(cfg),
         t_end,
         start,
         &out_of_show,
@@ -361,4 +369,21 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             Ok(())
         },
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn transits_fly_below_the_show_speed_only_where_the_cap_is_lower() {
+        let mut cfg = Config::default();
+        cfg.limits.max_speed_xy = 8.0;
+        cfg.recovery.transit_speed_xy = 5.0;
+        let l = transit_limits(&cfg);
+        assert_eq!(l.max_speed_xy, 5.0);
+        assert_eq!((l.max_speed_z, l.max_accel), (cfg.limits.max_speed_z, cfg.limits.max_accel));
+        cfg.limits.max_speed_xy = 4.0;
+        assert_eq!(transit_limits(&cfg).max_speed_xy, 4.0);
+    }
 }
