@@ -1051,6 +1051,14 @@ fn merge_with(
                 }
             }
         }
+        if failed > 0 {
+            let waiting: Vec<usize> = pairs
+                .iter()
+                .map(|&(_, c)| c)
+                .filter(|&c| accepted.iter().all(|a| a.col != c))
+                .collect();
+            failed += release_blocked(input, idles, &mut accepted, waiting, keep, window_end);
+        }
         if failed == 0 {
             break;
         }
@@ -1577,6 +1585,60 @@ fn rest_spots(
     }
     spots.sort_by(|a, b| (a - p).norm_squared().total_cmp(&(b - p).norm_squared()));
     spots
+}
+
+/// Gives back the slots of the transits that meet a drone of `waiting` on its idle plan
+/// (drones whose transit failed in this round: the round's transits were merged while they
+/// were busy, so not against their idle plans), and of the transits that meet a drone
+/// given back in turn. Their vacancies are assigned again in the next round, against the
+/// idle plans; without this the final check would drop them with nobody to take over.
+/// Returns how many were given back.
+fn release_blocked(
+    input: &RecoveryInput<'_>,
+    idles: &[Trajectory],
+    accepted: &mut Vec<Candidate>,
+    mut waiting: Vec<usize>,
+    keep: &Reservations,
+    window_end: u32,
+) -> usize {
+    let start = input.start;
+    let mut released = 0;
+    while !waiting.is_empty() {
+        let mut transits = keep.empty_like();
+        for a in accepted.iter() {
+            reserve(&mut transits, input.hidden[a.col].id, &a.trajectory, start, window_end);
+        }
+        transits.seal();
+        let tables = [&transits];
+        let mut blocked = Vec::new();
+        for c in waiting.drain(..) {
+            let me = input.hidden[c].id;
+            let idle = &idles[c];
+            // Conflicts where the drone's motion without a plan already meets that
+            // drone at the start are inherited, as in the final check.
+            let mut rule = Inherited::new(start);
+            let mut from = start;
+            while let Some((step, other)) = first_conflict(&tables, me, idle, from, window_end) {
+                if rule.forgives(step, other, || conflict_at(&tables, me, &input.hidden[c].idle, step).is_some()) {
+                    from = step + 1;
+                    continue;
+                }
+                if !blocked.contains(&other) {
+                    blocked.push(other);
+                }
+                break;
+            }
+        }
+        for d in blocked {
+            if let Some(i) = accepted.iter().position(|a| input.hidden[a.col].id == d) {
+                let a = accepted.remove(i);
+                tracing::debug!(slot = %input.vacancies[a.row], hidden = %d, "transit meets a drone left idle; slot given back");
+                waiting.push(a.col);
+                released += 1;
+            }
+        }
+    }
+    released
 }
 
 /// Checks the recovery formation over the transit window: every assigned plan and every
