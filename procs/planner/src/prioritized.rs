@@ -19,8 +19,9 @@
 //! the work stays close to one DAG per drone. A drone whose DAG reaches no parking vertex
 //! because another mover boxes it in (most of its refused actions meet that one's body: a
 //! mover still to be planned whose first action sweeps its spot, or a plan accepted earlier
-//! through its spot just after its own first action) gives way, once: that mover is planned
-//! (again) first, against this drone held on its command, and this drone in a later round.
+//! through its spot just after its own first action) gives way, up to three times: that
+//! mover is planned (again) first, against this drone held on its command, and this drone
+//! in a later round.
 //! Otherwise a drone whose DAG reaches no parking vertex is re-planned with a
 //! doubled vertex budget and moved to the front of the order, at most `max_attempts` times.
 //! On its last attempt, if no vertex can park in the parking space, it parks at the DAG's
@@ -111,6 +112,22 @@ fn next_pending(
     let at = batch.min(next.len());
     next.splice(at..at, deferred);
     next
+}
+
+/// How often one drone may give way to a mover boxing it in. Each time takes back at most
+/// one accepted plan, so the merge still ends; more than once because the mover planned
+/// around it can leave it boxed in by a third one.
+const MAX_GIVE_WAYS: u32 = 3;
+
+/// Counts one more time `id` gives way; false once it has given way [`MAX_GIVE_WAYS`]
+/// times.
+fn give_way(yielded: &mut std::collections::HashMap<DroneId, u32>, id: DroneId) -> bool {
+    let n = yielded.entry(id).or_insert(0);
+    if *n >= MAX_GIVE_WAYS {
+        return false;
+    }
+    *n += 1;
+    true
 }
 
 /// The table of the accepted plans (each parked at its goal) and of the unplaced movers
@@ -304,8 +321,8 @@ impl RrtDagPlanner {
             hold_until,
         };
         let batch = self.batch.max(1);
-        // Drones that gave way once to a mover boxing them in.
-        let mut yielded: std::collections::HashSet<DroneId> = std::collections::HashSet::new();
+        // Drones that gave way to a mover boxing them in, and how often.
+        let mut yielded: std::collections::HashMap<DroneId, u32> = std::collections::HashMap::new();
         // Time in the parallel DAG rounds, and their number (for the debug log).
         let (mut t_round, mut rounds) = (std::time::Duration::ZERO, 0usize);
         while !pending.is_empty() {
@@ -317,7 +334,7 @@ impl RrtDagPlanner {
             let mut starts = base.empty_like();
             for &(id, _) in &pending {
                 if let Some(d) = show.drone(id) {
-                    let until = if yielded.contains(&id) {
+                    let until = if yielded.contains_key(&id) {
                         hold_until
                     } else {
                         fusion.t0 + m
@@ -344,7 +361,7 @@ impl RrtDagPlanner {
             let mut taken_back: Vec<(DroneId, u32)> = Vec::new();
             for ((id, attempt), path) in pending[..take].iter().copied().zip(results) {
                 match path {
-                    // Boxed in by another mover, once per drone: by one still to be
+                    // Boxed in by another mover, at most `MAX_GIVE_WAYS` times per drone: by one still to be
                     // planned (its first action, which the table holds for it, sweeps
                     // where this one stands) or by a plan accepted earlier (through where
                     // this one stands, just after its first action, which is all the
@@ -356,7 +373,7 @@ impl RrtDagPlanner {
                                 && b != id
                                 && (pending.iter().any(|(p, _)| *p == b)
                                     || accepted.iter().any(|p| p.drone == b))
-                        }) && yielded.insert(id) =>
+                        }) && give_way(&mut yielded, id) =>
                     {
                         let Some((b, _)) = refused.blocker else { continue };
                         if let Some(i) = accepted.iter().position(|p| p.drone == b) {
@@ -636,6 +653,18 @@ mod tests {
 
     fn ids(v: &[(DroneId, u32)]) -> Vec<u32> {
         v.iter().map(|(d, _)| d.0).collect()
+    }
+
+    #[test]
+    fn a_drone_gives_way_a_bounded_number_of_times() {
+        let mut yielded = std::collections::HashMap::new();
+        let (a, b) = (DroneId(7), DroneId(8));
+        for _ in 0..MAX_GIVE_WAYS {
+            assert!(give_way(&mut yielded, a));
+        }
+        assert!(!give_way(&mut yielded, a), "a drone gives way at most MAX_GIVE_WAYS times");
+        assert!(give_way(&mut yielded, b), "the count is per drone");
+        assert_eq!(yielded[&a], MAX_GIVE_WAYS);
     }
 
     #[test]
