@@ -15,7 +15,9 @@
 //!
 //! [`FormationPlan::check_collision_free`]: showguard_shared::plan::FormationPlan::check_collision_free
 
-use crate::risk::KeyMap;
+use crate::risk::{KeyHasher, KeyMap};
+use std::collections::HashSet;
+use std::hash::BuildHasherDefault;
 use nalgebra::{Point3, Vector3};
 use showguard_shared::Trajectory;
 use showguard_shared::footprint::{Body, capsules_share_cell};
@@ -85,6 +87,8 @@ pub struct Reservations {
     half_max: f64,
     /// Where each parked drone waits (for the parking spacing).
     parked: Vec<(DroneId, Point3<f64>)>,
+    /// Owners whose bodies the queries pass over ([`Reservations::set_ignored`]).
+    ignored: HashSet<DroneId, BuildHasherDefault<KeyHasher>>,
 }
 
 impl Reservations {
@@ -103,6 +107,7 @@ impl Reservations {
             steps: Vec::new(),
             half_max: 0.0,
             parked: Vec::new(),
+            ignored: HashSet::default(),
         }
     }
 
@@ -261,6 +266,15 @@ impl Reservations {
         &self.grid
     }
 
+    /// From now on the queries pass over the bodies of `owners` as if they were not
+    /// reserved (replacing the set given before; an empty one restores every body). A
+    /// table that holds everyone who may be absent is built once and asked with the
+    /// absent ones ignored, instead of being rebuilt without them.
+    pub fn set_ignored(&mut self, owners: impl IntoIterator<Item = DroneId>) {
+        self.ignored.clear();
+        self.ignored.extend(owners);
+    }
+
     /// An empty table on the same grid and body.
     pub fn empty_like(&self) -> Self {
         Self {
@@ -271,6 +285,7 @@ impl Reservations {
             steps: Vec::new(),
             half_max: 0.0,
             parked: Vec::new(),
+            ignored: HashSet::default(),
         }
     }
 
@@ -298,6 +313,9 @@ impl Reservations {
             }
             let (slo, shi) = (seg.a.inf(&seg.b), seg.a.sup(&seg.b));
             if (0..3).any(|ax| slo[ax] > hi[ax] || shi[ax] < lo[ax]) {
+                return false;
+            }
+            if !self.ignored.is_empty() && self.ignored.contains(&seg.owner) {
                 return false;
             }
             let (d, p, q) = closest_points(a, b, &seg.a, &seg.b);
@@ -571,6 +589,53 @@ mod tests {
                 let want = whole.conflicts(DroneId(1), s, &a, &b);
                 proptest::prop_assert_eq!(grown.conflicts(DroneId(1), s, &a, &b), want, "step {}", s);
                 proptest::prop_assert_eq!(par.conflicts(DroneId(1), s, &a, &b), want, "step {} (two threads)", s);
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        #[test]
+        fn a_table_with_owners_ignored_answers_as_one_built_without_them(
+            ends in proptest::collection::vec((line_end(), proptest::bool::ANY), 30..60),
+            q in line_end(),
+        ) {
+            let g = grid();
+            let body = Body::default();
+            let (mut all, mut without) = (Reservations::new(&g, &body), Reservations::new(&g, &body));
+            let mut ignored = Vec::new();
+            for (i, (end, gone)) in ends.iter().enumerate() {
+                let (id, t) = (DroneId(i as u32 + 10), short_line(end));
+                all.reserve(id, &t, 0, 10);
+                if *gone {
+                    ignored.push(id);
+                } else {
+                    without.reserve(id, &t, 0, 10);
+                }
+            }
+            all.seal();
+            without.seal();
+            all.set_ignored(ignored.iter().copied());
+            let mine = short_line(&q);
+            for s in 0..=10 {
+                let a = mine.at(s).unwrap();
+                let b = mine.at(s + 1).unwrap_or(a);
+                let (got, want) = (all.conflicts(DroneId(1), s, &a, &b), without.conflicts(DroneId(1), s, &a, &b));
+                // Which owner is found first depends on the index layout; whether one is does not.
+                proptest::prop_assert_eq!(got.is_some(), want.is_some(), "step {}", s);
+                proptest::prop_assert!(got.is_none_or(|o| !ignored.contains(&o)), "step {}: an ignored owner", s);
+            }
+            all.set_ignored([]);
+            for s in 0..=10 {
+                let a = mine.at(s).unwrap();
+                let b = mine.at(s + 1).unwrap_or(a);
+                let full = all.conflicts(DroneId(1), s, &a, &b);
+                let mut fresh = Reservations::new(&g, &body);
+                for (i, (end, _)) in ends.iter().enumerate() {
+                    fresh.reserve(DroneId(i as u32 + 10), &short_line(end), 0, 10);
+                }
+                fresh.seal();
+                proptest::prop_assert_eq!(full, fresh.conflicts(DroneId(1), s, &a, &b), "step {}: restored", s);
             }
         }
     }

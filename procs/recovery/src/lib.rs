@@ -345,7 +345,7 @@ impl Default for RecoveryParams {
             assigner: Assigner::Bottleneck,
             max_transit_s: 60.0,
             retime_s: 3.0,
-            max_rounds: 4,
+            max_rounds: 8,
         }
     }
 }
@@ -897,6 +897,8 @@ fn merge_with(
     let mut first_assignment: Option<(usize, Option<u32>)> = None;
     let mut rounds = 0u32;
     let mut keep_table: Option<(u32, Reservations)> = None;
+    let mut idle_table: Option<(u32, Reservations)> = None;
+    let mut fixed_table: Option<(u32, Reservations)> = None;
     // An assigned drone is checked against the obstacles until the last one is down, and
     // against the transits earlier recoveries sent until they are on their slots.
     let hazards_end = input.hazards_end().map_or(start, |e| e.saturating_add(1));
@@ -955,50 +957,46 @@ fn merge_with(
             .max(latest.saturating_add(retime))
             .saturating_add(1)
             .max(hazards_end);
-        match keep_table.as_mut() {
-            None => {
-                let mut k = Reservations::for_plans(input.grid, &input.body);
-                for p in &input.keep_flying {
-                    reserve(&mut k, p.drone, &p.trajectory, start, window_end);
-                }
-                k.seal();
-                keep_table = Some((window_end, k));
-            }
-            // A longer window: only its new steps are added (and indexed); the table is
-            // the one a build over the whole window would give.
-            Some((end, k)) if *end < window_end => {
-                for p in &input.keep_flying {
-                    reserve(k, p.drone, &p.trajectory, *end + 1, window_end);
-                }
-                k.seal();
-                *end = window_end;
-            }
-            Some(_) => {}
-        }
+        grow(
+            &mut keep_table,
+            || Reservations::for_plans(input.grid, &input.body),
+            input.keep_flying.iter().map(|p| (p.drone, &p.trajectory)),
+            start,
+            window_end,
+        );
         let Some((_, keep)) = keep_table.as_ref() else {
             break;
         };
-        let mut idle = keep.empty_like();
-        for (c, h) in input.hidden.iter().enumerate() {
-            if !busy.contains(&c) {
-                reserve(&mut idle, h.id, &idles[c], start, window_end);
-            }
-        }
-        idle.seal();
-        let mut fixed = keep.empty_like();
-        for (d, traj) in &input.commanded_transits {
-            reserve(&mut fixed, *d, traj, start, window_end);
-        }
-        for a in &accepted {
-            reserve(
-                &mut fixed,
-                input.hidden[a.col].id,
-                &a.trajectory,
-                start,
-                window_end,
-            );
-        }
-        fixed.seal();
+        // Every hidden drone's idle plan, built once (grown with the window) and asked
+        // with this round's busy drones passed over.
+        grow(
+            &mut idle_table,
+            || keep.empty_like(),
+            input.hidden.iter().zip(idles).map(|(h, t)| (h.id, t)),
+            start,
+            window_end,
+        );
+        let Some((_, idle)) = idle_table.as_mut() else {
+            break;
+        };
+        idle.set_ignored(busy.iter().map(|&c| input.hidden[c].id));
+        let idle = &*idle;
+        // The transits earlier recoveries sent and those accepted so far (grown with the
+        // window; rebuilt after a transit was given back).
+        grow(
+            &mut fixed_table,
+            || keep.empty_like(),
+            input
+                .commanded_transits
+                .iter()
+                .map(|(d, t)| (*d, t))
+                .chain(accepted.iter().map(|a| (input.hidden[a.col].id, &a.trajectory))),
+            start,
+            window_end,
+        );
+        let Some((_, fixed)) = fixed_table.as_mut() else {
+            break;
+        };
         // The slots still to be joined, from their earliest rendezvous.
         let mut pending = keep.empty_like();
         for &(r, c) in &pairs {
@@ -1019,7 +1017,7 @@ fn merge_with(
                 return Ok(None);
             }
             let me = input.hidden[c].id;
-            let tables = [&idle, &fixed, obstacles, &pending, keep];
+            let tables = [idle, &*fixed, obstacles, &pending, keep];
             let found = merge_one(
                 input,
                 &legs[r][c],
@@ -1033,7 +1031,7 @@ fn merge_with(
             )?;
             match found {
                 Some((rendezvous, transit, trajectory)) => {
-                    reserve(&mut fixed, me, &trajectory, start, window_end);
+                    reserve(fixed, me, &trajectory, start, window_end);
                     fixed.seal();
                     accepted.push(Candidate {
                         row: r,
@@ -1057,7 +1055,11 @@ fn merge_with(
                 .map(|&(_, c)| c)
                 .filter(|&c| accepted.iter().all(|a| a.col != c))
                 .collect();
-            failed += release_blocked(input, idles, &mut accepted, waiting, keep, window_end);
+            let released = release_blocked(input, idles, &mut accepted, waiting, keep, window_end);
+            if released > 0 {
+                fixed_table = None;
+            }
+            failed += released;
         }
         if failed == 0 {
             break;
@@ -1585,6 +1587,29 @@ fn rest_spots(
     }
     spots.sort_by(|a, b| (a - p).norm_squared().total_cmp(&(b - p).norm_squared()));
     spots
+}
+
+/// Grows `table` (made by `new` when there is none yet) to hold `plans` over
+/// `start..=window_end`: only the steps after its current end are added and indexed, so
+/// the table is the one a build over the whole window would give.
+fn grow<'p>(
+    table: &mut Option<(u32, Reservations)>,
+    new: impl FnOnce() -> Reservations,
+    plans: impl Iterator<Item = (DroneId, &'p Trajectory)>,
+    start: u32,
+    window_end: u32,
+) {
+    let from = match table {
+        Some((end, _)) if *end >= window_end => return,
+        Some((end, _)) => *end + 1,
+        None => start,
+    };
+    let (end, t) = table.get_or_insert_with(|| (start, new()));
+    for (id, traj) in plans {
+        reserve(t, id, traj, from, window_end);
+    }
+    t.seal();
+    *end = window_end;
 }
 
 /// Gives back the slots of the transits that meet a drone of `waiting` on its idle plan
