@@ -886,7 +886,10 @@ mod tests {
             let e = Config::from_toml(&format!("[recovery]\ntransit_speed_xy = {bad}\n"), "e.toml")
                 .unwrap_err()
                 .to_string();
-            assert!(e.contains("recovery.transit_speed_xy") && e.contains("e.toml"), "{e}");
+            assert!(
+                e.contains("recovery.transit_speed_xy") && e.contains("e.toml"),
+                "{e}"
+            );
         }
     }
 }

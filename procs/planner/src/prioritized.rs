@@ -662,7 +662,10 @@ mod tests {
         for _ in 0..MAX_GIVE_WAYS {
             assert!(give_way(&mut yielded, a));
         }
-        assert!(!give_way(&mut yielded, a), "a drone gives way at most MAX_GIVE_WAYS times");
+        assert!(
+            !give_way(&mut yielded, a),
+            "a drone gives way at most MAX_GIVE_WAYS times"
+        );
         assert!(give_way(&mut yielded, b), "the count is per drone");
         assert_eq!(yielded[&a], MAX_GIVE_WAYS);
     }

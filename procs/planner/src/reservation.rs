@@ -16,13 +16,13 @@
 //! [`FormationPlan::check_collision_free`]: showguard_shared::plan::FormationPlan::check_collision_free
 
 use crate::risk::{KeyHasher, KeyMap};
-use std::collections::HashSet;
-use std::hash::BuildHasherDefault;
 use nalgebra::{Point3, Vector3};
 use showguard_shared::Trajectory;
 use showguard_shared::footprint::{Body, capsules_share_cell};
 use showguard_shared::grid::Grid;
 use showguard_shared::show::DroneId;
+use std::collections::HashSet;
+use std::hash::BuildHasherDefault;
 
 /// One reserved swept body: the segment a drone covers during a step.
 #[derive(Debug, Clone, Copy, PartialEq)]

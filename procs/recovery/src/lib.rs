@@ -1631,7 +1631,13 @@ fn release_blocked(
     while !waiting.is_empty() {
         let mut transits = keep.empty_like();
         for a in accepted.iter() {
-            reserve(&mut transits, input.hidden[a.col].id, &a.trajectory, start, window_end);
+            reserve(
+                &mut transits,
+                input.hidden[a.col].id,
+                &a.trajectory,
+                start,
+                window_end,
+            );
         }
         transits.seal();
         let tables = [&transits];
@@ -1644,7 +1650,9 @@ fn release_blocked(
             let mut rule = Inherited::new(start);
             let mut from = start;
             while let Some((step, other)) = first_conflict(&tables, me, idle, from, window_end) {
-                if rule.forgives(step, other, || conflict_at(&tables, me, &input.hidden[c].idle, step).is_some()) {
+                if rule.forgives(step, other, || {
+                    conflict_at(&tables, me, &input.hidden[c].idle, step).is_some()
+                }) {
                     from = step + 1;
                     continue;
                 }

@@ -382,7 +382,10 @@ mod tests {
         cfg.recovery.transit_speed_xy = 5.0;
         let l = transit_limits(&cfg);
         assert_eq!(l.max_speed_xy, 5.0);
-        assert_eq!((l.max_speed_z, l.max_accel), (cfg.limits.max_speed_z, cfg.limits.max_accel));
+        assert_eq!(
+            (l.max_speed_z, l.max_accel),
+            (cfg.limits.max_speed_z, cfg.limits.max_accel)
+        );
         cfg.limits.max_speed_xy = 4.0;
         assert_eq!(transit_limits(&cfg).max_speed_xy, 4.0);
     }
