@@ -529,15 +529,10 @@ fn simulated_incident(
     Ok(Some((h, windows)))
 }
 
-/// The planners of `bench planner`, in row order: the RRT-DAG, the same with every
-/// DAG edge checked when it is added (the reference of its lazy checks), the straight-line
-/// baseline.
-const NAMES: [&str; 3] = ["rrt-dag", "rrt-dag-eager-edges", "straight-line"];
-
 /// One row of `bench planner`.
 #[derive(Debug, Clone, Serialize)]
 pub struct PlannerRow {
-    /// Planner (`rrt-dag`, `rrt-dag-eager-edges` or `straight-line`).
+    /// Planner (`rrt-dag` or `straight-line`).
     pub planner: String,
     /// Drones in the show.
     pub drones: usize,
@@ -551,8 +546,6 @@ pub struct PlannerRow {
     pub p99_ms: f64,
     /// Planning alone, p50 ms.
     pub plan_p50_ms: f64,
-    /// Planning alone, p99 ms.
-    pub plan_p99_ms: f64,
     /// Share of plans that are valid (collision-free, every mover parked).
     pub valid_rate: f64,
     /// Share of plans that are collision-free (the shared formation check).
@@ -568,20 +561,17 @@ pub struct PlannerRow {
 pub struct PlannerReport {
     /// One row per planner.
     pub planner: Vec<PlannerRow>,
-    /// Incidents in which `rrt-dag-eager-edges` planned other paths than `rrt-dag` (0:
-    /// the lazy checks change nothing but the time).
-    pub eager_plans_differ: usize,
 }
 
 impl PlannerReport {
     /// A readable table.
     pub fn table(&self) -> String {
         let mut s = String::from(
-            "planner              drones  incidents  movers  p50 ms  p99 ms  plan p50 ms  plan p99 ms  valid  collision-free  psafe   ×p99 vs straight-line\n",
+            "planner        drones  incidents  movers  p50 ms  p99 ms  plan p50 ms  valid  collision-free  psafe   ×p99 vs straight-line\n",
         );
         for r in &self.planner {
             s.push_str(&format!(
-                "{:<20} {:>6} {:>10} {:>7.1} {:>7.1} {:>7.1} {:>12.1} {:>12.1} {:>6.2} {:>15.2} {:>6.3} {:>10.2}\n",
+                "{:<14} {:>6} {:>10} {:>7.1} {:>7.1} {:>7.1} {:>12.1} {:>6.2} {:>15.2} {:>6.3} {:>10.2}\n",
                 r.planner,
                 r.drones,
                 r.incidents,
@@ -589,17 +579,12 @@ impl PlannerReport {
                 r.p50_ms,
                 r.p99_ms,
                 r.plan_p50_ms,
-                r.plan_p99_ms,
                 r.valid_rate,
                 r.collision_free_rate,
                 r.mean_psafe,
                 r.ratio_p99_vs_straight_line
             ));
         }
-        s.push_str(&format!(
-            "incidents where the eager edge checks planned other paths: {}\n",
-            self.eager_plans_differ
-        ));
         s
     }
 }
@@ -628,17 +613,12 @@ pub fn run_planner(
     let grid = showguard_shared::grid::Grid::new(*show.stage(), cfg.grid)?;
     let limits = MotionLimits::from(&cfg.limits);
     let rrt = RrtDagPlanner::from_config(&cfg);
-    // The reference of the lazy edge checks: every DAG edge checked when it is added.
-    let mut eager = rrt;
-    eager.dag.lazy_edges = false;
     let straight = StraightLine {
         limits,
         ..StraightLine::default()
     };
     // [fusion + plan ms, plan ms, movers, valid, collision-free, mean psafe] per planner.
-    let mut stats: [Vec<[f64; 6]>; 3] = Default::default();
-    // Incidents where the eager reference planned other paths than the lazy checks.
-    let mut differs = 0usize;
+    let mut stats: [Vec<[f64; 6]>; 2] = Default::default();
     for k in 0..incidents {
         progress.inc(1);
         let Some((h, windows)) = simulated_incident(&show, &cfg, fallen, k)? else {
@@ -667,29 +647,14 @@ pub fn run_planner(
         let started = Instant::now();
         let fusion = fuse(&grid, &cfg.drone, h.t0_step, &rollouts, &FusionParams::default())?;
         let fusion_ms = started.elapsed().as_secs_f64() * 1e3;
-        let mut lazy_plan = None;
         for (i, stat) in stats.iter_mut().enumerate() {
             let started = Instant::now();
-            let out: PlanOutcome = match i {
-                0 => rrt.plan(&show, &grid, &cfg.drone, &fusion, &failed, h.incident_id)?,
-                1 => eager.plan(&show, &grid, &cfg.drone, &fusion, &failed, h.incident_id)?,
-                _ => straight.plan(&show, &grid, &cfg.drone, &fusion, &failed)?,
+            let out: PlanOutcome = if i == 0 {
+                rrt.plan(&show, &grid, &cfg.drone, &fusion, &failed, h.incident_id)?
+            } else {
+                straight.plan(&show, &grid, &cfg.drone, &fusion, &failed)?
             };
             let plan_ms = started.elapsed().as_secs_f64() * 1e3;
-            if i == 0 {
-                lazy_plan = Some(out.plan.clone());
-            } else if i == 1 && lazy_plan.as_ref() != Some(&out.plan) {
-                differs += 1;
-            }
-            tracing::debug!(
-                incident = k,
-                planner = NAMES[i],
-                fallen = failed.len(),
-                movers = out.movers.len(),
-                fusion_ms,
-                plan_ms,
-                "bench planner incident"
-            );
             let end = out
                 .plan
                 .plans
@@ -718,8 +683,8 @@ pub fn run_planner(
     }
     let col = |v: &[[f64; 6]], c: usize| v.iter().map(|r| r[c]).collect::<Vec<f64>>();
     let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
-    let straight_p99 = percentiles(col(&stats[2], 0)).1;
-    let rows = NAMES
+    let straight_p99 = percentiles(col(&stats[1], 0)).1;
+    let rows = ["rrt-dag", "straight-line"]
         .iter()
         .zip(&stats)
         .map(|(name, v)| {
@@ -732,7 +697,6 @@ pub fn run_planner(
                 p50_ms: p50,
                 p99_ms: p99,
                 plan_p50_ms: percentiles(col(v, 1)).0,
-                plan_p99_ms: percentiles(col(v, 1)).1,
                 valid_rate: mean(col(v, 3)),
                 collision_free_rate: mean(col(v, 4)),
                 mean_psafe: mean(col(v, 5)),
@@ -740,10 +704,7 @@ pub fn run_planner(
             }
         })
         .collect();
-    Ok(PlannerReport {
-        planner: rows,
-        eager_plans_differ: differs,
-    })
+    Ok(PlannerReport { planner: rows })
 }
 
 /// Kills child processes on drop.

@@ -604,12 +604,6 @@ fn planner_rows(r: &bench::PlannerReport) -> Vec<Row> {
         Row::new(Group::Planner, &case, "fusion+plan p50", rrt.p50_ms, "ms").against(base, sl.p50_ms),
         Row::new(Group::Planner, &case, "valid plans", rrt.valid_rate, "share").against(base, sl.valid_rate),
     ]
-    .into_iter()
-    .chain(find("rrt-dag-eager-edges").map(|e| {
-        Row::new(Group::Planner, &case, "plan p99", rrt.plan_p99_ms, "ms")
-            .against("eager edge checks", e.plan_p99_ms)
-    }))
-    .collect()
 }
 
 /// recovery: per seed, the bottleneck assignment's full-recovery time and planning p50

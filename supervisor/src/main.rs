@@ -248,11 +248,9 @@ enum BenchCmd {
         format: Format,
     },
     /// Fusion + planning in process: the RRT-DAG against the straight-line baseline on the
-    /// same simulated incidents, and against itself with every DAG edge checked when it is
-    /// added (`rrt-dag-eager-edges`, the reference of its lazy checks) (JSON: `{"planner":
-    /// [{"planner", "drones", "incidents", "mean_movers", "p50_ms", "p99_ms",
-    /// "plan_p50_ms", "plan_p99_ms", "valid_rate", "collision_free_rate", "mean_psafe",
-    /// "ratio_p99_vs_straight_line"}], "eager_plans_differ"}`).
+    /// same simulated incidents (JSON: `{"planner": [{"planner", "drones", "incidents",
+    /// "mean_movers", "p50_ms", "p99_ms", "plan_p50_ms", "valid_rate",
+    /// "collision_free_rate", "mean_psafe", "ratio_p99_vs_straight_line"}]}`).
     Planner {
         /// Visible drones of the built-in show.
         #[arg(long, default_value_t = 1000)]

@@ -23,11 +23,7 @@
 //! DAG found does — a drone that a fall is certain to reach within its braking distance);
 //! since
 //! edges go from layer `l` to `l + 1`, one pass of relaxation in layer order gives every
-//! vertex's shortest path `C`. An extra edge that cannot lower its vertex's bound (below)
-//! when it is added is weighed but not yet checked against the reservation table: the
-//! relaxation checks it only if it would take it (as in Lazy PRM, Bohlin & Kavraki 2000),
-//! which gives the paths of checking every edge up front for a fraction of the queries.
-//! The plan ends at the best **parking vertex**: at rest, its
+//! vertex's shortest path `C`. The plan ends at the best **parking vertex**: at rest, its
 //! body in the parking space, keeping the parking spacing from the drones already parked,
 //! and free to hover there until the parking deadline without meeting a reserved body.
 //! Its safety is `Psafe = e^(−C*)`.
@@ -74,10 +70,6 @@ pub struct RrtDagParams {
     /// time the other drones wait for. 1 stops only at a path of no risk at all; above 1
     /// growth always spends the whole budget.
     pub stop_at_psafe: f64,
-    /// Extra edges that cannot lower their vertex's bound are checked against the
-    /// reservation table only when the final relaxation would take them (the same plans;
-    /// `false` checks every edge when it is added, the reference the bench compares with).
-    pub lazy_edges: bool,
 }
 
 impl Default for RrtDagParams {
@@ -91,7 +83,6 @@ impl Default for RrtDagParams {
             parking_candidates: 12,
             search_radius: 40.0,
             stop_at_psafe: 0.999,
-            lazy_edges: true,
         }
     }
 }
@@ -142,8 +133,7 @@ pub struct DronePath {
     pub in_parking: bool,
     /// Vertices the DAG grew.
     pub vertices: usize,
-    /// Edges the DAG kept: those checked and free, and the extra edges the relaxation
-    /// never needed (not checked against the reservation table).
+    /// Edges the DAG kept.
     pub edges: usize,
 }
 
@@ -159,10 +149,8 @@ struct Vertex {
     p: Point3<f64>,
     v: Vector3<f64>,
     layer: u32,
-    /// Incoming edges `(from, weight, checked)`: an extra edge that could not lower the
-    /// vertex's bound when it was added is kept unchecked against the reservation table
-    /// (its risk weight known) and checked only if the final relaxation would take it.
-    preds: Vec<(usize, f64, bool)>,
+    /// Incoming edges `(from, weight)`.
+    preds: Vec<(usize, f64)>,
 }
 
 /// Position and velocity at `tau ∈ [0, 1]` of the cubic Hermite segment of duration `t`.
@@ -254,37 +242,6 @@ impl Scene<'_> {
             }
         }
         Ok(w)
-    }
-
-    /// The risk part of [`edge_weight`](Self::edge_weight): `W` of an edge that stays in
-    /// the stage and enters no tile with `Pr = 1`, without asking the reservation table.
-    fn edge_risk(
-        &self,
-        step: u32,
-        pts: &[Point3<f64>],
-        buf: &mut Vec<showguard_shared::grid::CellKey>,
-    ) -> Option<f64> {
-        if pts.iter().any(|p| !self.grid.stage().contains(p)) {
-            return None;
-        }
-        let mut w = 0.0;
-        for (k, pair) in pts.windows(2).enumerate() {
-            w += self
-                .risk
-                .segment_cost_capped(step + k as u32, &pair[0], &pair[1], buf, CERTAIN_TILE);
-            if !w.is_finite() {
-                return None;
-            }
-        }
-        Some(w)
-    }
-
-    /// The rest of [`edge_weight`](Self::edge_weight): whether the edge's body meets no
-    /// reserved one. With [`edge_risk`](Self::edge_risk) it accepts the same edges.
-    fn edge_free(&self, me: DroneId, step: u32, pts: &[Point3<f64>]) -> bool {
-        pts.windows(2)
-            .enumerate()
-            .all(|(k, pair)| self.conflicts(me, step + k as u32, &pair[0], &pair[1]).is_none())
     }
 
     /// Whether a drone at rest at `p` from `step` may hover there until the deadline.
@@ -532,8 +489,6 @@ struct Grow<'s, 'a> {
     dt: f64,
     t: f64,
     dag_edges: usize,
-    /// [`RrtDagParams::lazy_edges`].
-    lazy: bool,
     /// `C = −ln stop_at_psafe`: a parking vertex this cheap ends the growth.
     stop_cost: f64,
 }
@@ -562,26 +517,11 @@ impl Dag {
         let step = g.scene.t0 + (layer - 1) * g.m;
         let key = state_key(layer, &q, &qv);
         if let Some(&id) = self.states.get(&key) {
-            // A state already grown: one more edge into it, if this one is new. An
-            // unchecked one from the same vertex is checked now (as if it had been when
-            // it was added).
-            if let Some(i) = self.vs[id]
-                .preds
-                .iter()
-                .position(|&(f, _, checked)| f == from && !checked)
-            {
-                let pts = edge_points(&self.vs[from], &self.vs[id], g.m, g.dt);
-                if g.scene.edge_free(g.drone, step, &pts) {
-                    self.vs[id].preds[i].2 = true;
-                    return Some(id);
-                }
-                self.vs[id].preds.remove(i);
-                self.edges -= 1;
-            }
-            if !self.vs[id].preds.iter().any(|&(f, _, _)| f == from) {
+            // A state already grown: one more edge into it, if this one is new.
+            if !self.vs[id].preds.iter().any(|&(f, _)| f == from) {
                 let pts = edge_points(&self.vs[from], &self.vs[id], g.m, g.dt);
                 let w = self.weigh(g, step, &pts)?;
-                self.vs[id].preds.push((from, w, true));
+                self.vs[id].preds.push((from, w));
                 self.edges += 1;
                 self.bound[id] = self.bound[id].min(self.bound[from] + w);
                 self.check_done(g, id);
@@ -599,7 +539,7 @@ impl Dag {
         let id = self.vs.len();
         self.vs.push(cand);
         self.states.insert(key, id);
-        self.vs[id].preds.push((from, w, true));
+        self.vs[id].preds.push((from, w));
         self.edges += 1;
         self.bound.push(self.bound[from] + w);
         // Extra DAG edges from the nearest other vertices of the layer before.
@@ -618,20 +558,10 @@ impl Dag {
                 continue;
             }
             let pts = edge_points(&self.vs[o], &self.vs[id], g.m, g.dt);
-            let Some(w) = g.scene.edge_risk(step, &pts, &mut self.buf) else {
-                continue;
-            };
-            // Only an edge that lowers the bound (which the stop test reads) is checked
-            // against the table now; the others wait for the relaxation.
-            let lowers = self.bound[o] + w < self.bound[id];
-            let check = lowers || !g.lazy;
-            if check && !g.scene.edge_free(g.drone, step, &pts) {
-                continue;
-            }
-            self.vs[id].preds.push((o, w, check));
-            self.edges += 1;
-            if lowers {
-                self.bound[id] = self.bound[o] + w;
+            if let Ok(w) = g.scene.edge_weight(g.drone, step, &pts, &mut self.buf) {
+                self.vs[id].preds.push((o, w));
+                self.edges += 1;
+                self.bound[id] = self.bound[id].min(self.bound[o] + w);
             }
         }
         self.by_layer[layer as usize].push(id);
@@ -734,47 +664,6 @@ pub enum Unreached {
     },
 }
 
-/// Shortest paths from vertex 0 by one pass of relaxation in topological (layer) order:
-/// per vertex its cost and predecessor (`usize::MAX` if unreached), and the number of
-/// unchecked edges found blocked. A vertex takes its cheapest incoming edge that `free`
-/// accepts: the candidates in order of cost (ties in edge order, as a plain relaxation
-/// breaks them), an unchecked one asked when it is reached (lazily, as in Lazy PRM,
-/// Bohlin & Kavraki 2000), so the result is that of dropping the blocked edges up front.
-fn relax(
-    vs: &[Vertex],
-    by_layer: &[Vec<usize>],
-    mut free: impl FnMut(usize, usize) -> bool,
-) -> (Vec<f64>, Vec<usize>, usize) {
-    let mut cost = vec![f64::INFINITY; vs.len()];
-    let mut pred = vec![usize::MAX; vs.len()];
-    let mut refuted = 0;
-    if vs.is_empty() {
-        return (cost, pred, refuted);
-    }
-    cost[0] = 0.0;
-    let mut cands: Vec<(f64, usize, bool)> = Vec::new();
-    for &i in by_layer.iter().flatten() {
-        cands.clear();
-        cands.extend(
-            vs[i]
-                .preds
-                .iter()
-                .filter(|&&(f, _, _)| cost[f].is_finite())
-                .map(|&(f, w, checked)| (cost[f] + w, f, checked)),
-        );
-        cands.sort_by(|a, b| a.0.total_cmp(&b.0));
-        for &(c, f, checked) in &cands {
-            if checked || free(f, i) {
-                cost[i] = c;
-                pred[i] = f;
-                break;
-            }
-            refuted += 1;
-        }
-    }
-    (cost, pred, refuted)
-}
-
 /// Grows the DAG for `drone` from its show state (`p0`, `v0`) at `scene.t0` and returns
 /// its safest parking path, or why no parking vertex was reached; `escape` adds the escape
 /// chains (for a re-plan). With `rest_anywhere` (a last attempt), when no vertex can park
@@ -830,7 +719,6 @@ pub fn plan_drone(
         dt,
         t,
         dag_edges: params.dag_edges,
-        lazy: params.lazy_edges,
         // Above 1 no path qualifies: the growth spends its whole budget.
         stop_cost: if params.stop_at_psafe <= 1.0 {
             -params.stop_at_psafe.ln()
@@ -954,12 +842,20 @@ pub fn plan_drone(
         refused,
         ..
     } = dag;
-    // Shortest paths, the unchecked edges checked when the relaxation reaches them.
-    let (cost, pred, refuted) = relax(&vs, &by_layer, |f, i| {
-        let step = scene.t0 + (vs[i].layer - 1) * m;
-        scene.edge_free(drone, step, &edge_points(&vs[f], &vs[i], m, dt))
-    });
-    let edges = edges - refuted;
+    // Shortest paths: one pass of relaxation in topological (layer) order.
+    let mut cost = vec![f64::INFINITY; vs.len()];
+    let mut pred = vec![usize::MAX; vs.len()];
+    cost[0] = 0.0;
+    for layer in &by_layer {
+        for &i in layer {
+            for &(f, w) in &vs[i].preds {
+                if cost[f] + w < cost[i] {
+                    cost[i] = cost[f] + w;
+                    pred[i] = f;
+                }
+            }
+        }
+    }
     // Best parking vertex: least cost, then earliest.
     let mut order: Vec<usize> = (0..vs.len())
         .filter(|&i| cost[i].is_finite() && vs[i].v.norm() < 1e-9 && step_of(vs[i].layer) < scene.park_by)
@@ -1282,133 +1178,5 @@ mod tests {
             loose.psafe() >= bar && loose.vertices < full.vertices,
             "{loose:?}"
         );
-    }
-
-    proptest::proptest! {
-        #![proptest_config(proptest::prelude::ProptestConfig { cases: 24, ..Default::default() })]
-
-        /// The lazy relaxation of a random layered DAG (edges checked or not, some of the
-        /// unchecked ones blocked) gives every vertex the cost and predecessor of a plain
-        /// relaxation over the DAG without the blocked edges, and counts those it asked.
-        #[test]
-        fn lazy_relaxation_is_the_relaxation_without_the_blocked_edges(
-            layers in proptest::collection::vec(1usize..6, 1..7),
-            edges in proptest::collection::vec((0usize..1000, 0usize..3, 0.0f64..2.0, proptest::bool::ANY, proptest::bool::ANY), 0..80),
-        ) {
-            // Vertex 0 alone on layer 0, then `layers[l]` vertices per layer.
-            let mut by_layer = vec![vec![0usize]];
-            let mut vs = vec![Vertex { p: Point3::origin(), v: Vector3::zeros(), layer: 0, preds: Vec::new() }];
-            for (l, &n) in layers.iter().enumerate() {
-                let ids: Vec<usize> = (vs.len()..vs.len() + n).collect();
-                for _ in 0..n {
-                    vs.push(Vertex { p: Point3::origin(), v: Vector3::zeros(), layer: l as u32 + 1, preds: Vec::new() });
-                }
-                by_layer.push(ids);
-            }
-            // Edges from layer l to l + 1 (each pair once); weights on a coarse grid make ties.
-            let mut blocked = std::collections::HashSet::new();
-            for &(to, from, w, checked, free) in &edges {
-                let i = 1 + to % (vs.len() - 1);
-                let below = &by_layer[vs[i].layer as usize - 1];
-                let f = below[from % below.len()];
-                if vs[i].preds.iter().any(|e| e.0 == f) {
-                    continue;
-                }
-                let w = (w * 4.0).round() / 4.0;
-                vs[i].preds.push((f, w, checked));
-                if !checked && !free {
-                    blocked.insert((f, i));
-                }
-            }
-            let mut asked = 0;
-            let (cost, pred, refuted) = relax(&vs, &by_layer, |f, i| {
-                asked += 1;
-                !blocked.contains(&(f, i))
-            });
-            // The reference: a plain relaxation without the blocked edges.
-            let mut want = vec![f64::INFINITY; vs.len()];
-            let mut want_pred = vec![usize::MAX; vs.len()];
-            want[0] = 0.0;
-            for &i in by_layer.iter().flatten() {
-                for &(f, w, _) in &vs[i].preds {
-                    if !blocked.contains(&(f, i)) && want[f] + w < want[i] {
-                        want[i] = want[f] + w;
-                        want_pred[i] = f;
-                    }
-                }
-            }
-            proptest::prop_assert_eq!(&cost, &want);
-            proptest::prop_assert_eq!(&pred, &want_pred);
-            proptest::prop_assert!(refuted <= asked && refuted <= blocked.len());
-        }
-
-        /// Checking the extra edges lazily (only those the relaxation takes) gives the plan,
-        /// or the failure, of checking every edge when it is added: same path, cost, goal
-        /// and growth, in a crowd of reserved bodies crossing the drone's way and a risky
-        /// block of tiles around it.
-        #[test]
-        fn lazy_edge_checks_give_the_plan_of_eager_ones(
-            seed in 0u64..10_000,
-            crowd in proptest::collection::vec(
-                ([-8.0f64..8.0, -8.0f64..8.0, -5.0f64..5.0], [-2.0f64..2.0, -2.0f64..2.0, -0.5f64..0.5]),
-                40..150,
-            ),
-            v0 in [-3.0f64..3.0, -3.0f64..3.0, -1.0f64..1.0],
-            pr in 0.05f64..0.9,
-        ) {
-            use showguard_shared::occupancy::{Occupancy, Space};
-            let grid = open_grid([60.0, 60.0, 40.0]);
-            let body = Body::default();
-            let p0 = Point3::new(30.0, 30.0, 20.0);
-            let steps = 120u32;
-            let mut base = Reservations::for_plans(&grid, &body);
-            for (i, (at, v)) in crowd.iter().enumerate() {
-                let at = p0 + Vector3::from(*at);
-                let v = Vector3::from(*v);
-                let pts = (0..=steps)
-                    .map(|s| at + v * (f64::from(s) * 0.1))
-                    .map(|p| Point3::new(p.x.clamp(1.0, 59.0), p.y.clamp(1.0, 59.0), p.z.clamp(1.0, 39.0)))
-                    .collect();
-                base.reserve(DroneId(i as u32 + 1), &Trajectory::new(0, pts).unwrap(), 0, steps);
-            }
-            base.seal();
-            // Risk of every tile near the drone drawn at random (up to `pr`) over the
-            // first three seconds: paths differ in cost everywhere.
-            let c = grid.cell_of(&p0).unwrap();
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            let mut risky = Occupancy::new();
-            for step in 0..30 {
-                for di in -12i32..=12 {
-                    for dj in -12i32..=12 {
-                        for dk in -6i32..=6 {
-                            if rng.random::<f64>() < 0.7 {
-                                continue;
-                            }
-                            let cell = showguard_shared::grid::Cell {
-                                i: c.i.saturating_add_signed(di),
-                                j: c.j.saturating_add_signed(dj),
-                                k: c.k.saturating_add_signed(dk),
-                            };
-                            let key = grid.tile_key_of(grid.cell_key(cell).unwrap(), step);
-                            risky.set(key, pr * rng.random::<f64>()).unwrap();
-                        }
-                    }
-                }
-            }
-            let parking = ParkingSpace::new(0, grid.dims()[2] - 1, Space::new());
-            let plan = |lazy_edges: bool| {
-                let params = RrtDagParams { lazy_edges, ..RrtDagParams::default() };
-                with_scene(&grid, &risky, &parking, &base, 60, 80, |scene| {
-                    plan_drone(scene, DroneId(0), p0, Vector3::from(v0), &params, 250, true, true, seed)
-                })
-            };
-            match (plan(true), plan(false)) {
-                (Ok(lazy), Ok(eager)) => {
-                    proptest::prop_assert!(lazy.edges >= eager.edges, "{} < {}", lazy.edges, eager.edges);
-                    proptest::prop_assert_eq!(DronePath { edges: 0, ..lazy }, DronePath { edges: 0, ..eager });
-                }
-                (lazy, eager) => proptest::prop_assert_eq!(format!("{lazy:?}"), format!("{eager:?}")),
-            }
-        }
     }
 }
