@@ -546,6 +546,8 @@ pub struct PlannerRow {
     pub p99_ms: f64,
     /// Planning alone, p50 ms.
     pub plan_p50_ms: f64,
+    /// Planning alone, p99 ms.
+    pub plan_p99_ms: f64,
     /// Share of plans that are valid (collision-free, every mover parked).
     pub valid_rate: f64,
     /// Share of plans that are collision-free (the shared formation check).
@@ -567,11 +569,11 @@ impl PlannerReport {
     /// A readable table.
     pub fn table(&self) -> String {
         let mut s = String::from(
-            "planner        drones  incidents  movers  p50 ms  p99 ms  plan p50 ms  valid  collision-free  psafe   ×p99 vs straight-line\n",
+            "planner        drones  incidents  movers  p50 ms  p99 ms  plan p50 ms  plan p99 ms  valid  collision-free  psafe   ×p99 vs straight-line\n",
         );
         for r in &self.planner {
             s.push_str(&format!(
-                "{:<14} {:>6} {:>10} {:>7.1} {:>7.1} {:>7.1} {:>12.1} {:>6.2} {:>15.2} {:>6.3} {:>10.2}\n",
+                "{:<14} {:>6} {:>10} {:>7.1} {:>7.1} {:>7.1} {:>12.1} {:>12.1} {:>6.2} {:>15.2} {:>6.3} {:>10.2}\n",
                 r.planner,
                 r.drones,
                 r.incidents,
@@ -579,6 +581,7 @@ impl PlannerReport {
                 r.p50_ms,
                 r.p99_ms,
                 r.plan_p50_ms,
+                r.plan_p99_ms,
                 r.valid_rate,
                 r.collision_free_rate,
                 r.mean_psafe,
@@ -655,6 +658,14 @@ pub fn run_planner(
                 straight.plan(&show, &grid, &cfg.drone, &fusion, &failed)?
             };
             let plan_ms = started.elapsed().as_secs_f64() * 1e3;
+            tracing::debug!(
+                incident = k,
+                planner = if i == 0 { "rrt-dag" } else { "straight-line" },
+                movers = out.movers.len(),
+                fusion_ms,
+                plan_ms,
+                "bench planner incident"
+            );
             let end = out
                 .plan
                 .plans
@@ -697,6 +708,7 @@ pub fn run_planner(
                 p50_ms: p50,
                 p99_ms: p99,
                 plan_p50_ms: percentiles(col(v, 1)).0,
+                plan_p99_ms: percentiles(col(v, 1)).1,
                 valid_rate: mean(col(v, 3)),
                 collision_free_rate: mean(col(v, 4)),
                 mean_psafe: mean(col(v, 5)),
