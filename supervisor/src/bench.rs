@@ -529,6 +529,9 @@ fn simulated_incident(
     Ok(Some((h, windows)))
 }
 
+/// The planners of `bench planner`, in row order.
+const PLANNERS: [&str; 2] = ["rrt-dag", "straight-line"];
+
 /// One row of `bench planner`.
 #[derive(Debug, Clone, Serialize)]
 pub struct PlannerRow {
@@ -660,7 +663,7 @@ pub fn run_planner(
             let plan_ms = started.elapsed().as_secs_f64() * 1e3;
             tracing::debug!(
                 incident = k,
-                planner = if i == 0 { "rrt-dag" } else { "straight-line" },
+                planner = PLANNERS[i],
                 movers = out.movers.len(),
                 fusion_ms,
                 plan_ms,
@@ -695,11 +698,12 @@ pub fn run_planner(
     let col = |v: &[[f64; 6]], c: usize| v.iter().map(|r| r[c]).collect::<Vec<f64>>();
     let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let straight_p99 = percentiles(col(&stats[1], 0)).1;
-    let rows = ["rrt-dag", "straight-line"]
+    let rows = PLANNERS
         .iter()
         .zip(&stats)
         .map(|(name, v)| {
             let (p50, p99, _) = percentiles(col(v, 0));
+            let (plan_p50, plan_p99, _) = percentiles(col(v, 1));
             PlannerRow {
                 planner: (*name).to_string(),
                 drones,
@@ -707,8 +711,8 @@ pub fn run_planner(
                 mean_movers: mean(col(v, 2)),
                 p50_ms: p50,
                 p99_ms: p99,
-                plan_p50_ms: percentiles(col(v, 1)).0,
-                plan_p99_ms: percentiles(col(v, 1)).1,
+                plan_p50_ms: plan_p50,
+                plan_p99_ms: plan_p99,
                 valid_rate: mean(col(v, 3)),
                 collision_free_rate: mean(col(v, 4)),
                 mean_psafe: mean(col(v, 5)),
