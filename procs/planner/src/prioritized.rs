@@ -544,6 +544,7 @@ impl RrtDagPlanner {
             let Some(&(id, attempt)) = pending.get(i) else {
                 break;
             };
+            let c0 = std::time::Instant::now();
             let path = show.drone(id).map_or(Err(Unreached::Stuck), |d| {
                 let p0 = d.trajectory.at_clamped(scene.t0);
                 let v0 = d.trajectory.velocity(scene.t0, dt);
@@ -560,6 +561,15 @@ impl RrtDagPlanner {
                     drone_seed(seed, id, attempt),
                 )
             });
+            tracing::trace!(
+                drone = %id,
+                attempt,
+                ms = c0.elapsed().as_secs_f64() * 1e3,
+                vertices = path.as_ref().map_or(0, |p| p.vertices),
+                edges = path.as_ref().map_or(0, |p| p.edges),
+                parked = path.is_ok(),
+                "dag of one drone"
+            );
             out.push((i, path));
         };
         let threads = self.threads.clamp(1, pending.len().max(1));

@@ -87,6 +87,8 @@ pub struct Reservations {
     half_max: f64,
     /// Where each parked drone waits (for the parking spacing).
     parked: Vec<(DroneId, Point3<f64>)>,
+    /// The parked spots by bucket (the segments' buckets), for [`Reservations::spacing_ok`].
+    parked_at: KeyMap<u64, Vec<Point3<f64>>>,
     /// Owners whose bodies the queries pass over ([`Reservations::set_ignored`]).
     ignored: HashSet<DroneId, BuildHasherDefault<KeyHasher>>,
 }
@@ -107,6 +109,7 @@ impl Reservations {
             steps: Vec::new(),
             half_max: 0.0,
             parked: Vec::new(),
+            parked_at: KeyMap::default(),
             ignored: HashSet::default(),
         }
     }
@@ -168,11 +171,34 @@ impl Reservations {
     /// Records that `owner` parks at `p` (for [`Reservations::spacing_ok`]).
     pub fn park(&mut self, owner: DroneId, p: Point3<f64>) {
         self.parked.push((owner, p));
+        let key = Self::key(self.bucket_of(&p));
+        self.parked_at.entry(key).or_default().push(p);
     }
 
-    /// Whether a drone parking at `p` keeps `spacing` from every parked drone.
+    /// Whether a drone parking at `p` keeps `spacing` from every parked drone. A spot
+    /// closer than `spacing` lies in the box `p ± spacing`, so only the buckets that box
+    /// meets are looked at (all of them when the box spans more buckets than there are
+    /// parked drones, or the spacing is not a positive number).
     pub fn spacing_ok(&self, p: &Point3<f64>, spacing: f64) -> bool {
-        self.parked.iter().all(|(_, q)| (q - p).norm() >= spacing)
+        let far = |q: &Point3<f64>| (q - p).norm() >= spacing;
+        let span = Vector3::repeat(spacing);
+        let (b0, b1) = (self.bucket_of(&(p - span)), self.bucket_of(&(p + span)));
+        let buckets: i64 = (0..3).map(|a| (b1[a] - b0[a] + 1).max(0)).product();
+        if self.parked.len() <= LINEAR
+            || !(spacing > 0.0 && spacing.is_finite())
+            || buckets > self.parked.len() as i64
+        {
+            return self.parked.iter().all(|(_, q)| far(q));
+        }
+        (b0[2]..=b1[2]).all(|bk| {
+            (b0[1]..=b1[1]).all(|bj| {
+                (b0[0]..=b1[0]).all(|bi| {
+                    self.parked_at
+                        .get(&Self::key([bi, bj, bk]))
+                        .is_none_or(|qs| qs.iter().all(far))
+                })
+            })
+        })
     }
 
     /// Makes room for `n` more segments at each step of `from..=to` (a table about to
@@ -285,6 +311,7 @@ impl Reservations {
             steps: Vec::new(),
             half_max: 0.0,
             parked: Vec::new(),
+            parked_at: KeyMap::default(),
             ignored: HashSet::default(),
         }
     }
@@ -485,6 +512,27 @@ mod tests {
             &Point3::new(4.0, 0.0, 0.0),
         );
         assert!((d - 2.0).abs() < 1e-12);
+    }
+
+    proptest::proptest! {
+        /// The bucketed spacing check answers what a scan of every parked spot does,
+        /// whatever the spacing (also beyond a bucket, zero or negative).
+        #[test]
+        fn spacing_ok_agrees_with_a_scan_of_every_parked_spot(
+            spots in proptest::collection::vec((-19.0f64..19.0, -19.0f64..19.0, 0.5f64..29.5), 0..120),
+            queries in proptest::collection::vec((-21.0f64..21.0, -21.0f64..21.0, -1.0f64..31.0), 1..40),
+            spacing in proptest::prop_oneof![0.1f64..3.0, 3.0f64..14.0, -1.0f64..0.0],
+        ) {
+            let mut r = Reservations::for_plans(&grid(), &Body::default());
+            for (i, &(x, y, z)) in spots.iter().enumerate() {
+                r.park(DroneId(i as u32), Point3::new(x, y, z));
+            }
+            for &(x, y, z) in &queries {
+                let p = Point3::new(x, y, z);
+                let scan = spots.iter().all(|&(a, b, c)| (Point3::new(a, b, c) - p).norm() >= spacing);
+                proptest::prop_assert_eq!(r.spacing_ok(&p, spacing), scan, "at {:?}", p);
+            }
+        }
     }
 
     proptest::proptest! {
