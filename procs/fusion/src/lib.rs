@@ -490,6 +490,9 @@ fn drone_counts(
     let mut next: Vec<(u32, u32)> = Vec::new();
     let mut certain_at = certain.iter().peekable();
     let mut tmp = Vec::new();
+    // Cells of every rollout's cached segment (for a recount, when most rollouts moved).
+    let mut active_cells = 0usize;
+    let mut every: Vec<u32> = Vec::new();
     for s in first_step..=last_step {
         delta.clear();
         let k_now = s.checked_sub(r.start_step).map(|k| k as usize);
@@ -503,6 +506,7 @@ fn drone_counts(
                 }
                 delta.extend(cached[ri].iter().map(|c| u64::from(c.0) << 1));
                 delta.extend(fresh.iter().map(|c| (u64::from(c.0) << 1) | 1));
+                active_cells = active_cells + fresh.len() - cached[ri].len();
                 std::mem::swap(&mut cached[ri], &mut fresh);
             }
         }
@@ -521,7 +525,19 @@ fn drone_counts(
             out.ranges.push(prev);
             continue;
         }
-        if !delta.is_empty() {
+        if delta.len() > active_cells {
+            // Most rollouts moved (a fall): counting every rollout's cells afresh sorts
+            // fewer keys than the delta of old and new ones.
+            every.clear();
+            every.extend(cached.iter().flatten().map(|c| c.0));
+            every.sort_unstable();
+            current.clear();
+            current.extend(
+                every
+                    .chunk_by(|a, b| a == b)
+                    .map(|run| (run[0], run.len() as u32)),
+            );
+        } else if !delta.is_empty() {
             delta.sort_unstable();
             next.clear();
             let mut i = 0;
