@@ -46,7 +46,8 @@ pub enum MoveReason {
 ///
 /// Each drone's footprint from `t0` to `t_end` (its show window, swept segments, the last
 /// sample's sphere) is tested against the hit zone step by step; a step whose swept box
-/// misses the hit zone's box of that step costs no cell test.
+/// misses the hit zone's box of that step costs no cell test. The drones are tested on
+/// both cores (the base station's), in show order.
 pub fn who_moves(
     show: &Show,
     grid: &Grid,
@@ -61,12 +62,14 @@ pub fn who_moves(
         fusion,
         failed,
         &risk::TileBlocks::of_zone(grid, &fusion.hit_zone),
+        2,
     )
 }
 
 /// [`who_moves`] with the hit zone's tiles already in blocks (any value above 0 is in the
 /// zone): a caller that holds the combined occupancy's blocks and whose hit zone is every
-/// tile with `Pr > 0` passes those instead of building the zone's.
+/// tile with `Pr > 0` passes those instead of building the zone's. The drones are split
+/// over `threads` threads; the answer is the same for any number, in show order.
 pub fn who_moves_in(
     show: &Show,
     grid: &Grid,
@@ -74,22 +77,22 @@ pub fn who_moves_in(
     fusion: &Fusion,
     failed: &[DroneId],
     hit: &risk::TileBlocks,
+    threads: usize,
 ) -> Vec<(DroneId, MoveReason)> {
-    let mut out = Vec::new();
     let stage = grid.stage();
-    for d in show.drones() {
+    let reason = |d: &showguard_shared::show::Drone| -> Option<MoveReason> {
         if failed.contains(&d.id) {
-            continue;
+            return None;
         }
         let traj = &d.trajectory;
         let end = fusion.t_end.min(traj.end_step());
         let from = fusion.t0;
         if from < traj.start_step() || from > end {
-            continue;
+            return None;
         }
         // As the footprint of the window: no footprint when a sample leaves the stage.
         if (from..=end).any(|s| traj.at(s).is_none_or(|p| !stage.contains(&p))) {
-            continue;
+            return None;
         }
         let touches = |s: u32| -> bool {
             let Some(a) = traj.at(s) else { return false };
@@ -105,12 +108,29 @@ pub fn who_moves_in(
             any
         };
         if touches(from) {
-            out.push((d.id, MoveReason::Evacuate));
+            Some(MoveReason::Evacuate)
         } else if (from + 1..=end).any(touches) {
-            out.push((d.id, MoveReason::Detour));
+            Some(MoveReason::Detour)
+        } else {
+            None
         }
+    };
+    let part = |drones: &[showguard_shared::show::Drone]| -> Vec<(DroneId, MoveReason)> {
+        drones.iter().filter_map(|d| Some((d.id, reason(d)?))).collect()
+    };
+    let drones = show.drones();
+    // A small show is not worth the threads.
+    if threads <= 1 || drones.len() < 128 {
+        return part(drones);
     }
-    out
+    let per = drones.len().div_ceil(threads);
+    std::thread::scope(|s| {
+        let handles: Vec<_> = drones.chunks(per).map(|c| s.spawn(move || part(c))).collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    })
 }
 
 /// Speed and acceleration limits of planned motion.

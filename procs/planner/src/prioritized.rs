@@ -253,7 +253,7 @@ impl RrtDagPlanner {
                 .zip(fusion.combined.as_slice())
                 .all(|(z, (t, _))| z == t);
         let mut movers = if every_risky_tile {
-            who_moves_in(show, grid, body, fusion, failed, risk.blocks())
+            who_moves_in(show, grid, body, fusion, failed, risk.blocks(), self.threads)
         } else {
             who_moves(show, grid, body, fusion, failed)
         };
@@ -273,16 +273,19 @@ impl RrtDagPlanner {
         // after it.
         let mut base = Reservations::for_plans(grid, body);
         base.reserve_capacity(fusion.t0, hold_until, show.drones().len());
-        for d in show.drones() {
-            if failed.contains(&d.id) || movers.iter().any(|(id, _)| *id == d.id) {
-                continue;
-            }
-            base.reserve(d.id, &d.trajectory, fusion.t0, hold_until);
+        let stays: Vec<(DroneId, &showguard_shared::Trajectory)> = show
+            .drones()
+            .iter()
+            .filter(|d| !failed.contains(&d.id) && !movers.iter().any(|(id, _)| *id == d.id))
+            .map(|d| (d.id, &d.trajectory))
+            .collect();
+        base.reserve_many(&stays, fusion.t0, hold_until, self.threads);
+        for &(id, traj) in &stays {
             // A drone that hovers from the deadline on (parked by an earlier plan, or a
             // show drone holding still) gets the parking spacing like the new parkers: a
             // drone parked just outside its tiles would be a contact away from it.
-            if let Some(at) = hovers(&d.trajectory, park_by, hold_until) {
-                base.park(d.id, at);
+            if let Some(at) = hovers(traj, park_by, hold_until) {
+                base.park(id, at);
             }
         }
         base.seal_on(self.threads);
@@ -503,7 +506,7 @@ impl RrtDagPlanner {
                 .collect(),
         };
         let t_merge = clock.elapsed();
-        let collision = verify(&plan, &base, fusion.t0);
+        let collision = verify(&plan, &base, fusion.t0, self.threads);
         tracing::debug!(
             movers = movers.len(),
             risk_ms = t_risk.as_secs_f64() * 1e3,
@@ -625,36 +628,69 @@ fn hovers(traj: &showguard_shared::Trajectory, from: u32, to: u32) -> Option<nal
 }
 
 /// Checks a merged plan with the reservation table: every mover against the drones that
-/// keep flying (`base`) and against every other mover.
-pub fn verify(plan: &FormationPlan, base: &Reservations, from: u32) -> Result<(), PlanConflict> {
+/// keep flying (`base`) and against every other mover; the plans are checked on
+/// `threads` threads, and the conflict reported is the one of the first plan (in plan
+/// order) that has one, whatever the number of threads.
+pub fn verify(
+    plan: &FormationPlan,
+    base: &Reservations,
+    from: u32,
+    threads: usize,
+) -> Result<(), PlanConflict> {
     let mut movers = base.empty_like();
     for p in &plan.plans {
         movers.reserve(p.drone, &p.trajectory, from, p.trajectory.end_step());
     }
     movers.seal();
-    for p in &plan.plans {
-        for table in [base, &movers] {
-            if let Some((step, other)) = table.trajectory_conflicts(p.drone, &p.trajectory, from) {
-                let at = p.trajectory.at_clamped(step);
-                return Err(PlanConflict::Collision {
-                    a: other,
-                    b: p.drone,
-                    tile: showguard_shared::grid::Tile {
-                        cell: base
-                            .grid()
-                            .cell_of(&at)
-                            .map_err(|source| PlanConflict::OutOfStage {
-                                drone: p.drone,
-                                step,
-                                source,
-                            })?,
-                        step,
-                    },
-                });
-            }
-        }
-    }
-    Ok(())
+    let first_conflict = |plans: &[DronePlan]| -> Option<(usize, u32, DroneId)> {
+        plans.iter().enumerate().find_map(|(i, p)| {
+            [base, &movers].into_iter().find_map(|table| {
+                table
+                    .trajectory_conflicts(p.drone, &p.trajectory, from)
+                    .map(|(step, other)| (i, step, other))
+            })
+        })
+    };
+    let found = if threads <= 1 || plan.plans.len() < 16 {
+        first_conflict(&plan.plans)
+    } else {
+        let per = plan.plans.len().div_ceil(threads);
+        std::thread::scope(|s| {
+            let handles: Vec<_> = plan
+                .plans
+                .chunks(per)
+                .enumerate()
+                .map(|(c, chunk)| {
+                    let first_conflict = &first_conflict;
+                    s.spawn(move || first_conflict(chunk).map(|(i, st, o)| (c * per + i, st, o)))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .find_map(|x| x)
+        })
+    };
+    let Some((i, step, other)) = found else {
+        return Ok(());
+    };
+    let p = &plan.plans[i];
+    let at = p.trajectory.at_clamped(step);
+    Err(PlanConflict::Collision {
+        a: other,
+        b: p.drone,
+        tile: showguard_shared::grid::Tile {
+            cell: base
+                .grid()
+                .cell_of(&at)
+                .map_err(|source| PlanConflict::OutOfStage {
+                    drone: p.drone,
+                    step,
+                    source,
+                })?,
+            step,
+        },
+    })
 }
 
 #[cfg(test)]
@@ -663,6 +699,49 @@ mod tests {
 
     fn ids(v: &[(DroneId, u32)]) -> Vec<u32> {
         v.iter().map(|(d, _)| d.0).collect()
+    }
+
+    /// The conflict `verify` reports is the first plan's (in plan order) on any number of
+    /// threads, and a plan without one passes.
+    #[test]
+    fn verify_reports_the_first_conflicting_plan_on_any_number_of_threads() {
+        use nalgebra::Point3;
+        use showguard_shared::Trajectory;
+        let grid = Grid::new(
+            showguard_shared::grid::Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 30.0]).unwrap(),
+            showguard_shared::grid::GridSpec::default(),
+        )
+        .unwrap();
+        let body = Body::default();
+        let line = |x: f64, y: f64, dx: f64| {
+            Trajectory::new(
+                0,
+                (0..30)
+                    .map(|k| Point3::new(x + dx * f64::from(k) / 29.0, y, 10.0))
+                    .collect(),
+            )
+            .unwrap()
+        };
+        // 40 drones on parallel lines 2.5 m apart; drone 30 then crosses onto drone 5's.
+        let mut plans: Vec<DronePlan> = (0..40)
+            .map(|i| DronePlan {
+                drone: DroneId(i),
+                trajectory: line(-45.0, -48.0 + 2.4 * f64::from(i), 4.0),
+            })
+            .collect();
+        let base = Reservations::for_plans(&grid, &body);
+        let clean = FormationPlan { plans: plans.clone() };
+        for threads in [1, 2, 3] {
+            assert!(verify(&clean, &base, 0, threads).is_ok(), "{threads} threads");
+        }
+        plans[30].trajectory = line(-45.0, -48.0 + 2.4 * 5.0 + 0.3, 4.0);
+        let bad = FormationPlan { plans };
+        let answers: Vec<_> = [1, 2, 3].map(|t| verify(&bad, &base, 0, t)).into();
+        match &answers[0] {
+            Err(PlanConflict::Collision { a, b, .. }) => assert_eq!((*a, *b), (DroneId(30), DroneId(5))),
+            other => panic!("expected the collision of drone 5, got {other:?}"),
+        }
+        assert!(answers.iter().all(|a| *a == answers[0]), "{answers:?}");
     }
 
     #[test]

@@ -168,6 +168,56 @@ impl Reservations {
         }
     }
 
+    /// [`reserve`](Self::reserve) of every `(owner, trajectory)` of `items` over steps
+    /// `from..=to`, the steps split over `threads` threads. Each step holds its segments in
+    /// the order of `items`, as reserving them one after the other would.
+    pub fn reserve_many(&mut self, items: &[(DroneId, &Trajectory)], from: u32, to: u32, threads: usize) {
+        let (Some(start), Some(end)) = (
+            items.iter().map(|(_, t)| t.start_step()).min(),
+            items.iter().map(|(_, t)| t.end_step()).max(),
+        ) else {
+            return;
+        };
+        let (from, to) = (from.max(start), to.min(end));
+        if from > to {
+            return;
+        }
+        self.slot(from);
+        self.slot(to);
+        let lo = (from - self.first_step) as usize;
+        let hi = (to - self.first_step) as usize;
+        let fill = |chunk: &mut [StepIndex], first: u32| -> f64 {
+            let mut half = 0.0f64;
+            for (s, idx) in (first..).zip(chunk.iter_mut()) {
+                for &(owner, traj) in items {
+                    let Some(a) = traj.at(s) else { continue };
+                    let b = traj.at(s + 1).unwrap_or(a);
+                    half = half.max(0.5 * (b - a).norm());
+                    idx.push(Segment { a, b, owner });
+                }
+            }
+            half
+        };
+        let steps = &mut self.steps[lo..=hi];
+        let half = if threads <= 1 || items.len() * steps.len() < PAR_MIN_SEGMENTS {
+            fill(steps, from)
+        } else {
+            let per = steps.len().div_ceil(threads);
+            std::thread::scope(|sc| {
+                let handles: Vec<_> = steps
+                    .chunks_mut(per)
+                    .zip((from..).step_by(per))
+                    .map(|(chunk, first)| sc.spawn(move || fill(chunk, first)))
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                    .fold(0.0, f64::max)
+            })
+        };
+        self.half_max = self.half_max.max(half);
+    }
+
     /// Records that `owner` parks at `p` (for [`Reservations::spacing_ok`]).
     pub fn park(&mut self, owner: DroneId, p: Point3<f64>) {
         self.parked.push((owner, p));
@@ -512,6 +562,45 @@ mod tests {
             &Point3::new(4.0, 0.0, 0.0),
         );
         assert!((d - 2.0).abs() < 1e-12);
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 8, ..Default::default() })]
+        /// Reserving many trajectories at once, on any number of threads, fills the table
+        /// exactly as reserving them one after the other does (big enough to be split).
+        #[test]
+        fn reserve_many_fills_the_table_as_one_by_one(
+            starts in proptest::collection::vec((0u32..40, 20u32..120, -15.0f64..15.0, -15.0f64..15.0), 220..260),
+            from in 0u32..30,
+            len in 100u32..160,
+        ) {
+            let g = grid();
+            let trajs: Vec<(DroneId, Trajectory)> = starts
+                .iter()
+                .enumerate()
+                .map(|(i, &(s0, n, x, y))| {
+                    let pts = (0..n)
+                        .map(|k| Point3::new(x + 0.05 * f64::from(k), y, 5.0 + 0.1 * f64::from(k % 50)))
+                        .collect();
+                    (DroneId(i as u32), Trajectory::new(s0, pts).unwrap())
+                })
+                .collect();
+            let items: Vec<(DroneId, &Trajectory)> = trajs.iter().map(|(d, t)| (*d, t)).collect();
+            let mut one = Reservations::for_plans(&g, &Body::default());
+            for &(d, t) in &items {
+                one.reserve(d, t, from, from + len);
+            }
+            for threads in [1, 2, 3] {
+                let mut many = Reservations::for_plans(&g, &Body::default());
+                many.reserve_many(&items, from, from + len, threads);
+                proptest::prop_assert_eq!(many.first_step, one.first_step);
+                proptest::prop_assert_eq!(many.half_max, one.half_max);
+                proptest::prop_assert_eq!(many.steps.len(), one.steps.len());
+                for (a, b) in many.steps.iter().zip(&one.steps) {
+                    proptest::prop_assert_eq!(&a.segs, &b.segs);
+                }
+            }
+        }
     }
 
     proptest::proptest! {
