@@ -227,6 +227,10 @@ pub struct PlannerConfig {
     pub max_attempts: u32,
     /// Planning threads.
     pub threads: usize,
+    /// Drones planned against the same table in one round of the merge: the threads take
+    /// them one at a time, so a slow DAG does not keep the other threads idle; a plan that
+    /// meets one accepted earlier in the round is made again in the next.
+    pub batch: usize,
     /// Weight α of each drone in the score `Σ α Psafe`.
     pub alpha: f64,
     /// A parking spot must stay clear of the drones that keep flying for this long after
@@ -244,6 +248,7 @@ impl Default for PlannerConfig {
             action_steps: 5,
             max_attempts: 3,
             threads: 2,
+            batch: 8,
             alpha: 1.0,
             hold_margin_s: 5.0,
         }
@@ -577,6 +582,13 @@ impl Config {
                 "must be 1..=64",
             ));
         }
+        if pl.batch == 0 || pl.batch > 256 {
+            return Err(planner_bad(
+                "planner.batch",
+                pl.batch.to_string(),
+                "must be 1..=256",
+            ));
+        }
         if !(pl.alpha.is_finite() && pl.alpha > 0.0) {
             return Err(planner_bad(
                 "planner.alpha",
@@ -882,6 +894,20 @@ mod tests {
         }
         let c = Config::from_toml("[fusion]\nhit_threshold = 0.02\n", "d.toml").unwrap();
         assert_eq!(c.fusion.hit_threshold, 0.02);
+        for bad in ["0", "257"] {
+            let e = Config::from_toml(&format!("[planner]\nbatch = {bad}\n"), "f.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("planner.batch") && e.contains("f.toml"), "{e}");
+        }
+        assert_eq!(
+            Config::from_toml("[planner]\nbatch = 1\n", "f.toml")
+                .unwrap()
+                .planner
+                .batch,
+            1
+        );
+        assert_eq!(Config::default().planner.batch, 8);
         for bad in ["0.0", "-2.0", "inf"] {
             let e = Config::from_toml(&format!("[recovery]\ntransit_speed_xy = {bad}\n"), "e.toml")
                 .unwrap_err()

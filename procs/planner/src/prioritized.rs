@@ -12,11 +12,14 @@
 //! must not take the room a later one needs to start moving at all.
 //!
 //! Both cores plan in parallel (crossbeam scoped threads) in batches: the next `batch`
-//! pending drones (2 by default, one per core) are planned against the table as it stands;
-//! then, in priority order, a plan that does not meet the plans accepted earlier in the
-//! batch is accepted, and the others are planned again first in the next batch against the
-//! grown table. A batch always accepts its first planned drone, so the merge ends, and
-//! the work stays close to one DAG per drone. A drone whose DAG reaches no parking vertex
+//! pending drones (`planner.batch`, 8 by default) are planned against the table as it
+//! stands, each thread taking the next drone of the batch when it is done with one (DAG
+//! times vary tenfold, so a batch of one drone per core leaves one core waiting for the
+//! other about half the time); then, in priority order, a plan that does not meet the
+//! plans accepted earlier in the batch is accepted, and the others are planned again
+//! first in the next batch against the grown table. A batch always accepts its first
+//! planned drone, so the merge ends; the batch is fixed, not the number of threads, so
+//! the plans do not depend on the cores. A drone whose DAG reaches no parking vertex
 //! because another mover boxes it in (most of its refused actions meet that one's body: a
 //! mover still to be planned whose first action sweeps its spot, or a plan accepted earlier
 //! through its spot just after its own first action) gives way, up to three times: that
@@ -84,7 +87,7 @@ impl Default for RrtDagPlanner {
             dag: RrtDagParams::default(),
             max_attempts: 3,
             threads: 2,
-            batch: 2,
+            batch: 8,
             alpha: 1.0,
             hold_margin_s: 5.0,
             rest_fallback: true,
@@ -183,6 +186,7 @@ impl RrtDagPlanner {
             threads: pc.threads,
             alpha: pc.alpha,
             hold_margin_s: pc.hold_margin_s,
+            batch: pc.batch,
             ..Self::default()
         }
     }
