@@ -24,8 +24,10 @@
 //! blocked cells and flags it ([`ParkingFallback`]).
 //!
 //! Cost: per drone and step the active rollouts' swept cells are counted from a sorted
-//! delta of the rollouts that moved (rollouts at rest, most of the horizon, cost nothing);
-//! the drones' runs are merged per step, and a step that repeats the one before is copied.
+//! delta of the rollouts that moved (rollouts at rest cost nothing), or afresh from every
+//! rollout's cells when most of them moved (a fall: fewer keys to sort than the delta's
+//! old and new cells); the drones' runs are merged per step, and a step that repeats the
+//! one before is copied.
 
 use nalgebra::Point3;
 use showguard_shared::Trajectory;
