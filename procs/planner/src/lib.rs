@@ -32,6 +32,22 @@ use showguard_shared::grid::{Cell, Grid};
 use showguard_shared::plan::{DronePlan, FormationPlan};
 use showguard_shared::show::{DroneId, Show};
 
+/// Runs `f` on every job, each on a scoped thread of its own, and returns the results in
+/// the jobs' order; a worker's panic goes on in the caller.
+pub(crate) fn par_map<J: Send, R: Send>(
+    jobs: impl IntoIterator<Item = J>,
+    f: impl Fn(J) -> R + Sync,
+) -> Vec<R> {
+    let f = &f;
+    std::thread::scope(|s| {
+        let handles: Vec<_> = jobs.into_iter().map(|j| s.spawn(move || f(j))).collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    })
+}
+
 /// Why a drone has to move.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -123,14 +139,10 @@ pub fn who_moves_in(
     if threads <= 1 || drones.len() < 128 {
         return part(drones);
     }
-    let per = drones.len().div_ceil(threads);
-    std::thread::scope(|s| {
-        let handles: Vec<_> = drones.chunks(per).map(|c| s.spawn(move || part(c))).collect();
-        handles
-            .into_iter()
-            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-            .collect()
-    })
+    par_map(drones.chunks(drones.len().div_ceil(threads)), part)
+        .into_iter()
+        .flatten()
+        .collect()
 }
 
 /// Speed and acceleration limits of planned motion.

@@ -659,21 +659,11 @@ pub fn verify(
         first_conflict(&plan.plans)
     } else {
         let per = plan.plans.len().div_ceil(threads);
-        std::thread::scope(|s| {
-            let handles: Vec<_> = plan
-                .plans
-                .chunks(per)
-                .enumerate()
-                .map(|(c, chunk)| {
-                    let first_conflict = &first_conflict;
-                    s.spawn(move || first_conflict(chunk).map(|(i, st, o)| (c * per + i, st, o)))
-                })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-                .find_map(|x| x)
+        crate::par_map(plan.plans.chunks(per).enumerate(), |(c, chunk)| {
+            first_conflict(chunk).map(|(i, st, o)| (c * per + i, st, o))
         })
+        .into_iter()
+        .find_map(|x| x)
     };
     let Some((i, step, other)) = found else {
         return Ok(());
@@ -726,7 +716,7 @@ mod tests {
             )
             .unwrap()
         };
-        // 40 drones on parallel lines 2.5 m apart; drone 30 then crosses onto drone 5's.
+        // 40 drones on parallel lines 2.4 m apart; drone 30 is then moved onto drone 5's.
         let mut plans: Vec<DronePlan> = (0..40)
             .map(|i| DronePlan {
                 drone: DroneId(i),

@@ -203,17 +203,12 @@ impl Reservations {
             fill(steps, from)
         } else {
             let per = steps.len().div_ceil(threads);
-            std::thread::scope(|sc| {
-                let handles: Vec<_> = steps
-                    .chunks_mut(per)
-                    .zip((from..).step_by(per))
-                    .map(|(chunk, first)| sc.spawn(move || fill(chunk, first)))
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-                    .fold(0.0, f64::max)
-            })
+            crate::par_map(
+                steps.chunks_mut(per).zip((from..).step_by(per)),
+                |(chunk, first)| fill(chunk, first),
+            )
+            .into_iter()
+            .fold(0.0, f64::max)
         };
         self.half_max = self.half_max.max(half);
     }
@@ -330,10 +325,8 @@ impl Reservations {
             return;
         }
         let per = self.steps.len().div_ceil(threads);
-        std::thread::scope(|s| {
-            for chunk in self.steps.chunks_mut(per.max(1)) {
-                s.spawn(move || chunk.iter_mut().for_each(seal_step));
-            }
+        crate::par_map(self.steps.chunks_mut(per.max(1)), |chunk| {
+            chunk.iter_mut().for_each(seal_step)
         });
     }
 

@@ -395,14 +395,7 @@ impl TileBlocks {
             if part_runs.len() == 1 {
                 jobs.map(|(((r, rep), bx), at)| layout(r, rep, bx, at)).collect()
             } else {
-                std::thread::scope(|s| {
-                    let hs: Vec<_> = jobs
-                        .map(|(((r, rep), bx), at)| s.spawn(move || layout(r, rep, bx, at)))
-                        .collect();
-                    hs.into_iter()
-                        .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-                        .collect()
-                })
+                crate::par_map(jobs, |(((r, rep), bx), at)| layout(r, rep, bx, at))
             }
         };
         // One allocation for every value; each part fills its own blocks.
@@ -424,11 +417,7 @@ impl TileBlocks {
             if part_runs.len() == 1 {
                 jobs.for_each(|((r, p), v)| fill(r, p, v));
             } else {
-                std::thread::scope(|s| {
-                    for ((r, p), v) in jobs {
-                        s.spawn(move || fill(r, p, v));
-                    }
-                });
+                crate::par_map(jobs, |((r, p), v)| fill(r, p, v));
             }
         }
         // Join the parts: their rows, entries and block numbers follow the parts before.
