@@ -182,10 +182,6 @@ impl Reservations {
         if from > to {
             return;
         }
-        self.slot(from);
-        self.slot(to);
-        let lo = (from - self.first_step) as usize;
-        let hi = (to - self.first_step) as usize;
         let fill = |chunk: &mut [StepIndex], first: u32| -> f64 {
             let mut half = 0.0f64;
             for (s, idx) in (first..).zip(chunk.iter_mut()) {
@@ -198,7 +194,7 @@ impl Reservations {
             }
             half
         };
-        let steps = &mut self.steps[lo..=hi];
+        let steps = self.span_mut(from, to);
         let half = if threads <= 1 || items.len() * steps.len() < PAR_MIN_SEGMENTS {
             fill(steps, from)
         } else {
@@ -252,13 +248,19 @@ impl Reservations {
         if from > to {
             return;
         }
+        for idx in self.span_mut(from, to) {
+            idx.segs.reserve(n);
+        }
+    }
+
+    /// The steps `from..=to` (`from <= to`), made first where the table does not have
+    /// them yet.
+    fn span_mut(&mut self, from: u32, to: u32) -> &mut [StepIndex] {
         self.slot(from);
         self.slot(to);
         let lo = (from - self.first_step) as usize;
         let hi = (to - self.first_step) as usize;
-        for idx in &mut self.steps[lo..=hi] {
-            idx.segs.reserve(n);
-        }
+        &mut self.steps[lo..=hi]
     }
 
     /// Indexes the steps reserved since the last call; call after reserving and before

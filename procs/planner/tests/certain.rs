@@ -258,17 +258,8 @@ fn who_moves_answers_the_same_on_any_number_of_threads() {
     for seed in 1..=3 {
         let inc = incident(300, 6, seed);
         let zone = showguard_planner::risk::TileBlocks::of_zone(&inc.grid, &inc.fusion.hit_zone);
-        let one = showguard_planner::who_moves_in(
-            &inc.show,
-            &inc.grid,
-            &inc.body,
-            &inc.fusion,
-            &inc.failed,
-            &zone,
-            1,
-        );
-        for threads in [2, 3, 7] {
-            let many = showguard_planner::who_moves_in(
+        let on = |threads: usize| {
+            showguard_planner::who_moves_in(
                 &inc.show,
                 &inc.grid,
                 &inc.body,
@@ -276,8 +267,11 @@ fn who_moves_answers_the_same_on_any_number_of_threads() {
                 &inc.failed,
                 &zone,
                 threads,
-            );
-            assert_eq!(one, many, "seed {seed}, {threads} threads");
+            )
+        };
+        let one = on(1);
+        for threads in [2, 3, 7] {
+            assert_eq!(one, on(threads), "seed {seed}, {threads} threads");
         }
         assert!(
             !one.is_empty() && one.len() < inc.show.drones().len() / 2,
