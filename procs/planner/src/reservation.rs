@@ -85,10 +85,11 @@ pub struct Reservations {
     steps: Vec<StepIndex>,
     /// Largest half-length of a reserved segment (widens a query's bucket range).
     half_max: f64,
-    /// Where each parked drone waits (for the parking spacing).
-    parked: Vec<(DroneId, Point3<f64>)>,
-    /// The parked spots by bucket (the segments' buckets), for [`Reservations::spacing_ok`].
+    /// Where the parked drones wait, by bucket (the segments' buckets), for
+    /// [`Reservations::spacing_ok`].
     parked_at: KeyMap<u64, Vec<Point3<f64>>>,
+    /// How many spots `parked_at` holds.
+    parked: usize,
     /// Owners whose bodies the queries pass over ([`Reservations::set_ignored`]).
     ignored: HashSet<DroneId, BuildHasherDefault<KeyHasher>>,
 }
@@ -108,8 +109,8 @@ impl Reservations {
             first_step: 0,
             steps: Vec::new(),
             half_max: 0.0,
-            parked: Vec::new(),
             parked_at: KeyMap::default(),
+            parked: 0,
             ignored: HashSet::default(),
         }
     }
@@ -209,11 +210,12 @@ impl Reservations {
         self.half_max = self.half_max.max(half);
     }
 
-    /// Records that `owner` parks at `p` (for [`Reservations::spacing_ok`]).
-    pub fn park(&mut self, owner: DroneId, p: Point3<f64>) {
-        self.parked.push((owner, p));
+    /// Records that a drone parks at `p` (for [`Reservations::spacing_ok`]; the spacing
+    /// holds from every parked drone, whoever it is, so only the spot is kept).
+    pub fn park(&mut self, _owner: DroneId, p: Point3<f64>) {
         let key = Self::key(self.bucket_of(&p));
         self.parked_at.entry(key).or_default().push(p);
+        self.parked += 1;
     }
 
     /// Whether a drone parking at `p` keeps `spacing` from every parked drone. A spot
@@ -225,11 +227,8 @@ impl Reservations {
         let span = Vector3::repeat(spacing);
         let (b0, b1) = (self.bucket_of(&(p - span)), self.bucket_of(&(p + span)));
         let buckets: i64 = (0..3).map(|a| (b1[a] - b0[a] + 1).max(0)).product();
-        if self.parked.len() <= LINEAR
-            || !(spacing > 0.0 && spacing.is_finite())
-            || buckets > self.parked.len() as i64
-        {
-            return self.parked.iter().all(|(_, q)| far(q));
+        if self.parked <= LINEAR || !(spacing > 0.0 && spacing.is_finite()) || buckets > self.parked as i64 {
+            return self.parked_at.values().flatten().all(far);
         }
         (b0[2]..=b1[2]).all(|bk| {
             (b0[1]..=b1[1]).all(|bj| {
@@ -355,8 +354,8 @@ impl Reservations {
             first_step: 0,
             steps: Vec::new(),
             half_max: 0.0,
-            parked: Vec::new(),
             parked_at: KeyMap::default(),
+            parked: 0,
             ignored: HashSet::default(),
         }
     }
