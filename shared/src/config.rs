@@ -237,6 +237,11 @@ pub struct PlannerConfig {
     /// `t_end` too, s: the show goes on around parked drones, and the recovery needs time
     /// before it can move one.
     pub hold_margin_s: f64,
+    /// Head start of a plan in the pipeline, wall-clock seconds: the planner stage starts
+    /// each plan at the step the fleet will have reached this long (or 1.25 × the slowest
+    /// of its last few calls, if longer) after the occupancy arrived, so that the plan is
+    /// out before the fleet gets there and the drones take it over without a jump.
+    pub lead_s: f64,
 }
 
 impl Default for PlannerConfig {
@@ -251,6 +256,7 @@ impl Default for PlannerConfig {
             batch: 8,
             alpha: 1.0,
             hold_margin_s: 5.0,
+            lead_s: 0.2,
         }
     }
 }
@@ -603,6 +609,13 @@ impl Config {
                 "must be between 0 and 600 seconds",
             ));
         }
+        if !(pl.lead_s.is_finite() && (0.0..=60.0).contains(&pl.lead_s)) {
+            return Err(planner_bad(
+                "planner.lead_s",
+                pl.lead_s.to_string(),
+                "must be between 0 and 60 seconds",
+            ));
+        }
         let c = self.drone.clearance;
         if !(c.is_finite() && (0.0..=1.0).contains(&c)) {
             return Err(ConfigError::Invalid {
@@ -908,6 +921,12 @@ mod tests {
             1
         );
         assert_eq!(Config::default().planner.batch, 8);
+        for bad in ["-0.1", "61", "nan"] {
+            let e = Config::from_toml(&format!("[planner]\nlead_s = {bad}\n"), "f.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("planner.lead_s") && e.contains("f.toml"), "{e}");
+        }
         for bad in ["0.0", "-2.0", "inf"] {
             let e = Config::from_toml(&format!("[recovery]\ntransit_speed_xy = {bad}\n"), "e.toml")
                 .unwrap_err()

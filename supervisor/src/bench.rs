@@ -543,6 +543,8 @@ pub struct PlannerRow {
     pub incidents: usize,
     /// Mean movers (evacuees + detours) per incident.
     pub mean_movers: f64,
+    /// Mean evacuees (movers whose footprint at `t0` is in the hit zone) per incident.
+    pub mean_evacuees: f64,
     /// Fusion + planning, p50 ms.
     pub p50_ms: f64,
     /// Fusion + planning, p99 ms.
@@ -572,15 +574,16 @@ impl PlannerReport {
     /// A readable table.
     pub fn table(&self) -> String {
         let mut s = String::from(
-            "planner        drones  incidents  movers  p50 ms  p99 ms  plan p50 ms  plan p99 ms  valid  collision-free  psafe   ×p99 vs straight-line\n",
+            "planner        drones  incidents  movers  evacuees  p50 ms  p99 ms  plan p50 ms  plan p99 ms  valid  collision-free  psafe   ×p99 vs straight-line\n",
         );
         for r in &self.planner {
             s.push_str(&format!(
-                "{:<14} {:>6} {:>10} {:>7.1} {:>7.1} {:>7.1} {:>12.1} {:>12.1} {:>6.2} {:>15.2} {:>6.3} {:>10.2}\n",
+                "{:<14} {:>6} {:>10} {:>7.1} {:>9.1} {:>7.1} {:>7.1} {:>12.1} {:>12.1} {:>6.2} {:>15.2} {:>6.3} {:>10.2}\n",
                 r.planner,
                 r.drones,
                 r.incidents,
                 r.mean_movers,
+                r.mean_evacuees,
                 r.p50_ms,
                 r.p99_ms,
                 r.plan_p50_ms,
@@ -623,8 +626,9 @@ pub fn run_planner(
         limits,
         ..StraightLine::default()
     };
-    // [fusion + plan ms, plan ms, movers, valid, collision-free, mean psafe] per planner.
-    let mut stats: [Vec<[f64; 6]>; 2] = Default::default();
+    // [fusion + plan ms, plan ms, movers, valid, collision-free, mean psafe, evacuees] per
+    // planner.
+    let mut stats: [Vec<[f64; 7]>; 2] = Default::default();
     for k in 0..incidents {
         progress.inc(1);
         let Some((h, windows)) = simulated_incident(&show, &cfg, fallen, k)? else {
@@ -661,10 +665,16 @@ pub fn run_planner(
                 straight.plan(&show, &grid, &cfg.drone, &fusion, &failed)?
             };
             let plan_ms = started.elapsed().as_secs_f64() * 1e3;
+            let evacuees = out
+                .movers
+                .iter()
+                .filter(|m| m.1 == showguard_planner::MoveReason::Evacuate)
+                .count();
             tracing::debug!(
                 incident = k,
                 planner = PLANNERS[i],
                 movers = out.movers.len(),
+                evacuees,
                 fusion_ms,
                 plan_ms,
                 "bench planner incident"
@@ -692,10 +702,11 @@ pub fn run_planner(
                 f64::from(u8::from(free && out.unplaced.is_empty())),
                 f64::from(u8::from(free)),
                 psafe,
+                evacuees as f64,
             ]);
         }
     }
-    let col = |v: &[[f64; 6]], c: usize| v.iter().map(|r| r[c]).collect::<Vec<f64>>();
+    let col = |v: &[[f64; 7]], c: usize| v.iter().map(|r| r[c]).collect::<Vec<f64>>();
     let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let straight_p99 = percentiles(col(&stats[1], 0)).1;
     let rows = PLANNERS
@@ -709,6 +720,7 @@ pub fn run_planner(
                 drones,
                 incidents: v.len(),
                 mean_movers: mean(col(v, 2)),
+                mean_evacuees: mean(col(v, 6)),
                 p50_ms: p50,
                 p99_ms: p99,
                 plan_p50_ms: plan_p50,

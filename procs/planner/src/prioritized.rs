@@ -574,6 +574,7 @@ impl RrtDagPlanner {
                 ms = c0.elapsed().as_secs_f64() * 1e3,
                 vertices = path.as_ref().map_or(0, |p| p.vertices),
                 edges = path.as_ref().map_or(0, |p| p.edges),
+                psafe = path.as_ref().map_or(0.0, DronePath::psafe),
                 parked = path.is_ok(),
                 "dag of one drone"
             );

@@ -8,6 +8,14 @@
 //! moved now with their new plans, the others with their earlier plans held at their last
 //! point until the new `t_end`. `collision_free` and `valid` are those of the new plans
 //! against everything else as commanded.
+//!
+//! A plan does not start at the incident's `t0` (the step of the detection, gone by the
+//! time the plan is out) but where the fleet will be once it is: [`start_step`] counts the
+//! steps since the detection on the shared monotonic clock and adds a head start
+//! ([`LeadTime`]: `planner.lead_s`, or 1.25 × the slowest recent call if longer). The
+//! drones fly what they were commanded until then and take the plan over from its first
+//! step without a jump; the header's `t0_step` is that start. A plan that is out later
+//! than its start anyway is logged (`ahead_ms` < 0).
 
 use crate::MotionLimits;
 use crate::commanded::{By, Commanded};
@@ -25,7 +33,52 @@ use showguard_shared::plan::{DronePlan, FormationPlan};
 use showguard_shared::runtime::{Runtime, StageError, Wake};
 use showguard_shared::show::DroneId;
 use showguard_shared::showfile::pipeline_show;
-use std::time::Duration;
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+/// The step a plan made now starts at: where the fleet, which was at `t0_step` when the
+/// incident was detected (`detected_ns`, on the monotonic clock every stage of the base
+/// station shares; 0 when unknown: detected now), will be `lead_s` wall-clock seconds
+/// after `now_ns`, flying `speed` × real time in steps of `dt` seconds.
+pub fn start_step(t0_step: u32, detected_ns: u64, now_ns: u64, dt: f64, speed: f64, lead_s: f64) -> u32 {
+    let since_s = if detected_ns == 0 {
+        0.0
+    } else {
+        now_ns.saturating_sub(detected_ns) as f64 * 1e-9
+    };
+    let steps = ((since_s + lead_s.max(0.0)) * speed.max(0.0) / dt.max(1e-9)).ceil();
+    t0_step.saturating_add(steps.clamp(0.0, f64::from(u32::MAX)) as u32)
+}
+
+/// The head start of the next plan: the configured minimum, or 1.25 × the slowest of the
+/// last [`LeadTime::CALLS`] calls (from the occupancy's arrival to the plan's publication)
+/// if longer, capped at a minute.
+#[derive(Debug, Clone, Default)]
+pub struct LeadTime {
+    recent: VecDeque<f64>,
+}
+
+impl LeadTime {
+    /// Calls remembered.
+    pub const CALLS: usize = 4;
+
+    /// Records the duration of a call, s.
+    pub fn record(&mut self, secs: f64) {
+        if !secs.is_finite() {
+            return;
+        }
+        if self.recent.len() == Self::CALLS {
+            self.recent.pop_front();
+        }
+        self.recent.push_back(secs.max(0.0));
+    }
+
+    /// The head start, s, at least `min_s`.
+    pub fn lead_s(&self, min_s: f64) -> f64 {
+        let slowest = self.recent.iter().copied().fold(0.0, f64::max);
+        (1.25 * slowest).max(min_s).min(60.0)
+    }
+}
 
 /// Rebuilds the fusion result from an occupancy message; the hit zone is every tile with
 /// `Pr` above the message's `hit_threshold` (the one the fusion stage drew the parking
@@ -86,6 +139,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut commanded = Commanded::new();
     let mut episode: Option<u32> = None;
     let mut gone: Vec<DroneId> = Vec::new();
+    let mut lead = LeadTime::default();
+    let (dt, speed) = (show.dt(), cfg.pipeline.speed);
     rt.run(
         &[input.listener(), recovery_in.listener()],
         Duration::from_millis(200),
@@ -111,15 +166,22 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     if let Some((first, h, items)) =
                         rt.take_newest(&input, |h| (h.incident_id, h.first_incident_id))?
                     {
-                        let transit_ns = h.transit_ns + monotonic_ns().saturating_sub(h.stamp_ns);
+                        let (received, received_ns) = (Instant::now(), monotonic_ns());
+                        let transit_ns = h.transit_ns + received_ns.saturating_sub(h.stamp_ns);
                         if h.grid != tag {
                             return Err(rt.fail(format!(
                                 "incident {}: occupancy on another grid ({:?}, this stage has {:?})",
                                 h.incident_id, h.grid, tag
                             )));
                         }
-                        let fusion = fusion_of(&h, &items)
+                        let mut fusion = fusion_of(&h, &items)
                             .map_err(|m| rt.fail(format!("incident {}: {m}", h.incident_id)))?;
+                        // Start where the fleet will be once the plan is out.
+                        let lead_s = lead.lead_s(pc.lead_s);
+                        let start = start_step(h.t0_step, h.detected_ns, received_ns, dt, speed, lead_s)
+                            .max(fusion.t0);
+                        fusion.t0 = start;
+                        fusion.t_end = fusion.t_end.max(start);
                         let nf = (h.n_fallen as usize).min(MAX_FALLEN);
                         let failed: Vec<DroneId> = h.fallen[..nf].iter().map(|&d| DroneId(d)).collect();
                         if episode.is_some_and(|e| e != h.episode) {
@@ -195,6 +257,25 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         })?;
                         rt.mark_answered(h.incident_id);
                         rt.count_out(out.stamp_ns.saturating_sub(h.stamp_ns));
+                        lead.record(received.elapsed().as_secs_f64());
+                        // How long before the fleet reaches the plan's start it was out.
+                        // (`start_step` counts from the detection, or from now when unknown.)
+                        let origin_ns = if h.detected_ns == 0 {
+                            received_ns
+                        } else {
+                            h.detected_ns
+                        };
+                        let reach_ns =
+                            origin_ns as f64 + f64::from(start - h.t0_step) * dt / speed.max(1e-9) * 1e9;
+                        let ahead_ms = (reach_ns - out.stamp_ns as f64) * 1e-6;
+                        if ahead_ms < 0.0 {
+                            tracing::warn!(
+                                incident = h.incident_id,
+                                ahead_ms,
+                                lead_s,
+                                "plan out after its start: its drones jump to it"
+                            );
+                        }
                         tracing::info!(
                             incident = h.incident_id,
                             movers = outcome.movers.len(),
@@ -203,6 +284,10 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             held = held_n,
                             held_ms = (held_at - built).as_secs_f64() * 1e3,
                             total_ms = started.elapsed().as_secs_f64() * 1e3,
+                            t0 = h.t0_step,
+                            start,
+                            lead_s,
+                            ahead_ms,
                             "plan published"
                         );
                     }
@@ -250,5 +335,42 @@ mod tests {
             let e = fusion_of(&at(bad), &items).unwrap_err();
             assert!(e.contains("hit_threshold"), "{e}");
         }
+    }
+
+    /// A plan starts where the fleet will be after the time since the detection and the
+    /// head start, at the fleet's speed; an unknown detection time counts from now.
+    #[test]
+    fn a_plan_starts_where_the_fleet_will_be_when_it_is_out() {
+        let s = 1_000_000_000u64;
+        // Detected 0.35 s ago, head start 0.2 s, steps of 0.1 s: 5.5 steps, rounded up.
+        assert_eq!(start_step(100, 10 * s, 10 * s + 350_000_000, 0.1, 1.0, 0.2), 106);
+        // Twice real time: twice the steps.
+        assert_eq!(start_step(100, 10 * s, 10 * s + 350_000_000, 0.1, 2.0, 0.2), 111);
+        // Unknown detection time: the head start alone.
+        assert_eq!(start_step(100, 0, 10 * s, 0.1, 1.0, 0.2), 102);
+        // A clock that went backwards counts as no time.
+        assert_eq!(start_step(100, 10 * s, 9 * s, 0.1, 1.0, 0.0), 100);
+    }
+
+    /// The head start follows the slowest of the recent calls, never below the minimum,
+    /// and forgets calls beyond the window.
+    #[test]
+    fn the_head_start_follows_the_slowest_recent_call() {
+        let mut l = LeadTime::default();
+        assert_eq!(l.lead_s(0.2), 0.2);
+        l.record(0.4);
+        assert!((l.lead_s(0.2) - 0.5).abs() < 1e-12);
+        l.record(f64::NAN);
+        for _ in 0..LeadTime::CALLS - 1 {
+            l.record(0.1);
+        }
+        assert!(
+            (l.lead_s(0.2) - 0.5).abs() < 1e-12,
+            "0.4 s is still in the window"
+        );
+        l.record(0.1);
+        assert_eq!(l.lead_s(0.2), 0.2, "0.4 s has left the window");
+        l.record(1e9);
+        assert_eq!(l.lead_s(0.2), 60.0);
     }
 }
