@@ -160,7 +160,14 @@ fn incidents_flow_through_all_five_stages() {
             &plan.fallen[..plan.n_fallen as usize],
             &inc.fallen[..inc.n_fallen as usize]
         );
-        assert!(plan.t_end_step >= plan.t0_step && plan.t0_step >= inc.t0_step);
+        assert!(plan.t_end_step >= plan.t0_step);
+        // A plan starts where the fleet will be once it is out, after the detection.
+        assert!(
+            plan.t0_step > inc.t0_step,
+            "incident {id}: the plan starts at step {}, not after the detection at step {}",
+            plan.t0_step,
+            inc.t0_step
+        );
         assert!(plan.detected_ns == inc.detected_ns && plan.stamp_ns >= inc.detected_ns);
         // The planner says collision-free and valid (every mover parked by t_end) …
         assert_eq!(plan.collision_free, 1, "incident {id}: plan not collision-free");
