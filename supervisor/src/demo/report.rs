@@ -8,7 +8,7 @@
 //! `first_plan_t0_s`, `showguard_hits_before_first_plan`,
 //! `do_nothing_hits_before_first_plan`, `hits` (`t_s`, `failed`, `hit`, `planned_from_s`),
 //! `incidents`,
-//! `plans`, `recoveries`, `moved_drones`, `evacuated`, `detoured`, `plans_collision_free`,
+//! `plans`, `plans_late`, `recoveries`, `moved_drones`, `evacuated`, `detoured`, `plans_collision_free`,
 //! `plans_valid`, `unplaced`, `t_end_s`, `latency_ms` (`onset_to_detect`,
 //! `detect_to_rollouts`, `detect_to_occupancy`, `detect_to_plan`, `detect_to_recovery`,
 //! `detect_to_plan_p50`, `detect_to_plan_max`), `formation` (`slots`, `missing_before`,
@@ -158,6 +158,9 @@ pub struct Summary {
     pub incidents: usize,
     /// Formation plans.
     pub plans: usize,
+    /// Formation plans that arrived when the fleet (its newest snapshot) was already past
+    /// their first step: their drones jumped onto them.
+    pub plans_late: usize,
     /// Recovery plans.
     pub recoveries: usize,
     /// Drones that received a formation plan.
@@ -402,6 +405,15 @@ pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
         do_nothing: dn,
         incidents: rec.incidents.len(),
         plans: rec.plans.len(),
+        plans_late: rec
+            .plans
+            .iter()
+            .filter(|p| {
+                // The fleet's step when the plan came: its newest snapshot by then.
+                let at = rec.frames.partition_point(|f| f.recv_ns <= p.recv_ns);
+                at > 0 && rec.frames[at - 1].step > p.header.t0_step
+            })
+            .count(),
         recoveries: rec.recoveries.len(),
         moved_drones: moved.len(),
         evacuated,
@@ -1017,12 +1029,13 @@ pub fn html(s: &Summary, out: &Path) -> Result<String> {
         cell("do_nothing.cascades")
     ));
     h.push_str(&format!(
-        "<p>First detection to first plan: {} ms (all plans: p50 {} ms, max {} ms). {} incidents, {} plans, {} recovery plans; {} drones moved. Slots missing at t_end: {}, when the recovery starts: {}, after recovery: {} (refilled {}). Complete: {}.</p>\n",
+        "<p>First detection to first plan: {} ms (all plans: p50 {} ms, max {} ms). {} incidents, {} plans ({} out after the fleet had passed their start), {} recovery plans; {} drones moved. Slots missing at t_end: {}, when the recovery starts: {}, after recovery: {} (refilled {}). Complete: {}.</p>\n",
         cell("latency_ms.detect_to_plan"),
         cell("latency_ms.detect_to_plan_p50"),
         cell("latency_ms.detect_to_plan_max"),
         cell("incidents"),
         cell("plans"),
+        cell("plans_late"),
         cell("recoveries"),
         cell("moved_drones"),
         cell("formation.missing_at_t_end"),
@@ -1098,8 +1111,14 @@ pub fn table(s: &Summary, out: &Path) -> String {
         s.showguard.cascades, s.do_nothing.cascades
     ));
     t.push_str(&format!(
-        "  incidents {}, plans {} (collision-free {}, valid {}), recoveries {}, moved drones {}\n",
-        s.incidents, s.plans, s.plans_collision_free, s.plans_valid, s.recoveries, s.moved_drones
+        "  incidents {}, plans {} (collision-free {}, valid {}, out after their start {}), recoveries {}, moved drones {}\n",
+        s.incidents,
+        s.plans,
+        s.plans_collision_free,
+        s.plans_valid,
+        s.plans_late,
+        s.recoveries,
+        s.moved_drones
     ));
     t.push_str(&format!(
         "  detect → rollouts {} ms, → occupancy {} ms, → plan {} ms (p50 {} / max {} ms); onset → detect {} ms\n",
