@@ -145,32 +145,42 @@ impl Occupancy {
         self.pr.drain(..cut);
     }
 
-    /// Combines independent occupancies: `Pr = 1 − Π (1 − Pr_v)`, accumulated in log space.
+    /// Combines independent occupancies: `Pr = 1 − Π (1 − Pr_v)`.
+    ///
+    /// The sorted runs are merged pairwise (a tree of merges, about `log2 V` passes over
+    /// the tiles for `V` parts), each common tile as `1 − (1 − a)(1 − b)`, straight from the
+    /// parts (no copy of them first). A certain tile stays certain (`1 − 0·x = 1`), and the
+    /// probabilities a fusion stores (`C/N` of at most 65 535 rollouts) lose nothing worth
+    /// a log-space sum.
     pub fn combine<'a>(parts: impl IntoIterator<Item = &'a Occupancy>) -> Occupancy {
-        // Per tile: Σ ln(1 − Pr_v); −∞ once some Pr_v = 1. Sorted runs merged pairwise.
-        let mut runs: Vec<Vec<(TileKey, f64)>> = parts
+        let parts: Vec<&[(TileKey, f64)]> = parts
             .into_iter()
-            .map(|o| o.pr.iter().map(|&(t, p)| (t, (-p).ln_1p())).collect())
+            .map(|o| o.pr.as_slice())
+            .filter(|p| !p.is_empty())
+            .collect();
+        // First level: from the parts themselves.
+        let mut runs: Vec<Vec<(TileKey, f64)>> = parts
+            .chunks(2)
+            .map(|pair| match pair {
+                [a, b] => merge_pr(a, b),
+                [a] => a.to_vec(),
+                _ => Vec::new(),
+            })
             .collect();
         while runs.len() > 1 {
             let mut next = Vec::with_capacity(runs.len().div_ceil(2));
             let mut it = runs.into_iter();
             while let Some(a) = it.next() {
                 match it.next() {
-                    Some(b) => next.push(merge_log_safe(&a, &b)),
+                    Some(b) => next.push(merge_pr(&a, &b)),
                     None => next.push(a),
                 }
             }
             runs = next;
         }
-        let pr = runs
-            .pop()
-            .unwrap_or_default()
-            .into_iter()
-            .map(|(t, ls)| (t, -ls.exp_m1()))
-            .filter(|&(_, p)| p > 0.0)
-            .collect();
-        Occupancy { pr }
+        Occupancy {
+            pr: runs.pop().unwrap_or_default(),
+        }
     }
 
     /// `ln Psafe(tiles) = Σ ln(1 − Pr(tile))`; tiles are counted as often as given.
@@ -202,8 +212,10 @@ impl Occupancy {
     }
 }
 
-/// Merges two key-sorted runs of `(tile, ln(1 − Pr))`, adding the logs of common tiles.
-fn merge_log_safe(a: &[(TileKey, f64)], b: &[(TileKey, f64)]) -> Vec<(TileKey, f64)> {
+/// Merges two key-sorted runs of `(tile, Pr)` of independent drones: `1 − (1 − a)(1 − b)`
+/// on common tiles, as `a + b (1 − a)` (positive when `a` is, however small) and exactly 1
+/// when either is certain.
+fn merge_pr(a: &[(TileKey, f64)], b: &[(TileKey, f64)]) -> Vec<(TileKey, f64)> {
     let mut out = Vec::with_capacity(a.len() + b.len());
     let (mut i, mut j) = (0, 0);
     while i < a.len() && j < b.len() {
@@ -217,7 +229,13 @@ fn merge_log_safe(a: &[(TileKey, f64)], b: &[(TileKey, f64)]) -> Vec<(TileKey, f
                 j += 1;
             }
             std::cmp::Ordering::Equal => {
-                out.push((a[i].0, a[i].1 + b[j].1));
+                let (p, q) = (a[i].1, b[j].1);
+                let pr = if p >= 1.0 || q >= 1.0 {
+                    1.0
+                } else {
+                    (p + q * (1.0 - p)).min(1.0)
+                };
+                out.push((a[i].0, pr));
                 i += 1;
                 j += 1;
             }
@@ -477,6 +495,27 @@ mod tests {
         assert_eq!(o.psafe([TileKey(7), TileKey(8)]), 0.0);
         let c = Occupancy::combine([&o, &Occupancy::new()]);
         assert_eq!(c.get(TileKey(7)), 1.0);
+    }
+
+    /// Combining keeps a tiny probability positive and a certain tile exactly certain.
+    #[test]
+    fn combine_keeps_tiny_probabilities_and_certainty() {
+        let of = |tiles: &[(u64, f64)]| {
+            let mut o = Occupancy::new();
+            for &(t, p) in tiles {
+                o.set(TileKey(t), p).unwrap();
+            }
+            o
+        };
+        let a = of(&[(1, 1e-300), (2, 1.0), (3, 0.3)]);
+        let b = of(&[(1, 1e-300), (2, 0.7), (3, 1.0), (4, 0.25)]);
+        let c = Occupancy::combine([&a, &b, &Occupancy::new()]);
+        assert!(c.get(TileKey(1)) > 0.0);
+        assert_eq!(c.get(TileKey(2)), 1.0);
+        assert_eq!(c.get(TileKey(3)), 1.0);
+        assert_eq!(c.get(TileKey(4)), 0.25);
+        assert_eq!(c.len(), 4);
+        assert!(Occupancy::combine([]).is_empty());
     }
 
     #[test]

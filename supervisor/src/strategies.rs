@@ -413,8 +413,7 @@ impl Strategy for PipelineStrategy {
         for occ in self.occupancy.values_mut() {
             occ.retain_from_step(grid, t0);
         }
-        let parts = self.occupancy.iter().map(|(d, o)| (*d, o.clone())).collect();
-        let fusion = fuse_parts(grid, t0, parts, &self.params.fusion);
+        let fusion = fuse_parts(grid, t0, self.occupancy.values(), &self.params.fusion);
         let fused = started.elapsed();
         // A drone already commanded away is no longer flying its show: plan around the
         // formation as commanded.

@@ -227,7 +227,8 @@ pub struct Fusion {
     pub t0: u32,
     /// Last step with `Pr > 0` (`t0` when nothing is at risk).
     pub t_end: u32,
-    /// Each fallen drone's occupancy `Pr_v` (its fall zone is where it is positive).
+    /// Each fallen drone's occupancy `Pr_v` (its fall zone is where it is positive); empty
+    /// from [`fuse_parts`], whose caller keeps them.
     pub per_drone: Vec<(u32, Occupancy)>,
     /// Combined occupancy.
     pub combined: Occupancy,
@@ -791,10 +792,17 @@ pub fn fuse_with(
 }
 
 /// The fusion of fallen drones whose occupancies `Pr_v` ([`fall_occupancy`]) are already
-/// known — a caller that keeps them across incidents (the closed-loop strategies) only
-/// computes the new drones'. Same zones and parking space as [`fuse`].
-pub fn fuse_parts(grid: &Grid, t0: u32, per_drone: Vec<(u32, Occupancy)>, params: &FusionParams) -> Fusion {
-    let combined = Occupancy::combine(per_drone.iter().map(|(_, o)| o));
+/// known — a caller that keeps them across incidents (the fusion stage, the closed-loop
+/// strategies) only computes the new drones'. Same zones and parking space as [`fuse`];
+/// [`Fusion::per_drone`] stays empty (the caller has them, and copying every drone's tiles
+/// at every call would cost as much as combining them).
+pub fn fuse_parts<'a>(
+    grid: &Grid,
+    t0: u32,
+    per_drone: impl IntoIterator<Item = &'a Occupancy>,
+    params: &FusionParams,
+) -> Fusion {
+    let combined = Occupancy::combine(per_drone);
     let hit_zone = combined.zone_above(params.hit_threshold);
     let t_end = combined.last_step(grid).unwrap_or(t0).max(t0);
     let (k_lo, k_hi) = parking_band(grid, params);
@@ -802,7 +810,7 @@ pub fn fuse_parts(grid: &Grid, t0: u32, per_drone: Vec<(u32, Occupancy)>, params
     Fusion {
         t0,
         t_end,
-        per_drone,
+        per_drone: Vec::new(),
         combined,
         hit_zone,
         parking: ParkingSpace::new(k_lo, k_hi, blocked),

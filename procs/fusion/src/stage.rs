@@ -70,7 +70,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     let t0 = h.t0_step;
                     // Pr_v of each drone once per prediction (drone, start step); the
                     // tiles before t0 are history and dropped.
-                    let mut parts = Vec::with_capacity(nf);
+                    let mut keys = Vec::with_capacity(nf);
                     for f in 0..nf {
                         let key = (h.fallen[f], h.start_steps[f]);
                         let occ = match known.entry(key) {
@@ -96,9 +96,9 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             }
                         };
                         occ.retain_from_step(&grid, t0);
-                        parts.push((key.0, occ.clone()));
+                        keys.push(key);
                     }
-                    let fusion = fuse_parts(&grid, t0, parts, &params);
+                    let fusion = fuse_parts(&grid, t0, keys.iter().filter_map(|k| known.get(k)), &params);
                     let n_tiles = fusion.combined.len();
                     let blocked = fusion.parking.blocked();
                     let (k_lo, k_hi) = fusion.parking.band();
