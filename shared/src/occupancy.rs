@@ -159,12 +159,16 @@ impl Occupancy {
             .filter(|p| !p.is_empty())
             .collect();
         // First level: from the parts themselves.
+        let merged = |a: &[(TileKey, f64)], b: &[(TileKey, f64)]| {
+            let mut out = Vec::new();
+            merge_pr(a, b, &mut out);
+            out
+        };
         let mut runs: Vec<Vec<(TileKey, f64)>> = parts
             .chunks(2)
             .map(|pair| match pair {
-                [a, b] => merge_pr(a, b),
-                [a] => a.to_vec(),
-                _ => Vec::new(),
+                [a, b] => merged(a, b),
+                _ => pair[0].to_vec(),
             })
             .collect();
         while runs.len() > 1 {
@@ -172,7 +176,7 @@ impl Occupancy {
             let mut it = runs.into_iter();
             while let Some(a) = it.next() {
                 match it.next() {
-                    Some(b) => next.push(merge_pr(&a, &b)),
+                    Some(b) => next.push(merged(&a, &b)),
                     None => next.push(a),
                 }
             }
@@ -212,11 +216,13 @@ impl Occupancy {
     }
 }
 
-/// Merges two key-sorted runs of `(tile, Pr)` of independent drones: `1 − (1 − a)(1 − b)`
-/// on common tiles, as `a + b (1 − a)` (positive when `a` is, however small) and exactly 1
-/// when either is certain.
-fn merge_pr(a: &[(TileKey, f64)], b: &[(TileKey, f64)]) -> Vec<(TileKey, f64)> {
-    let mut out = Vec::with_capacity(a.len() + b.len());
+/// Merges two key-sorted runs of `(key, Pr)` of independent drones into `out` (cleared
+/// first): `1 − (1 − a)(1 − b)` on common keys, as `a + b (1 − a)` (positive when `a` is,
+/// however small) and exactly 1 when either is certain. Keys are tiles, or the cells of
+/// one step.
+pub fn merge_pr<K: Ord + Copy>(a: &[(K, f64)], b: &[(K, f64)], out: &mut Vec<(K, f64)>) {
+    out.clear();
+    out.reserve(a.len() + b.len());
     let (mut i, mut j) = (0, 0);
     while i < a.len() && j < b.len() {
         match a[i].0.cmp(&b[j].0) {
@@ -243,7 +249,6 @@ fn merge_pr(a: &[(TileKey, f64)], b: &[(TileKey, f64)]) -> Vec<(TileKey, f64)> {
     }
     out.extend_from_slice(&a[i..]);
     out.extend_from_slice(&b[j..]);
-    out
 }
 
 /// Sorts and deduplicates, skipping the sort when already strictly increasing.

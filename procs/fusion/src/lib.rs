@@ -33,7 +33,7 @@ use nalgebra::Point3;
 use showguard_shared::Trajectory;
 use showguard_shared::footprint::{Body, capsule_cells};
 use showguard_shared::grid::{CellKey, Grid, TileKey};
-use showguard_shared::occupancy::{Occupancy, Space, Zone};
+use showguard_shared::occupancy::{Occupancy, Space, Zone, merge_pr};
 
 pub mod stage;
 
@@ -601,31 +601,6 @@ fn drone_counts(
 /// sweeps one segment per step) are sorted and counted; rollouts at rest are swept once.
 pub fn fall_occupancy(grid: &Grid, body: &Body, r: &DroneRollouts<'_>) -> Result<Occupancy, FusionError> {
     Ok(drone_counts(grid, body, r, None, r.start_step)?.occupancy(grid))
-}
-
-/// Merges two cell-sorted runs of `(cell, Pr)`: `1 − (1 − a)(1 − b)` on common cells.
-fn merge_pr(a: &[(u32, f64)], b: &[(u32, f64)], out: &mut Vec<(u32, f64)>) {
-    out.clear();
-    let (mut i, mut j) = (0, 0);
-    while i < a.len() && j < b.len() {
-        match a[i].0.cmp(&b[j].0) {
-            std::cmp::Ordering::Less => {
-                out.push(a[i]);
-                i += 1;
-            }
-            std::cmp::Ordering::Greater => {
-                out.push(b[j]);
-                j += 1;
-            }
-            std::cmp::Ordering::Equal => {
-                out.push((a[i].0, 1.0 - (1.0 - a[i].1) * (1.0 - b[j].1)));
-                i += 1;
-                j += 1;
-            }
-        }
-    }
-    out.extend_from_slice(&a[i..]);
-    out.extend_from_slice(&b[j..]);
 }
 
 /// The combined occupancy of steps `steps`, in key order, and the cells of its tiles above

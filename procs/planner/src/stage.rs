@@ -36,18 +36,26 @@ use showguard_shared::showfile::pipeline_show;
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
-/// The step a plan made now starts at: where the fleet, which was at `t0_step` when the
-/// incident was detected (`detected_ns`, on the monotonic clock every stage of the base
-/// station shares; 0 when unknown: detected now), will be `lead_s` wall-clock seconds
-/// after `now_ns`, flying `speed` × real time in steps of `dt` seconds.
-pub fn start_step(t0_step: u32, detected_ns: u64, now_ns: u64, dt: f64, speed: f64, lead_s: f64) -> u32 {
-    let since_s = if detected_ns == 0 {
-        0.0
-    } else {
-        now_ns.saturating_sub(detected_ns) as f64 * 1e-9
-    };
+/// When the fleet was at an incident's `t0_step`: its detection time `detected_ns` (on the
+/// monotonic clock every stage of the base station shares), or `now_ns` when the incident
+/// does not carry one (0).
+pub fn at_t0_ns(detected_ns: u64, now_ns: u64) -> u64 {
+    if detected_ns == 0 { now_ns } else { detected_ns }
+}
+
+/// The step a plan made now starts at: where the fleet, which was at `t0_step` at
+/// `at_t0_ns` ([`at_t0_ns`]), will be `lead_s` wall-clock seconds after `now_ns`, flying
+/// `speed` × real time in steps of `dt` seconds.
+pub fn start_step(t0_step: u32, at_t0_ns: u64, now_ns: u64, dt: f64, speed: f64, lead_s: f64) -> u32 {
+    let since_s = now_ns.saturating_sub(at_t0_ns) as f64 * 1e-9;
     let steps = ((since_s + lead_s.max(0.0)) * speed.max(0.0) / dt.max(1e-9)).ceil();
     t0_step.saturating_add(steps.clamp(0.0, f64::from(u32::MAX)) as u32)
+}
+
+/// When the fleet, at `t0_step` at `at_t0_ns`, reaches `step` (ns on the same clock; the
+/// inverse of [`start_step`]).
+pub fn reach_ns(t0_step: u32, at_t0_ns: u64, step: u32, dt: f64, speed: f64) -> f64 {
+    at_t0_ns as f64 + f64::from(step.saturating_sub(t0_step)) * dt / speed.max(1e-9) * 1e9
 }
 
 /// The head start of the next plan: the configured minimum, or 1.25 × the slowest of the
@@ -178,8 +186,9 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             .map_err(|m| rt.fail(format!("incident {}: {m}", h.incident_id)))?;
                         // Start where the fleet will be once the plan is out.
                         let lead_s = lead.lead_s(pc.lead_s);
-                        let start = start_step(h.t0_step, h.detected_ns, received_ns, dt, speed, lead_s)
-                            .max(fusion.t0);
+                        let origin_ns = at_t0_ns(h.detected_ns, received_ns);
+                        let start =
+                            start_step(h.t0_step, origin_ns, received_ns, dt, speed, lead_s).max(fusion.t0);
                         fusion.t0 = start;
                         fusion.t_end = fusion.t_end.max(start);
                         let nf = (h.n_fallen as usize).min(MAX_FALLEN);
@@ -259,15 +268,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         rt.count_out(out.stamp_ns.saturating_sub(h.stamp_ns));
                         lead.record(received.elapsed().as_secs_f64());
                         // How long before the fleet reaches the plan's start it was out.
-                        // (`start_step` counts from the detection, or from now when unknown.)
-                        let origin_ns = if h.detected_ns == 0 {
-                            received_ns
-                        } else {
-                            h.detected_ns
-                        };
-                        let reach_ns =
-                            origin_ns as f64 + f64::from(start - h.t0_step) * dt / speed.max(1e-9) * 1e9;
-                        let ahead_ms = (reach_ns - out.stamp_ns as f64) * 1e-6;
+                        let reach = reach_ns(h.t0_step, origin_ns, start, dt, speed);
+                        let ahead_ms = (reach - out.stamp_ns as f64) * 1e-6;
                         if ahead_ms < 0.0 {
                             tracing::warn!(
                                 incident = h.incident_id,
@@ -338,7 +340,8 @@ mod tests {
     }
 
     /// A plan starts where the fleet will be after the time since the detection and the
-    /// head start, at the fleet's speed; an unknown detection time counts from now.
+    /// head start, at the fleet's speed; an unknown detection time counts from now; the
+    /// fleet reaches that step when the step count says.
     #[test]
     fn a_plan_starts_where_the_fleet_will_be_when_it_is_out() {
         let s = 1_000_000_000u64;
@@ -346,10 +349,16 @@ mod tests {
         assert_eq!(start_step(100, 10 * s, 10 * s + 350_000_000, 0.1, 1.0, 0.2), 106);
         // Twice real time: twice the steps.
         assert_eq!(start_step(100, 10 * s, 10 * s + 350_000_000, 0.1, 2.0, 0.2), 111);
-        // Unknown detection time: the head start alone.
-        assert_eq!(start_step(100, 0, 10 * s, 0.1, 1.0, 0.2), 102);
+        // Unknown detection time: from now, the head start alone.
+        assert_eq!(at_t0_ns(0, 10 * s), 10 * s);
+        assert_eq!(at_t0_ns(7 * s, 10 * s), 7 * s);
+        assert_eq!(start_step(100, at_t0_ns(0, 10 * s), 10 * s, 0.1, 1.0, 0.2), 102);
         // A clock that went backwards counts as no time.
         assert_eq!(start_step(100, 10 * s, 9 * s, 0.1, 1.0, 0.0), 100);
+        // The fleet reaches the start step when the step count says.
+        let at = reach_ns(100, 10 * s, 106, 0.1, 1.0);
+        assert!((at - (10.6e9)).abs() < 1.0, "{at}");
+        assert!((reach_ns(100, 10 * s, 111, 0.1, 2.0) - 10.55e9).abs() < 1.0);
     }
 
     /// The head start follows the slowest of the recent calls, never below the minimum,
