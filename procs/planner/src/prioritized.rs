@@ -147,7 +147,7 @@ fn refixed(
     let mut fixed = base.empty_like();
     for p in accepted {
         fixed.reserve(p.drone, &p.trajectory, t0, park_by);
-        fixed.park(p.drone, p.goal);
+        fixed.park(p.goal);
     }
     for &u in unplaced {
         if let Some(du) = show.drone(u) {
@@ -284,12 +284,12 @@ impl RrtDagPlanner {
             .map(|d| (d.id, &d.trajectory))
             .collect();
         base.reserve_many(&stays, fusion.t0, hold_until, self.threads);
-        for &(id, traj) in &stays {
+        for &(_, traj) in &stays {
             // A drone that hovers from the deadline on (parked by an earlier plan, or a
             // show drone holding still) gets the parking spacing like the new parkers: a
             // drone parked just outside its tiles would be a contact away from it.
             if let Some(at) = hovers(traj, park_by, hold_until) {
-                base.park(id, at);
+                base.park(at);
             }
         }
         base.seal_on(self.threads);
@@ -610,7 +610,7 @@ impl RrtDagPlanner {
 /// fixed plans; a rest spot outside the parking space (a fallback) is logged.
 fn accept(p: DronePath, fixed: &mut Reservations, accepted: &mut Vec<DronePath>, t0: u32, park_by: u32) {
     fixed.reserve(p.drone, &p.trajectory, t0, park_by);
-    fixed.park(p.drone, p.goal);
+    fixed.park(p.goal);
     fixed.seal();
     if !p.in_parking {
         tracing::warn!(

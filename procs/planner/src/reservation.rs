@@ -212,7 +212,7 @@ impl Reservations {
 
     /// Records that a drone parks at `p` (for [`Reservations::spacing_ok`]; the spacing
     /// holds from every parked drone, whoever it is, so only the spot is kept).
-    pub fn park(&mut self, _owner: DroneId, p: Point3<f64>) {
+    pub fn park(&mut self, p: Point3<f64>) {
         let key = Self::key(self.bucket_of(&p));
         self.parked_at.entry(key).or_default().push(p);
         self.parked += 1;
@@ -607,8 +607,8 @@ mod tests {
             spacing in proptest::prop_oneof![0.1f64..3.0, 3.0f64..14.0, -1.0f64..0.0],
         ) {
             let mut r = Reservations::for_plans(&grid(), &Body::default());
-            for (i, &(x, y, z)) in spots.iter().enumerate() {
-                r.park(DroneId(i as u32), Point3::new(x, y, z));
+            for &(x, y, z) in &spots {
+                r.park(Point3::new(x, y, z));
             }
             for &(x, y, z) in &queries {
                 let p = Point3::new(x, y, z);
@@ -777,7 +777,7 @@ mod tests {
         let mut r = Reservations::new(&g, &Body::default());
         let t = line(Point3::new(0.0, 0.0, 10.0), Point3::new(1.0, 0.0, 10.0), 5);
         r.reserve(DroneId(1), &t, 0, 5);
-        r.park(DroneId(1), Point3::new(1.0, 0.0, 10.0));
+        r.park(Point3::new(1.0, 0.0, 10.0));
         r.seal();
         assert!(r.trajectory_conflicts(DroneId(1), &t, 0).is_none());
         assert_eq!(r.trajectory_conflicts(DroneId(2), &t, 0), Some((0, DroneId(1))));
