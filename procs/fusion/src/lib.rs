@@ -227,9 +227,6 @@ pub struct Fusion {
     pub t0: u32,
     /// Last step with `Pr > 0` (`t0` when nothing is at risk).
     pub t_end: u32,
-    /// Each fallen drone's occupancy `Pr_v` (its fall zone is where it is positive); empty
-    /// from [`fuse_parts`], whose caller keeps them.
-    pub per_drone: Vec<(u32, Occupancy)>,
     /// Combined occupancy.
     pub combined: Occupancy,
     /// Tiles above the hit threshold.
@@ -341,7 +338,6 @@ pub struct AssignedPath<'a> {
 /// before (at rest on the ground, typically most of the horizon) shares that step's run.
 #[derive(Debug, Clone)]
 struct DroneCounts {
-    drone: u32,
     n: u32,
     first_step: u32,
     /// Per step: the range of `cells`.
@@ -463,7 +459,6 @@ fn drone_counts(
         // Every rollout outside the stage and nothing certain: no tile at all.
         (0, None) => {
             return Ok(DroneCounts {
-                drone: r.drone,
                 n,
                 first_step,
                 ranges: Vec::new(),
@@ -475,7 +470,6 @@ fn drone_counts(
     };
     let rad = body.radius;
     let mut out = DroneCounts {
-        drone: r.drone,
         n,
         first_step,
         ranges: Vec::with_capacity((last_step - first_step + 1) as usize),
@@ -732,23 +726,15 @@ pub fn fuse_with(
         .unwrap_or(t0);
     let mid = first + (end - first) / 2;
     let th = params.hit_threshold;
-    // Per-drone occupancies and the combined one, in two halves side by side.
-    type Half = (Vec<(u32, Occupancy)>, (Vec<(TileKey, f64)>, Vec<u32>));
-    let (ha, hb): (Half, Half) = crossbeam::thread::scope(|s| {
-        let (da, db) = drones.split_at(drones.len().div_ceil(2));
-        let hb = s.spawn(|_| {
-            let per: Vec<(u32, Occupancy)> = db.iter().map(|d| (d.drone, d.occupancy(grid))).collect();
-            (per, combine_steps(grid, &drones, mid..end, th, t0.max(mid)))
-        });
-        let per: Vec<(u32, Occupancy)> = da.iter().map(|d| (d.drone, d.occupancy(grid))).collect();
+    // The combined occupancy, in two halves of the steps side by side.
+    type Half = (Vec<(TileKey, f64)>, Vec<u32>);
+    let ((mut combined, mut hit_cells), (comb_b, hit_b)): (Half, Half) = crossbeam::thread::scope(|s| {
+        let hb = s.spawn(|_| combine_steps(grid, &drones, mid..end, th, t0.max(mid)));
         let comb = combine_steps(grid, &drones, first..mid, th, t0);
-        ((per, comb), hb.join())
+        (comb, hb.join())
     })
     .map_err(|_| FusionError::Worker)
     .and_then(|(a, b)| Ok((a, b.map_err(|_| FusionError::Worker)?)))?;
-    let (mut per_drone, (mut combined, mut hit_cells)) = ha;
-    let (per_b, (comb_b, hit_b)) = hb;
-    per_drone.extend(per_b);
     combined.extend(comb_b);
     hit_cells.extend(hit_b);
     let combined = Occupancy::from_sorted(combined).map_err(|_| FusionError::Worker)?;
@@ -759,7 +745,6 @@ pub fn fuse_with(
     Ok(Fusion {
         t0,
         t_end,
-        per_drone,
         combined,
         hit_zone,
         parking: ParkingSpace::new(k_lo, k_hi, blocked),
@@ -768,9 +753,7 @@ pub fn fuse_with(
 
 /// The fusion of fallen drones whose occupancies `Pr_v` ([`fall_occupancy`]) are already
 /// known — a caller that keeps them across incidents (the fusion stage, the closed-loop
-/// strategies) only computes the new drones'. Same zones and parking space as [`fuse`];
-/// [`Fusion::per_drone`] stays empty (the caller has them, and copying every drone's tiles
-/// at every call would cost as much as combining them).
+/// strategies) only computes the new drones'. Same zones and parking space as [`fuse`].
 pub fn fuse_parts<'a>(
     grid: &Grid,
     t0: u32,
@@ -785,7 +768,6 @@ pub fn fuse_parts<'a>(
     Fusion {
         t0,
         t_end,
-        per_drone: Vec::new(),
         combined,
         hit_zone,
         parking: ParkingSpace::new(k_lo, k_hi, blocked),
@@ -877,8 +859,9 @@ mod tests {
                 .unwrap(),
             25,
         );
-        let pa = f.per_drone[0].1.get(tile);
-        let pb = f.per_drone[1].1.get(tile);
+        let body = Body::default();
+        let pa = fall_occupancy(&g, &body, &rs[0]).unwrap().get(tile);
+        let pb = fall_occupancy(&g, &body, &rs[1]).unwrap().get(tile);
         assert!((f.combined.get(tile) - (1.0 - (1.0 - pa) * (1.0 - pb))).abs() < 1e-12);
         let under = g
             .cell_key(g.cell_of(&Point3::new(0.0, 0.0, 25.0)).unwrap())
@@ -1009,8 +992,7 @@ mod tests {
             showguard_shared::footprint::Footprint::of_trajectory(&g, &body, &show.window(45, 51).unwrap())
                 .unwrap();
         for &t in fp.tiles().iter().filter(|&&t| g.split_tile_key(t).1 <= 50) {
-            assert_eq!(with.per_drone[0].1.get(t), 1.0, "{:?}", g.tile(t));
-            assert_eq!(with.combined.get(t), 1.0);
+            assert_eq!(with.combined.get(t), 1.0, "{:?}", g.tile(t));
         }
         assert_eq!(with.combined.get(g.tile_key_of(early, 45)), 1.0);
         assert_eq!(with.combined.get(g.tile_key_of(early, 46)), 0.0);
@@ -1049,7 +1031,6 @@ mod tests {
         let fusion = Fusion {
             t0: 10,
             t_end: 10,
-            per_drone: Vec::new(),
             hit_zone: combined.zone_above(0.0),
             combined,
             parking: ParkingSpace::new(k_lo, k_hi, blocked),

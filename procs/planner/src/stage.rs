@@ -114,7 +114,6 @@ pub fn fusion_of(h: &OccupancyHeader, items: &[OccupancyItem]) -> Result<Fusion,
     Ok(Fusion {
         t0: h.t0_step,
         t_end: h.t_end_step,
-        per_drone: Vec::new(),
         combined,
         hit_zone,
         parking: ParkingSpace::new(h.band_k_lo, h.band_k_hi, blocked),
