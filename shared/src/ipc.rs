@@ -447,8 +447,9 @@ pub struct PlanHeader {
     pub n_unplaced: u32,
     /// Number of fallen drones.
     pub n_fallen: u32,
-    /// Padding.
-    pub _pad2: u32,
+    /// The incident's [`IncidentHeader::episode`] (the recovery stage forgets the parked
+    /// drones of another one).
+    pub episode: u32,
     /// The fallen drones.
     pub fallen: [u32; MAX_FALLEN],
     /// Monotonic publication time, ns.
@@ -478,7 +479,7 @@ impl Default for PlanHeader {
             _pad: 0,
             n_unplaced: 0,
             n_fallen: 0,
-            _pad2: 0,
+            episode: 0,
             fallen: [0; MAX_FALLEN],
             stamp_ns: 0,
             detected_ns: 0,

@@ -394,7 +394,7 @@ pub struct PipelineRow {
     pub fusion_p50_ms: f64,
     /// Occupancy → plan (hop + planner), p50 ms.
     pub planner_p50_ms: f64,
-    /// Plan → recovery plan (hop + recovery), p50 ms.
+    /// Fleet at the incident's `t_end` → recovery plan (hop + recovery), p50 ms.
     pub recovery_p50_ms: f64,
     /// Transport over the five hops (incident, rollouts, occupancy, plan, recovery plan),
     /// stage compute excluded: Σ (receipt − publication), p50 µs.
@@ -521,6 +521,8 @@ fn simulated_incident(
         t0_step: last.step,
         n_fallen: failed.len() as u32,
         window: cfg.pipeline.window_steps as u32,
+        // Each incident is a scenario of its own: the stages keep nothing of the last one.
+        episode: id as u32,
         ..IncidentHeader::default()
     };
     for (i, &f) in failed.iter().enumerate() {
@@ -761,6 +763,7 @@ pub fn run_pipeline(
         Bus, IncidentHeader, OccupancyHeader, OccupancyItem, PlanHeader, PlanPoint, RolloutHeader,
         RolloutPoint, WindowSample, monotonic_ns, topic,
     };
+    use showguard_shared::ipc::{DroneSample, FleetHeader, status};
     let mut rows = Vec::new();
     for &n in drones {
         let dir = std::env::temp_dir().join(format!("showguard-benchpipe-{}-{n}", std::process::id()));
@@ -782,8 +785,12 @@ pub fn run_pipeline(
         let occ = bus.subscriber::<OccupancyHeader, OccupancyItem>(topic::OCCUPANCY)?;
         let plans = bus.subscriber::<PlanHeader, PlanPoint>(topic::PLAN)?;
         let recs = bus.subscriber::<PlanHeader, PlanPoint>(topic::RECOVERY)?;
+        let fleet = bus.publisher::<FleetHeader, DroneSample>(topic::FLEET, cap.max_drones)?;
         let mut kids = Children(Vec::new());
+        let logs = dir.join("logs");
+        std::fs::create_dir_all(&logs)?;
         for stage in ["recovery", "planner", "fusion", "predictor"] {
+            let log = std::fs::File::create(logs.join(format!("{stage}.log")))?;
             kids.0.push(
                 Command::new(exe)
                     .args(["--config"])
@@ -793,12 +800,14 @@ pub fn run_pipeline(
                     .env("SHOWGUARD_RUNTIME_DIR", &dir)
                     .stdin(Stdio::null())
                     .stdout(Stdio::null())
-                    .stderr(Stdio::null())
+                    .stderr(log)
                     .spawn()
                     .context("spawning a stage")?,
             );
         }
         let show = std::sync::Arc::new(showguard_shared::showfile::pipeline_show(&cfg)?);
+        let planner = showguard_planner::prioritized::RrtDagPlanner::from_config(&cfg);
+        let min_steps = planner.min_actions(cfg.grid.dt) * planner.dag.action_steps.max(1);
         // Give the stages time to generate the show and connect.
         std::thread::sleep(Duration::from_secs(3));
         let (mut total, mut pred, mut fus, mut plan_t, mut rec, mut nf, mut hops) =
@@ -812,13 +821,66 @@ pub fn run_pipeline(
             h.detected_ns = monotonic_ns();
             h.stamp_ns = h.detected_ns;
             out.send(&h, &windows)?;
-            let deadline = Instant::now() + Duration::from_secs(30);
             let (mut r_ns, mut o_ns, mut p_ns, mut c_ns) = (None, None, None, None);
             let mut transit = None;
             let mut cum = [0u64; 4];
+            // The formation plan (event-driven wait: its receipt time is measured).
+            let deadline = Instant::now() + Duration::from_secs(30);
+            let mut t_end = None;
+            while p_ns.is_none() && Instant::now() < deadline {
+                plans.wait(deadline.saturating_duration_since(Instant::now()))?;
+                for (x, items) in plans.take_all()? {
+                    if x.incident_id == id {
+                        p_ns = Some(x.stamp_ns);
+                        cum[2] = x.transit_ns;
+                        // The recovery stage waits for t_end and for every mover at rest.
+                        let plans = showguard_shared::ipc::plans_of(&items);
+                        let parked = showguard_recovery::earliest_start(
+                            plans.iter().map(|(_, t)| t),
+                            x.t0_step,
+                            min_steps,
+                        );
+                        t_end = Some(x.t_end_step.max(parked));
+                    }
+                }
+            }
+            // The recovery stage plans once the fleet has reached the incident's t_end
+            // (and every mover is at rest): here the fleet gets there at once (a snapshot
+            // at that step: the fallen drones failed, everyone else where the show has
+            // them), so the recovery hop times the recovery's own work, not the fall.
+            let mut fleet_ns = None;
+            if let Some(step) = t_end {
+                let fallen = &h.fallen[..(h.n_fallen as usize).min(h.fallen.len())];
+                let samples: Vec<DroneSample> = show
+                    .drones()
+                    .iter()
+                    .map(|d| DroneSample {
+                        p: d.trajectory.at_clamped(step).coords.map(|x| x as f32).into(),
+                        status: if fallen.contains(&d.id.0) {
+                            status::FAILED
+                        } else {
+                            status::ACTIVE
+                        },
+                        hidden: u8::from(d.hidden),
+                        ..DroneSample::default()
+                    })
+                    .collect();
+                let stamp = monotonic_ns();
+                fleet.send(
+                    &FleetHeader {
+                        seq: id,
+                        step,
+                        drones: samples.len() as u32,
+                        stamp_ns: stamp,
+                    },
+                    &samples,
+                )?;
+                fleet_ns = Some(stamp);
+            }
             // Event-driven wait on the last hop (recovery → here), so its receipt time is
             // measured, not rounded up to a polling period.
-            while c_ns.is_none() && Instant::now() < deadline {
+            let deadline = Instant::now() + Duration::from_secs(30);
+            while fleet_ns.is_some() && c_ns.is_none() && Instant::now() < deadline {
                 recs.wait(deadline.saturating_duration_since(Instant::now()))?;
                 let now = monotonic_ns();
                 for (x, _) in recs.take_all()? {
@@ -841,21 +903,28 @@ pub fn run_pipeline(
                     cum[1] = x.transit_ns;
                 }
             }
-            for (x, _) in plans.take_all()? {
-                if x.incident_id == id {
-                    p_ns = Some(x.stamp_ns);
-                    cum[2] = x.transit_ns;
-                }
-            }
-            let (Some(r), Some(o), Some(p), Some(c), Some(t)) = (r_ns, o_ns, p_ns, c_ns, transit) else {
-                bail!("incident {id} got no complete answer within 30 s at {n} drones");
+            let (Some(r), Some(o), Some(p), Some(f), Some(c), Some(t)) =
+                (r_ns, o_ns, p_ns, fleet_ns, c_ns, transit)
+            else {
+                let got = [
+                    ("rollouts", r_ns.is_some()),
+                    ("occupancy", o_ns.is_some()),
+                    ("plan", p_ns.is_some()),
+                    ("recovery plan", c_ns.is_some()),
+                ];
+                let missing: Vec<&str> = got.iter().filter(|g| !g.1).map(|g| g.0).collect();
+                bail!(
+                    "incident {id} at {n} drones: no {} within 30 s (stage logs in {})",
+                    missing.join(", no "),
+                    dir.join("logs").display()
+                );
             };
             let ms = |a: u64, b: u64| b.saturating_sub(a) as f64 / 1e6;
             total.push(ms(h.detected_ns, p));
             pred.push(ms(h.stamp_ns, r));
             fus.push(ms(r, o));
             plan_t.push(ms(o, p));
-            rec.push(ms(p, c));
+            rec.push(ms(f, c));
             hops.push(t as f64 / 1e3);
             let ends = [cum[0], cum[1], cum[2], cum[3], t];
             for (i, w) in ends.iter().enumerate() {

@@ -246,6 +246,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             valid: u8::from(outcome.valid()),
                             n_unplaced: outcome.unplaced.len() as u32,
                             n_fallen: nf as u32,
+                            episode: h.episode,
                             fallen: h.fallen,
                             detected_ns: h.detected_ns,
                             transit_ns,

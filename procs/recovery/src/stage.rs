@@ -13,7 +13,8 @@
 //! (or twice the last planning time, if longer) after that snapshot, from the hidden drones' references (spares on their
 //! show trajectory, parked drones hovering where their plan ends), so a transit continues
 //! what the drone flies without a jump. Without fleet snapshots for 2 s the plan is made
-//! anyway, from `t_end`.
+//! anyway, from `t_end`. A plan or rollouts of another run of the show (`episode`)
+//! drop what the stage kept of the last one (parked drones, takeovers, rollouts).
 //!
 //! The plan goes out on `recovery` in the `plan` layout: per drone its transit and then
 //! the slot's samples; the LEDs come on where the plan joins the slot (see
@@ -167,6 +168,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut fleet = FleetView::default();
     let mut flying = Flying::default();
     let mut rollouts: BTreeMap<DroneId, Rollouts> = BTreeMap::new();
+    let (mut plan_episode, mut rollout_episode): (Option<u32>, Option<u32>) = (None, None);
     rt.run(
         &[plans_in.listener(), fleet_in.listener(), rollouts_in.listener()],
         Duration::from_millis(100),
@@ -191,6 +193,10 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             }
             if matches!(wake, Wake::Input(2) | Wake::Tick) {
                 for (h, items) in rollouts_in.take_all()? {
+                    if rollout_episode.is_some_and(|e| e != h.episode) {
+                        rollouts.clear();
+                    }
+                    rollout_episode = Some(h.episode);
                     let (nf, nr, ns) = (
                         (h.n_fallen as usize).min(MAX_FALLEN),
                         h.n_rollouts as usize,
@@ -221,6 +227,12 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             if let Some((first, h, items)) =
                 rt.take_newest(&plans_in, |h| (h.incident_id, h.first_incident_id))?
             {
+                // Another run of the show: the parked drones and takeovers of the last
+                // one are gone.
+                if plan_episode.is_some_and(|e| e != h.episode) {
+                    flying = Flying::default();
+                }
+                plan_episode = Some(h.episode);
                 let plans = plans_of(&items);
                 let min_steps = planner.min_actions(dt) * planner.dag.action_steps.max(1);
                 let parked_from = crate::earliest_start(plans.iter().map(|(_, t)| t), h.t0_step, min_steps);
@@ -329,6 +341,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 early: u8::from(early),
                 n_unplaced: plan.unfilled.len() as u32,
                 n_fallen: h.n_fallen,
+                episode: h.episode,
                 fallen: h.fallen,
                 detected_ns: h.detected_ns,
                 transit_ns,
