@@ -147,59 +147,44 @@ impl Occupancy {
 
     /// Combines independent occupancies: `Pr = 1 − Π (1 − Pr_v)`.
     ///
-    /// The sorted runs are merged pairwise (a tree of merges, about `log2 V` merges per
-    /// tile for `V` parts), each common tile as `1 − (1 − a)(1 − b)`, straight from the
+    /// The sorted runs are merged pairwise (a tree of merges, about `log2 V` passes over
+    /// the tiles for `V` parts), each common tile as `1 − (1 − a)(1 − b)`, straight from the
     /// parts (no copy of them first). A certain tile stays certain (`1 − 0·x = 1`), and the
     /// probabilities a fusion stores (`C/N` of at most 65 535 rollouts) lose nothing worth
-    /// a log-space sum. The keys are cut into ranges of a few thousand tiles of each part
-    /// and the tree merges one range at a time in small reused buffers, writing the result
-    /// once: the levels of the tree never hold the whole occupancy (the fusion of 50 fallen
-    /// drones is millions of tiles). Each tile's value is the one of the same tree over
-    /// the whole keys, whatever the cuts.
+    /// a log-space sum.
     pub fn combine<'a>(parts: impl IntoIterator<Item = &'a Occupancy>) -> Occupancy {
         let parts: Vec<&[(TileKey, f64)]> = parts
             .into_iter()
             .map(|o| o.pr.as_slice())
             .filter(|p| !p.is_empty())
             .collect();
-        match parts.len() {
-            0 => return Occupancy::new(),
-            1 => {
-                return Occupancy {
-                    pr: parts[0].to_vec(),
-                };
-            }
-            _ => {}
-        }
-        // Cuts: every part's key at a stride, so that a range holds at most that many
-        // tiles of any part.
-        const STRIDE: usize = 4096;
-        let mut cuts: Vec<TileKey> = parts
-            .iter()
-            .flat_map(|p| p.iter().step_by(STRIDE).skip(1).map(|t| t.0))
+        // First level: from the parts themselves.
+        let merged = |a: &[(TileKey, f64)], b: &[(TileKey, f64)]| {
+            let mut out = Vec::new();
+            merge_pr(a, b, &mut out);
+            out
+        };
+        let mut runs: Vec<Vec<(TileKey, f64)>> = parts
+            .chunks(2)
+            .map(|pair| match pair {
+                [a, b] => merged(a, b),
+                _ => pair[0].to_vec(),
+            })
             .collect();
-        cuts.sort_unstable();
-        cuts.dedup();
-        let total: usize = parts.iter().map(|p| p.len()).sum();
-        let mut out: Vec<(TileKey, f64)> = Vec::with_capacity(total);
-        let mut from = vec![0usize; parts.len()];
-        let mut levels: Vec<Vec<Vec<(TileKey, f64)>>> = Vec::new();
-        let ends = cuts.iter().map(Some).chain(std::iter::once(None));
-        for end in ends {
-            // Each part's tiles below the cut.
-            let pieces: Vec<&[(TileKey, f64)]> = parts
-                .iter()
-                .zip(from.iter_mut())
-                .map(|(p, f)| {
-                    let to = end.map_or(p.len(), |e| *f + p[*f..].partition_point(|t| t.0 < *e));
-                    let piece = &p[*f..to];
-                    *f = to;
-                    piece
-                })
-                .collect();
-            merge_tree(&pieces, &mut levels, &mut out);
+        while runs.len() > 1 {
+            let mut next = Vec::with_capacity(runs.len().div_ceil(2));
+            let mut it = runs.into_iter();
+            while let Some(a) = it.next() {
+                match it.next() {
+                    Some(b) => next.push(merged(&a, &b)),
+                    None => next.push(a),
+                }
+            }
+            runs = next;
         }
-        Occupancy { pr: out }
+        Occupancy {
+            pr: runs.pop().unwrap_or_default(),
+        }
     }
 
     /// `ln Psafe(tiles) = Σ ln(1 − Pr(tile))`; tiles are counted as often as given.
@@ -229,64 +214,6 @@ impl Occupancy {
     pub fn last_step(&self, grid: &Grid) -> Option<u32> {
         self.pr.last().map(|&(t, _)| grid.split_tile_key(t).1)
     }
-}
-
-/// Appends to `out` the merge of `parts` ([`merge_pr`]) as a tree: the parts in pairs,
-/// then the pairs' merges in pairs, and so on, always the same pairs whatever is empty
-/// (so a tile's value depends only on which parts hold it). `levels` are the reused
-/// buffers of the inner levels.
-fn merge_tree<K: Ord + Copy>(
-    parts: &[&[(K, f64)]],
-    levels: &mut Vec<Vec<Vec<(K, f64)>>>,
-    out: &mut Vec<(K, f64)>,
-) {
-    if parts.len() <= 1 {
-        out.extend_from_slice(parts.first().copied().unwrap_or_default());
-        return;
-    }
-    let mut width = parts.len();
-    let mut depth = 0;
-    // Level 0 from the parts themselves.
-    let mut level_len = width.div_ceil(2);
-    let mut scratch = std::mem::take(levels);
-    scratch.resize_with(scratch.len().max(1), Vec::new);
-    scratch[0].resize_with(level_len, Vec::new);
-    for (i, pair) in parts.chunks(2).enumerate() {
-        let buf = &mut scratch[0][i];
-        match pair {
-            [a, b] => merge_pr(a, b, buf),
-            _ => {
-                buf.clear();
-                buf.extend_from_slice(pair[0]);
-            }
-        }
-    }
-    width = level_len;
-    while width > 1 {
-        level_len = width.div_ceil(2);
-        if scratch.len() <= depth + 1 {
-            scratch.push(Vec::new());
-        }
-        let (lower, upper) = scratch.split_at_mut(depth + 1);
-        let src = &lower[depth];
-        let dst = &mut upper[0];
-        dst.resize_with(dst.len().max(level_len), Vec::new);
-        for i in 0..level_len {
-            let buf = &mut dst[i];
-            match (src.get(2 * i), src.get(2 * i + 1).filter(|_| 2 * i + 1 < width)) {
-                (Some(a), Some(b)) => merge_pr(a, b, buf),
-                (Some(a), None) => {
-                    buf.clear();
-                    buf.extend_from_slice(a);
-                }
-                _ => buf.clear(),
-            }
-        }
-        width = level_len;
-        depth += 1;
-    }
-    out.extend_from_slice(&scratch[depth][0]);
-    *levels = scratch;
 }
 
 /// Merges two key-sorted runs of `(key, Pr)` of independent drones into `out` (cleared
@@ -596,10 +523,10 @@ mod tests {
         assert!(Occupancy::combine([]).is_empty());
     }
 
-    /// Parts far larger than the merge's key ranges (and of very different sizes, some
-    /// empty): every tile as the formula over the parts holding it, the keys sorted.
+    /// Many large parts of very different sizes (one empty), overlapping: every tile as
+    /// the formula over the parts holding it, the keys sorted, certain tiles certain.
     #[test]
-    fn combine_of_large_parts_matches_the_formula_across_its_key_ranges() {
+    fn combine_of_large_parts_matches_the_formula() {
         use rand::{RngExt, SeedableRng};
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
         let parts: Vec<Occupancy> = [30_000usize, 0, 9_000, 1, 50_000, 4_097, 12_345]
