@@ -521,6 +521,41 @@ fn bench_recovery_compares_the_bottleneck_assigner_with_greedy() {
     );
 }
 
+/// The real stage processes answer every incident, and the recovery hop is the
+/// recovery's work once the bench's fleet is at `t_end`, not the 20 s the fall takes.
+#[test]
+fn bench_pipeline_answers_every_incident_and_times_the_recovery_not_the_fall() {
+    let o = showguard(&[
+        "bench",
+        "pipeline",
+        "--drones",
+        "200",
+        "--incidents",
+        "3",
+        "--fallen",
+        "5",
+        "--format",
+        "json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    let row = &v["pipeline"][0];
+    assert_eq!(row["drones"], 200, "{v}");
+    assert_eq!(row["incidents"], 3, "{v}");
+    for key in [
+        "total_p50_ms",
+        "total_p99_ms",
+        "predictor_p50_ms",
+        "fusion_p50_ms",
+        "planner_p50_ms",
+        "recovery_p50_ms",
+    ] {
+        assert!(row[key].as_f64().is_some_and(|x| x > 0.0), "{key}: {v}");
+    }
+    let recovery = row["recovery_p50_ms"].as_f64().unwrap();
+    assert!(recovery < 10_000.0, "the recovery waited for the fall: {v}");
+}
+
 #[test]
 fn bench_without_a_group_prints_one_combined_table_with_stable_keys() {
     let o = showguard(&["bench", "--only", "recovery", "--quick", "--format", "json"]);
