@@ -808,6 +808,36 @@ pub fn run_pipeline(
         let show = std::sync::Arc::new(showguard_shared::showfile::pipeline_show(&cfg)?);
         let planner = showguard_planner::prioritized::RrtDagPlanner::from_config(&cfg);
         let min_steps = planner.min_actions(cfg.grid.dt) * planner.dag.action_steps.max(1);
+        // A fleet snapshot at `step` of the incident `h`: its fallen drones failed, everyone
+        // else where the show has them; the publication time.
+        let snapshot = |h: &IncidentHeader, step: u32| -> Result<u64> {
+            let fallen = &h.fallen[..(h.n_fallen as usize).min(h.fallen.len())];
+            let samples: Vec<DroneSample> = show
+                .drones()
+                .iter()
+                .map(|d| DroneSample {
+                    p: d.trajectory.at_clamped(step).coords.map(|x| x as f32).into(),
+                    status: if fallen.contains(&d.id.0) {
+                        status::FAILED
+                    } else {
+                        status::ACTIVE
+                    },
+                    hidden: u8::from(d.hidden),
+                    ..DroneSample::default()
+                })
+                .collect();
+            let stamp = monotonic_ns();
+            fleet.send(
+                &FleetHeader {
+                    seq: h.incident_id,
+                    step,
+                    drones: samples.len() as u32,
+                    stamp_ns: stamp,
+                },
+                &samples,
+            )?;
+            Ok(stamp)
+        };
         // Give the stages time to generate the show and connect.
         std::thread::sleep(Duration::from_secs(3));
         let (mut total, mut pred, mut fus, mut plan_t, mut rec, mut nf, mut hops) =
@@ -818,6 +848,9 @@ pub fn run_pipeline(
                 continue;
             };
             let id = h.incident_id;
+            // The fleet as it is at the detection (the recovery stage must not plan this
+            // incident from the snapshot the last one ended with).
+            snapshot(&h, h.t0_step)?;
             h.detected_ns = monotonic_ns();
             h.stamp_ns = h.detected_ns;
             out.send(&h, &windows)?;
@@ -848,35 +881,10 @@ pub fn run_pipeline(
             // (and every mover is at rest): here the fleet gets there at once (a snapshot
             // at that step: the fallen drones failed, everyone else where the show has
             // them), so the recovery hop times the recovery's own work, not the fall.
-            let mut fleet_ns = None;
-            if let Some(step) = t_end {
-                let fallen = &h.fallen[..(h.n_fallen as usize).min(h.fallen.len())];
-                let samples: Vec<DroneSample> = show
-                    .drones()
-                    .iter()
-                    .map(|d| DroneSample {
-                        p: d.trajectory.at_clamped(step).coords.map(|x| x as f32).into(),
-                        status: if fallen.contains(&d.id.0) {
-                            status::FAILED
-                        } else {
-                            status::ACTIVE
-                        },
-                        hidden: u8::from(d.hidden),
-                        ..DroneSample::default()
-                    })
-                    .collect();
-                let stamp = monotonic_ns();
-                fleet.send(
-                    &FleetHeader {
-                        seq: id,
-                        step,
-                        drones: samples.len() as u32,
-                        stamp_ns: stamp,
-                    },
-                    &samples,
-                )?;
-                fleet_ns = Some(stamp);
-            }
+            let fleet_ns = match t_end {
+                Some(step) => Some(snapshot(&h, step)?),
+                None => None,
+            };
             // Event-driven wait on the last hop (recovery → here), so its receipt time is
             // measured, not rounded up to a polling period.
             let deadline = Instant::now() + Duration::from_secs(30);
