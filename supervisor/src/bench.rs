@@ -806,8 +806,8 @@ pub fn run_pipeline(
             );
         }
         let show = std::sync::Arc::new(showguard_shared::showfile::pipeline_show(&cfg)?);
-        let planner = showguard_planner::prioritized::RrtDagPlanner::from_config(&cfg);
-        let min_steps = planner.min_actions(cfg.grid.dt) * planner.dag.action_steps.max(1);
+        let min_steps =
+            showguard_planner::prioritized::RrtDagPlanner::from_config(&cfg).min_steps(cfg.grid.dt);
         // A fleet snapshot at `step` of the incident `h`: its fallen drones failed, everyone
         // else where the show has them; the publication time.
         let snapshot = |h: &IncidentHeader, step: u32| -> Result<u64> {

@@ -518,8 +518,7 @@ impl Strategy for PipelineStrategy {
         // never sooner than a mover needs to park), around the fallen drones still in the
         // air.
         // A call that moves nobody does not delay it.
-        let min_steps =
-            self.params.rrt.min_actions(incident.show.dt()) * self.params.rrt.dag.action_steps.max(1);
+        let min_steps = self.params.rrt.min_steps(incident.show.dt());
         let recover_at =
             showguard_recovery::earliest_start(plan.plans.iter().map(|p| &p.trajectory), t0, min_steps);
         tracing::debug!(

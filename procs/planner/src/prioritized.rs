@@ -201,9 +201,7 @@ impl RrtDagPlanner {
     /// The step by which every mover is parked: the incident's deadline, and at least
     /// [`min_actions`](Self::min_actions) actions after `t0`.
     fn park_by(&self, fusion: &Fusion, dt: f64) -> u32 {
-        fusion
-            .t_end
-            .max(fusion.t0 + self.min_actions(dt) * self.dag.action_steps.max(1))
+        fusion.t_end.max(fusion.t0 + self.min_steps(dt))
     }
 
     /// The fewest actions a plan may have: enough for a drone at the speed limit to brake
@@ -215,6 +213,12 @@ impl RrtDagPlanner {
         let speed = self.limits.max_speed_xy.hypot(self.limits.max_speed_z);
         let brake = speed / (0.9 * self.limits.max_accel.max(1e-6) * t);
         brake.ceil() as u32 + 2
+    }
+
+    /// [`min_actions`](Self::min_actions) in steps: how long a mover needs to brake and
+    /// park, the earliest a recovery may start after a plan's first step.
+    pub fn min_steps(&self, dt: f64) -> u32 {
+        self.min_actions(dt) * self.dag.action_steps.max(1)
     }
 
     /// Plans every mover of an incident; `seed` fixes the random DAGs.

@@ -234,7 +234,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 }
                 plan_episode = Some(h.episode);
                 let plans = plans_of(&items);
-                let min_steps = planner.min_actions(dt) * planner.dag.action_steps.max(1);
+                let min_steps = planner.min_steps(dt);
                 let parked_from = crate::earliest_start(plans.iter().map(|(_, t)| t), h.t0_step, min_steps);
                 for (d, t) in plans {
                     flying.parked.insert(DroneId(d), t);
