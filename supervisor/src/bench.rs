@@ -555,6 +555,12 @@ pub struct PlannerRow {
     pub plan_p50_ms: f64,
     /// Planning alone, p99 ms.
     pub plan_p99_ms: f64,
+    /// CPU time of fusion + planning (both cores together), p50 ms: steadier than the
+    /// wall clock on a shared host, and over `p50_ms` it tells how well the two cores are
+    /// used.
+    pub cpu_p50_ms: f64,
+    /// CPU time of fusion + planning, p99 ms.
+    pub cpu_p99_ms: f64,
     /// Share of plans that are valid (collision-free, every mover parked).
     pub valid_rate: f64,
     /// Share of plans that are collision-free (the shared formation check).
@@ -576,11 +582,11 @@ impl PlannerReport {
     /// A readable table.
     pub fn table(&self) -> String {
         let mut s = String::from(
-            "planner        drones  incidents  movers  evacuees  p50 ms  p99 ms  plan p50 ms  plan p99 ms  valid  collision-free  psafe   ×p99 vs straight-line\n",
+            "planner        drones  incidents  movers  evacuees  p50 ms  p99 ms  plan p50 ms  plan p99 ms  cpu p50 ms  cpu p99 ms  valid  collision-free  psafe   ×p99 vs straight-line\n",
         );
         for r in &self.planner {
             s.push_str(&format!(
-                "{:<14} {:>6} {:>10} {:>7.1} {:>9.1} {:>7.1} {:>7.1} {:>12.1} {:>12.1} {:>6.2} {:>15.2} {:>6.3} {:>10.2}\n",
+                "{:<14} {:>6} {:>10} {:>7.1} {:>9.1} {:>7.1} {:>7.1} {:>12.1} {:>12.1} {:>11.1} {:>11.1} {:>6.2} {:>15.2} {:>6.3} {:>10.2}\n",
                 r.planner,
                 r.drones,
                 r.incidents,
@@ -590,6 +596,8 @@ impl PlannerReport {
                 r.p99_ms,
                 r.plan_p50_ms,
                 r.plan_p99_ms,
+                r.cpu_p50_ms,
+                r.cpu_p99_ms,
                 r.valid_rate,
                 r.collision_free_rate,
                 r.mean_psafe,
@@ -598,6 +606,12 @@ impl PlannerReport {
         }
         s
     }
+}
+
+/// CPU time of this process so far, ms (0 where the clock cannot be read).
+fn cpu_ms() -> f64 {
+    nix::time::clock_gettime(nix::time::ClockId::CLOCK_PROCESS_CPUTIME_ID)
+        .map_or(0.0, |t| t.tv_sec() as f64 * 1e3 + t.tv_nsec() as f64 / 1e6)
 }
 
 /// Fusion + planning in process, on simulated incidents of the built-in show: ballistic
@@ -628,9 +642,9 @@ pub fn run_planner(
         limits,
         ..StraightLine::default()
     };
-    // [fusion + plan ms, plan ms, movers, valid, collision-free, mean psafe, evacuees] per
-    // planner.
-    let mut stats: [Vec<[f64; 7]>; 2] = Default::default();
+    // [fusion + plan ms, plan ms, movers, valid, collision-free, mean psafe, evacuees,
+    // fusion + plan CPU ms] per planner.
+    let mut stats: [Vec<[f64; 8]>; 2] = Default::default();
     for k in 0..incidents {
         progress.inc(1);
         let Some((h, windows)) = simulated_incident(&show, &cfg, fallen, k)? else {
@@ -657,16 +671,20 @@ pub fn run_planner(
             .map(|&d| showguard_shared::DroneId(d))
             .collect();
         let started = Instant::now();
+        let cpu0 = cpu_ms();
         let fusion = fuse(&grid, &cfg.drone, h.t0_step, &rollouts, &FusionParams::default())?;
         let fusion_ms = started.elapsed().as_secs_f64() * 1e3;
+        let fusion_cpu_ms = cpu_ms() - cpu0;
         for (i, stat) in stats.iter_mut().enumerate() {
             let started = Instant::now();
+            let cpu0 = cpu_ms();
             let out: PlanOutcome = if i == 0 {
                 rrt.plan(&show, &grid, &cfg.drone, &fusion, &failed, h.incident_id)?
             } else {
                 straight.plan(&show, &grid, &cfg.drone, &fusion, &failed)?
             };
             let plan_ms = started.elapsed().as_secs_f64() * 1e3;
+            let plan_cpu_ms = cpu_ms() - cpu0;
             let evacuees = out
                 .movers
                 .iter()
@@ -678,7 +696,9 @@ pub fn run_planner(
                 movers = out.movers.len(),
                 evacuees,
                 fusion_ms,
+                fusion_cpu_ms,
                 plan_ms,
+                plan_cpu_ms,
                 "bench planner incident"
             );
             let end = out
@@ -705,10 +725,11 @@ pub fn run_planner(
                 f64::from(u8::from(free)),
                 psafe,
                 evacuees as f64,
+                fusion_cpu_ms + plan_cpu_ms,
             ]);
         }
     }
-    let col = |v: &[[f64; 7]], c: usize| v.iter().map(|r| r[c]).collect::<Vec<f64>>();
+    let col = |v: &[[f64; 8]], c: usize| v.iter().map(|r| r[c]).collect::<Vec<f64>>();
     let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let straight_p99 = percentiles(col(&stats[1], 0)).1;
     let rows = PLANNERS
@@ -717,6 +738,7 @@ pub fn run_planner(
         .map(|(name, v)| {
             let (p50, p99, _) = percentiles(col(v, 0));
             let (plan_p50, plan_p99, _) = percentiles(col(v, 1));
+            let (cpu_p50, cpu_p99, _) = percentiles(col(v, 7));
             PlannerRow {
                 planner: (*name).to_string(),
                 drones,
@@ -727,6 +749,8 @@ pub fn run_planner(
                 p99_ms: p99,
                 plan_p50_ms: plan_p50,
                 plan_p99_ms: plan_p99,
+                cpu_p50_ms: cpu_p50,
+                cpu_p99_ms: cpu_p99,
                 valid_rate: mean(col(v, 3)),
                 collision_free_rate: mean(col(v, 4)),
                 mean_psafe: mean(col(v, 5)),

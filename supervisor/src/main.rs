@@ -249,7 +249,8 @@ enum BenchCmd {
     },
     /// Fusion + planning in process: the RRT-DAG against the straight-line baseline on the
     /// same simulated incidents (JSON: `{"planner": [{"planner", "drones", "incidents",
-    /// "mean_movers", "mean_evacuees", "p50_ms", "p99_ms", "plan_p50_ms", "plan_p99_ms", "valid_rate",
+    /// "mean_movers", "mean_evacuees", "p50_ms", "p99_ms", "plan_p50_ms", "plan_p99_ms", "cpu_p50_ms",
+    /// "cpu_p99_ms", "valid_rate",
     /// "collision_free_rate", "mean_psafe", "ratio_p99_vs_straight_line"}]}`).
     Planner {
         /// Visible drones of the built-in show.

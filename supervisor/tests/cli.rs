@@ -521,6 +521,50 @@ fn bench_recovery_compares_the_bottleneck_assigner_with_greedy() {
     );
 }
 
+/// `bench planner` times both planners on the same incidents, with CPU time beside the
+/// wall clock, and the ratio it reports is the one of its own p99s.
+#[test]
+fn bench_planner_reports_both_planners_with_cpu_time_and_the_p99_ratio() {
+    let o = showguard(&[
+        "bench",
+        "planner",
+        "--drones",
+        "300",
+        "--incidents",
+        "3",
+        "--fallen",
+        "8",
+        "--format",
+        "json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    let rows = v["planner"].as_array().expect("planner rows");
+    let row = |m: &str| {
+        rows.iter()
+            .find(|r| r["planner"] == m)
+            .unwrap_or_else(|| panic!("no {m} row: {v}"))
+    };
+    let f = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap_or_else(|| panic!("no {k}: {v}"));
+    let (rrt, line) = (row("rrt-dag"), row("straight-line"));
+    for r in [rrt, line] {
+        assert_eq!(r["drones"], 300);
+        assert!(f(r, "incidents") >= 1.0, "{v}");
+        assert!(f(r, "p50_ms") > 0.0 && f(r, "p99_ms") >= f(r, "p50_ms"), "{v}");
+        assert!(
+            f(r, "plan_p50_ms") <= f(r, "p50_ms") + 1e-9,
+            "planning is part of the total: {v}"
+        );
+        assert!(
+            f(r, "cpu_p50_ms") > 0.0 && f(r, "cpu_p99_ms") >= f(r, "cpu_p50_ms"),
+            "{v}"
+        );
+    }
+    assert_eq!(f(rrt, "valid_rate"), 1.0, "{v}");
+    let ratio = f(rrt, "p99_ms") / f(line, "p99_ms");
+    assert!((f(rrt, "ratio_p99_vs_straight_line") - ratio).abs() < 1e-9, "{v}");
+}
+
 /// The real stage processes answer every incident, and the recovery hop is the
 /// recovery's work once the bench's fleet is at `t_end`, not the 20 s the fall takes.
 #[test]

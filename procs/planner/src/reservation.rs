@@ -8,8 +8,9 @@
 //! last sample.
 //!
 //! A table of every tile would cost millions of hash inserts per incident at 1,000 drones;
-//! instead each step keeps its segments in coarse buckets of their midpoint (a hash map
-//! from bucket to a sorted run), a query looks at the neighbouring buckets only, and only
+//! instead each step keeps its segments sorted by the coarse bucket of their midpoint (a
+//! sorted key array beside them), a query looks at the neighbouring buckets only, one run
+//! of the array per row of buckets along x (found by binary search), and only
 //! pairs at a distance between `2r` (surely sharing a cell) and `2r` + a cell diagonal
 //! (surely not) are decided on their cells.
 //!
@@ -45,15 +46,17 @@ const PAR_MIN_SEGMENTS: usize = 20_000;
 /// The segments of one step and, once sealed, their bucket index.
 #[derive(Debug, Clone, Default)]
 struct StepIndex {
+    /// The step's segments: once indexed, `segs[..tail]` sorted by the key of their
+    /// midpoint's bucket (in the order reserved within a bucket), the rest as reserved.
     segs: Vec<Segment>,
-    /// Segment indices sorted by the bucket of their midpoint (steps above [`LINEAR`]).
-    order: Vec<u32>,
-    /// Segments from this index on are not in the buckets (scanned one by one): a few
+    /// The bucket key of each of `segs[..tail]` (empty while the step is not indexed:
+    /// at most [`LINEAR`] segments). Keys of buckets side by side along x are
+    /// consecutive, so the buckets a query meets along x are one run of this array.
+    keys: Vec<u64>,
+    /// Segments from this index on are not in the index (scanned one by one): a few
     /// reserved after the last rebuild, so that fixing one plan after another does not
     /// re-sort every step each time.
     tail: usize,
-    /// Bucket → range of `order`.
-    buckets: KeyMap<u64, (u32, u32)>,
     sealed: bool,
     /// Bounding box of every segment of the step (a query outside it meets none).
     lo: [f64; 3],
@@ -131,13 +134,13 @@ impl Reservations {
     }
 
     fn bucket_of(&self, p: &Point3<f64>) -> [i64; 3] {
-        let m = self.grid.stage().min();
-        [0, 1, 2].map(|a| floor_i64((p[a] - m[a]) / self.bucket))
+        bucket_index(&self.grid, self.bucket, p)
     }
 
     fn key([i, j, k]: [i64; 3]) -> u64 {
-        // Buckets of a stage fit in 21 bits per axis (offset keeps them non-negative).
-        let f = |x: i64| ((x + (1 << 20)) as u64) & ((1 << 21) - 1);
+        // Bucket indices are clamped to 21 bits per axis ([`bucket_index`]; the offset
+        // keeps them non-negative), so keys along x never wrap.
+        let f = |x: i64| (x + BUCKET_OFFSET) as u64;
         f(i) | (f(j) << 21) | (f(k) << 42)
     }
 
@@ -277,7 +280,7 @@ impl Reservations {
     /// [`seal_on`](Self::seal_on) with its threshold: on one thread below `min_new` new
     /// segments.
     fn seal_parts(&mut self, threads: usize, min_new: usize) {
-        let m = self.grid.stage().min();
+        let grid = self.grid;
         let bucket = self.bucket;
         let seal_step = move |idx: &mut StepIndex| {
             if idx.sealed {
@@ -285,30 +288,24 @@ impl Reservations {
             }
             idx.sealed = true;
             let loose = idx.segs.len() - idx.tail;
-            if idx.segs.len() <= LINEAR || (!idx.order.is_empty() && loose <= LINEAR) {
+            if idx.segs.len() <= LINEAR || (!idx.keys.is_empty() && loose <= LINEAR) {
                 return;
             }
-            let bucket_of = |p: &Point3<f64>| [0, 1, 2].map(|a| floor_i64((p[a] - m[a]) / bucket));
             let mut keyed: Vec<(u64, u32)> = idx
                 .segs
                 .iter()
                 .enumerate()
-                .map(|(i, s)| (Self::key(bucket_of(&nalgebra::center(&s.a, &s.b))), i as u32))
+                .map(|(i, s)| {
+                    let b = bucket_index(&grid, bucket, &nalgebra::center(&s.a, &s.b));
+                    (Self::key(b), i as u32)
+                })
                 .collect();
+            // (key, position): within a bucket the order the segments were reserved in
+            // (the sorted prefix already is, and the tail comes after it).
             keyed.sort_unstable();
-            idx.buckets.clear();
-            let mut start = 0usize;
-            while start < keyed.len() {
-                let key = keyed[start].0;
-                let mut end = start + 1;
-                while end < keyed.len() && keyed[end].0 == key {
-                    end += 1;
-                }
-                idx.buckets.insert(key, (start as u32, end as u32));
-                start = end;
-            }
-            idx.order.clear();
-            idx.order.extend(keyed.iter().map(|&(_, i)| i));
+            idx.segs = keyed.iter().map(|&(_, i)| idx.segs[i as usize]).collect();
+            idx.keys.clear();
+            idx.keys.extend(keyed.iter().map(|&(k, _)| k));
             idx.tail = idx.segs.len();
         };
         // One thread (every seal after a plan is fixed) counts nothing.
@@ -404,24 +401,32 @@ impl Reservations {
         if let Some(seg) = idx.segs[idx.tail.min(idx.segs.len())..].iter().find(|s| check(s)) {
             return Some(seg.owner);
         }
-        if idx.order.is_empty() {
+        if idx.keys.is_empty() {
             return None;
         }
+        // The buckets of midpoints within reach, and of the step's segments at all.
         let mid = nalgebra::center(a, b);
         let reach = near + self.half_max + 0.5 * (b - a).norm();
-        let b0 = self.bucket_of(&(mid - Vector3::repeat(reach)));
-        let b1 = self.bucket_of(&(mid + Vector3::repeat(reach)));
+        let (q0, q1) = (
+            self.bucket_of(&(mid - Vector3::repeat(reach))),
+            self.bucket_of(&(mid + Vector3::repeat(reach))),
+        );
+        let (s0, s1) = (
+            self.bucket_of(&Point3::from(idx.lo)),
+            self.bucket_of(&Point3::from(idx.hi)),
+        );
+        let b0: [i64; 3] = [0, 1, 2].map(|ax| q0[ax].max(s0[ax]));
+        let b1: [i64; 3] = [0, 1, 2].map(|ax| q1[ax].min(s1[ax]));
         for bk in b0[2]..=b1[2] {
             for bj in b0[1]..=b1[1] {
-                for bi in b0[0]..=b1[0] {
-                    let Some(&(s, e)) = idx.buckets.get(&Self::key([bi, bj, bk])) else {
-                        continue;
-                    };
-                    for &i in &idx.order[s as usize..e as usize] {
-                        let seg = &idx.segs[i as usize];
-                        if check(seg) {
-                            return Some(seg.owner);
-                        }
+                let (first, last) = (Self::key([b0[0], bj, bk]), Self::key([b1[0], bj, bk]));
+                let start = idx.keys.partition_point(|&k| k < first);
+                for (&k, seg) in idx.keys[start..].iter().zip(&idx.segs[start..]) {
+                    if k > last {
+                        break;
+                    }
+                    if check(seg) {
+                        return Some(seg.owner);
                     }
                 }
             }
@@ -438,6 +443,17 @@ impl Reservations {
             self.conflicts(me, s, &a, &b).map(|o| (s, o))
         })
     }
+}
+
+/// Offset of bucket indices in a key (21 bits per axis).
+const BUCKET_OFFSET: i64 = 1 << 20;
+
+/// The bucket of `p` on `grid` for buckets of `bucket` metres, each index clamped to the
+/// 21 bits of a key: every point further than about a million buckets from the stage
+/// shares the edge bucket, which only makes the exact checks look at more segments.
+fn bucket_index(grid: &Grid, bucket: f64, p: &Point3<f64>) -> [i64; 3] {
+    let m = grid.stage().min();
+    [0, 1, 2].map(|a| floor_i64((p[a] - m[a]) / bucket).clamp(-BUCKET_OFFSET, BUCKET_OFFSET - 1))
 }
 
 /// `x.floor() as i64` without the libm call (`floor` is not an instruction on baseline
@@ -769,6 +785,36 @@ mod tests {
                 proptest::prop_assert_eq!(full, fresh.conflicts(DroneId(1), s, &a, &b), "step {}: restored", s);
             }
         }
+    }
+
+    /// A segment that spans far beyond the stage (a drone reported a million kilometres
+    /// away for one step) widens every query's reach; the queries still look only at the
+    /// buckets the step holds segments in, answer at once and find what is there.
+    #[test]
+    fn a_huge_segment_neither_stalls_the_queries_nor_hides_a_contact() {
+        let g = grid();
+        let mut r = Reservations::new(&g, &Body::default());
+        // Enough short lines for the step to be indexed, well away from y = 3.
+        for i in 0..40u32 {
+            let x = -15.0 + f64::from(i % 20) * 1.5;
+            let y = -15.0 + f64::from(i / 20) * 2.0;
+            r.reserve(
+                DroneId(100 + i),
+                &line(Point3::new(x, y, 10.0), Point3::new(x, y, 10.5), 1),
+                0,
+                1,
+            );
+        }
+        let far =
+            Trajectory::new(0, vec![Point3::new(-1e9, 3.0, 10.0), Point3::new(1e9, 3.0, 10.0)]).unwrap();
+        r.reserve(DroneId(7), &far, 0, 0);
+        r.seal();
+        let (a, b) = (Point3::new(0.0, 3.2, 10.0), Point3::new(0.1, 3.2, 10.0));
+        assert_eq!(r.conflicts(DroneId(1), 0, &a, &b), Some(DroneId(7)));
+        let (a, b) = (Point3::new(0.0, 8.0, 10.0), Point3::new(0.1, 8.0, 10.0));
+        assert_eq!(r.conflicts(DroneId(1), 0, &a, &b), None);
+        let (a, b) = (Point3::new(-15.0, -15.0, 10.2), Point3::new(-15.0, -15.0, 10.3));
+        assert_eq!(r.conflicts(DroneId(1), 0, &a, &b), Some(DroneId(100)));
     }
 
     #[test]
