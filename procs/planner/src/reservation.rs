@@ -37,6 +37,10 @@ struct Segment {
 /// `f32` rounding of a coordinate below 1 km moves it by less than 0.07 mm.
 pub const WIRE_MARGIN: f64 = 1e-3;
 
+/// Segments whose half-length exceeds this, m, are kept apart ([`StepIndex::long`]): no
+/// drone flies 10 m in one step, so only a body that jumped (a bad report) has one.
+const LONG_HALF: f64 = 5.0;
+
 /// Steps with at most this many segments are scanned without a bucket index.
 const LINEAR: usize = 24;
 
@@ -58,13 +62,25 @@ struct StepIndex {
     /// re-sort every step each time.
     tail: usize,
     sealed: bool,
-    /// Bounding box of every segment of the step (a query outside it meets none).
+    /// Segments longer than [`LONG_HALF`] twice (a body reported far from where it was a
+    /// step before): checked one by one by every query, outside the index, the bounding
+    /// box and [`Reservations::half_max`], so that one of them does not widen every
+    /// query's reach.
+    long: Vec<Segment>,
+    /// Bounding box of every indexed or tail segment of the step (a query outside it
+    /// meets none of them).
     lo: [f64; 3],
     hi: [f64; 3],
 }
 
 impl StepIndex {
-    fn push(&mut self, seg: Segment) {
+    /// Adds `seg`; its half-length if it widens the queries' reach (0 for a long one).
+    fn push(&mut self, seg: Segment) -> f64 {
+        let half = 0.5 * (seg.b - seg.a).norm();
+        if half > LONG_HALF || half.is_nan() {
+            self.long.push(seg);
+            return 0.0;
+        }
         if self.segs.is_empty() {
             self.lo = [f64::INFINITY; 3];
             self.hi = [f64::NEG_INFINITY; 3];
@@ -75,6 +91,7 @@ impl StepIndex {
         }
         self.segs.push(seg);
         self.sealed = false;
+        half
     }
 }
 
@@ -86,7 +103,8 @@ pub struct Reservations {
     bucket: f64,
     first_step: u32,
     steps: Vec<StepIndex>,
-    /// Largest half-length of a reserved segment (widens a query's bucket range).
+    /// Largest half-length of a reserved segment up to [`LONG_HALF`] (widens a query's
+    /// bucket range).
     half_max: f64,
     /// Where the parked drones wait, by bucket (the segments' buckets), for
     /// [`Reservations::spacing_ok`].
@@ -167,8 +185,8 @@ impl Reservations {
         for s in from..=to {
             let Some(a) = traj.at(s) else { continue };
             let b = traj.at(s + 1).unwrap_or(a);
-            self.half_max = self.half_max.max(0.5 * (b - a).norm());
-            self.slot(s).push(Segment { a, b, owner });
+            let half = self.slot(s).push(Segment { a, b, owner });
+            self.half_max = self.half_max.max(half);
         }
     }
 
@@ -192,8 +210,7 @@ impl Reservations {
                 for &(owner, traj) in items {
                     let Some(a) = traj.at(s) else { continue };
                     let b = traj.at(s + 1).unwrap_or(a);
-                    half = half.max(0.5 * (b - a).norm());
-                    idx.push(Segment { a, b, owner });
+                    half = half.max(idx.push(Segment { a, b, owner }));
                 }
             }
             half
@@ -365,16 +382,13 @@ impl Reservations {
     /// grid); the pairs in between are decided on the cells of the query's capsule.
     pub fn conflicts(&self, me: DroneId, step: u32, a: &Point3<f64>, b: &Point3<f64>) -> Option<DroneId> {
         let idx = self.steps.get(step.checked_sub(self.first_step)? as usize)?;
-        if idx.segs.is_empty() {
+        if idx.segs.is_empty() && idx.long.is_empty() {
             return None;
         }
         debug_assert!(idx.sealed, "query on an unsealed reservation table");
         let near = 2.0 * self.radius + 3f64.sqrt() * self.grid.spec().cell;
         let lo = a.inf(b) - Vector3::repeat(near);
         let hi = a.sup(b) + Vector3::repeat(near);
-        if (0..3).any(|ax| idx.lo[ax] > hi[ax] || idx.hi[ax] < lo[ax]) {
-            return None;
-        }
         let check = |seg: &Segment| -> bool {
             if seg.owner == me {
                 return false;
@@ -398,6 +412,12 @@ impl Reservations {
             }
             capsules_share_cell(&self.grid, (a, b), (&seg.a, &seg.b), self.radius)
         };
+        if let Some(seg) = idx.long.iter().find(|s| check(s)) {
+            return Some(seg.owner);
+        }
+        if idx.segs.is_empty() || (0..3).any(|ax| idx.lo[ax] > hi[ax] || idx.hi[ax] < lo[ax]) {
+            return None;
+        }
         if let Some(seg) = idx.segs[idx.tail.min(idx.segs.len())..].iter().find(|s| check(s)) {
             return Some(seg.owner);
         }
@@ -417,6 +437,17 @@ impl Reservations {
         );
         let b0: [i64; 3] = [0, 1, 2].map(|ax| q0[ax].max(s0[ax]));
         let b1: [i64; 3] = [0, 1, 2].map(|ax| q1[ax].min(s1[ax]));
+        // More rows of buckets than indexed segments (a query segment far longer than a
+        // step's flight): scanning the segments is the cheaper exact answer.
+        let rows = (b1[1] - b0[1] + 1)
+            .max(0)
+            .saturating_mul((b1[2] - b0[2] + 1).max(0));
+        if rows > idx.keys.len() as i64 {
+            return idx.segs[..idx.keys.len()]
+                .iter()
+                .find(|s| check(s))
+                .map(|s| s.owner);
+        }
         for bk in b0[2]..=b1[2] {
             for bj in b0[1]..=b1[1] {
                 let (first, last) = (Self::key([b0[0], bj, bk]), Self::key([b1[0], bj, bk]));
@@ -787,14 +818,14 @@ mod tests {
         }
     }
 
-    /// A segment that spans far beyond the stage (a drone reported a million kilometres
-    /// away for one step) widens every query's reach; the queries still look only at the
-    /// buckets the step holds segments in, answer at once and find what is there.
+    /// Bodies reported far beyond the stage (a segment a million kilometres long, one
+    /// across the stage's diagonal, a point far away) and a query as long: the queries
+    /// answer at once and still find the bodies that are there.
     #[test]
-    fn a_huge_segment_neither_stalls_the_queries_nor_hides_a_contact() {
+    fn far_and_huge_segments_neither_stall_the_queries_nor_hide_a_contact() {
         let g = grid();
         let mut r = Reservations::new(&g, &Body::default());
-        // Enough short lines for the step to be indexed, well away from y = 3.
+        // Enough short lines for the step to be indexed, at y = -15 and -13.
         for i in 0..40u32 {
             let x = -15.0 + f64::from(i % 20) * 1.5;
             let y = -15.0 + f64::from(i / 20) * 2.0;
@@ -805,16 +836,21 @@ mod tests {
                 1,
             );
         }
-        let far =
-            Trajectory::new(0, vec![Point3::new(-1e9, 3.0, 10.0), Point3::new(1e9, 3.0, 10.0)]).unwrap();
-        r.reserve(DroneId(7), &far, 0, 0);
+        let jump =
+            |a: [f64; 3], b: [f64; 3]| Trajectory::new(0, vec![Point3::from(a), Point3::from(b)]).unwrap();
+        r.reserve(DroneId(7), &jump([-1e9, 3.0, 10.0], [1e9, 3.0, 10.0]), 0, 0);
+        r.reserve(DroneId(8), &jump([1e9, 1e9, 1e9], [-1e9, -1e9, -1e9]), 0, 0);
+        r.reserve(DroneId(9), &jump([5e11, 5e11, 5e11], [5e11, 5e11, 5e11]), 0, 0);
         r.seal();
-        let (a, b) = (Point3::new(0.0, 3.2, 10.0), Point3::new(0.1, 3.2, 10.0));
-        assert_eq!(r.conflicts(DroneId(1), 0, &a, &b), Some(DroneId(7)));
-        let (a, b) = (Point3::new(0.0, 8.0, 10.0), Point3::new(0.1, 8.0, 10.0));
-        assert_eq!(r.conflicts(DroneId(1), 0, &a, &b), None);
-        let (a, b) = (Point3::new(-15.0, -15.0, 10.2), Point3::new(-15.0, -15.0, 10.3));
-        assert_eq!(r.conflicts(DroneId(1), 0, &a, &b), Some(DroneId(100)));
+        let q = |a: [f64; 3], b: [f64; 3]| r.conflicts(DroneId(1), 0, &Point3::from(a), &Point3::from(b));
+        assert_eq!(q([0.0, 3.2, 10.0], [0.1, 3.2, 10.0]), Some(DroneId(7)));
+        assert_eq!(q([10.0, 10.2, 10.0], [10.1, 10.2, 10.0]), Some(DroneId(8)));
+        assert_eq!(q([0.0, 8.0, 10.0], [0.1, 8.0, 10.0]), None);
+        assert_eq!(q([-15.0, -15.0, 10.2], [-15.0, -15.0, 10.3]), Some(DroneId(100)));
+        // A query as long as the far segments, along the first row of short lines.
+        let long = q([-1e9, -15.0, 10.2], [1e9, -15.0, 10.2]);
+        assert!(long.is_some_and(|o| (100..120).contains(&o.0)), "{long:?}");
+        assert_eq!(q([-1e9, 0.0, 25.0], [1e9, 0.0, 25.0]), None);
     }
 
     #[test]
