@@ -567,3 +567,46 @@ fn a_mover_without_a_parking_vertex_rests_outside_the_parking_space_where_that_i
     }
     assert!(braked > 0, "no mover rested outside the parking space");
 }
+
+/// A show whose file makes one drone that keeps flying jump a thousand kilometres away
+/// and back during the incident (a broken keyframe): its bodies stretch across the
+/// stage's diagonal for two steps. The planner still answers at once with a valid plan
+/// (a reservation table once widened every query by the jump and took minutes).
+#[test]
+fn a_show_drone_that_jumps_far_away_does_not_stall_the_planner() {
+    let inc = incident(150, 6, 2);
+    let t0 = inc.fusion.t0;
+    let centre = inc.show.drone(inc.failed[0]).unwrap().trajectory.at_clamped(t0);
+    // The drone furthest from the fall keeps flying.
+    let far = inc
+        .show
+        .drones()
+        .iter()
+        .filter(|d| !d.hidden && !inc.failed.contains(&d.id))
+        .max_by(|a, b| {
+            let da = (a.trajectory.at_clamped(t0) - centre).norm();
+            let db = (b.trajectory.at_clamped(t0) - centre).norm();
+            da.total_cmp(&db)
+        })
+        .unwrap()
+        .id;
+    let mut drones = inc.show.drones().to_vec();
+    let d = &mut drones[far.0 as usize];
+    let mut pts = d.trajectory.points().to_vec();
+    pts[(t0 + 10) as usize] = nalgebra::Point3::new(1e6, 1e6, 1e6);
+    d.trajectory = showguard_shared::Trajectory::new(0, pts).unwrap();
+    let show = Show::new("jump", inc.show.dt(), *inc.show.stage(), drones).unwrap();
+    let out = planner()
+        .plan(&show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, 2)
+        .unwrap();
+    assert!(!out.movers.is_empty());
+    assert!(
+        !out.movers.iter().any(|m| m.0 == far),
+        "the far drone is no mover"
+    );
+    assert_eq!(out.collision, Ok(()));
+    assert!(out.valid(), "unplaced {:?}", out.unplaced);
+    // The whole formation's check refuses the broken show itself (the drone out of the
+    // stage); the movers' plans pass it on the show as it should have been.
+    assert_eq!(full_check(&inc, &out), Ok(()));
+}
