@@ -424,21 +424,14 @@ impl Reservations {
         if idx.keys.is_empty() {
             return None;
         }
-        // The buckets of midpoints within reach, and of the step's segments at all.
+        // The buckets of midpoints within reach.
         let mid = nalgebra::center(a, b);
         let reach = near + self.half_max + 0.5 * (b - a).norm();
-        let (q0, q1) = (
-            self.bucket_of(&(mid - Vector3::repeat(reach))),
-            self.bucket_of(&(mid + Vector3::repeat(reach))),
-        );
-        let (s0, s1) = (
-            self.bucket_of(&Point3::from(idx.lo)),
-            self.bucket_of(&Point3::from(idx.hi)),
-        );
-        let b0: [i64; 3] = [0, 1, 2].map(|ax| q0[ax].max(s0[ax]));
-        let b1: [i64; 3] = [0, 1, 2].map(|ax| q1[ax].min(s1[ax]));
+        let b0 = self.bucket_of(&(mid - Vector3::repeat(reach)));
+        let b1 = self.bucket_of(&(mid + Vector3::repeat(reach)));
         // More rows of buckets than indexed segments (a query segment far longer than a
-        // step's flight): scanning the segments is the cheaper exact answer.
+        // step's flight): scanning the segments is the cheaper exact answer. So no query
+        // visits more rows than the step has segments.
         let rows = (b1[1] - b0[1] + 1)
             .max(0)
             .saturating_mul((b1[2] - b0[2] + 1).max(0));
