@@ -936,6 +936,14 @@ pub fn monotonic_ns() -> u64 {
         .unwrap_or(0)
 }
 
+/// CPU time of this process so far (every thread), ms; `None` where the clock cannot be
+/// read. The benchmarks report it beside the wall clock.
+pub fn process_cpu_ms() -> Option<f64> {
+    nix::time::clock_gettime(nix::time::ClockId::CLOCK_PROCESS_CPUTIME_ID)
+        .ok()
+        .map(|t| t.tv_sec() as f64 * 1e3 + t.tv_nsec() as f64 / 1e6)
+}
+
 /// What [`remove_dead_nodes`] did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Cleanup {

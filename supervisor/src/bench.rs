@@ -610,8 +610,7 @@ impl PlannerReport {
 
 /// CPU time of this process so far, ms (0 where the clock cannot be read).
 fn cpu_ms() -> f64 {
-    nix::time::clock_gettime(nix::time::ClockId::CLOCK_PROCESS_CPUTIME_ID)
-        .map_or(0.0, |t| t.tv_sec() as f64 * 1e3 + t.tv_nsec() as f64 / 1e6)
+    showguard_shared::ipc::process_cpu_ms().unwrap_or(0.0)
 }
 
 /// Fusion + planning in process, on simulated incidents of the built-in show: ballistic

@@ -160,13 +160,6 @@ pub fn synthetic_incident(
     (fallen_ids, parked_ids)
 }
 
-/// CPU time of this process so far, ms.
-fn cpu_ms() -> Option<f64> {
-    nix::time::clock_gettime(nix::time::ClockId::CLOCK_PROCESS_CPUTIME_ID)
-        .ok()
-        .map(|t| t.tv_sec() as f64 * 1e3 + t.tv_nsec() as f64 / 1e6)
-}
-
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return 0.0;
@@ -208,11 +201,11 @@ pub fn bench(params: &BenchParams) -> Result<BenchReport, RecoveryError> {
         let mut cpu = Vec::with_capacity(params.repeats.max(1));
         let mut last = None;
         for _ in 0..params.repeats.max(1) {
-            let c = cpu_ms();
+            let c = showguard_shared::ipc::process_cpu_ms();
             let t = Instant::now();
             let plan = plan_recovery(&input, &rp)?;
             ms.push(t.elapsed().as_secs_f64() * 1e3);
-            if let (Some(a), Some(b)) = (c, cpu_ms()) {
+            if let (Some(a), Some(b)) = (c, showguard_shared::ipc::process_cpu_ms()) {
                 cpu.push(b - a);
             }
             last = Some(plan);
