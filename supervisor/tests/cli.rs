@@ -487,6 +487,16 @@ fn an_interrupted_eval_resumes_with_the_flights_it_kept() {
     assert!(stderr(&o).contains("flights.jsonl line 2"), "{}", stderr(&o));
 }
 
+/// The row of the JSON report `v` whose `key` is `name`, in its array `list`.
+fn row_of<'v>(v: &'v serde_json::Value, list: &str, key: &str, name: &str) -> &'v serde_json::Value {
+    v[list]
+        .as_array()
+        .unwrap_or_else(|| panic!("no {list} rows: {v}"))
+        .iter()
+        .find(|r| r[key] == name)
+        .unwrap_or_else(|| panic!("no {name} row: {v}"))
+}
+
 #[test]
 fn bench_recovery_compares_the_bottleneck_assigner_with_greedy() {
     let o = showguard(&[
@@ -501,12 +511,7 @@ fn bench_recovery_compares_the_bottleneck_assigner_with_greedy() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
-    let rows = v["recovery"].as_array().expect("recovery rows");
-    let row = |m: &str| {
-        rows.iter()
-            .find(|r| r["method"] == m)
-            .unwrap_or_else(|| panic!("no {m} row: {v}"))
-    };
+    let row = |m: &str| row_of(&v, "recovery", "method", m);
     for m in ["bottleneck", "greedy"] {
         let r = row(m);
         assert_eq!(r["vacancies"], 50);
@@ -539,12 +544,7 @@ fn bench_planner_reports_both_planners_with_cpu_time_and_the_p99_ratio() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
-    let rows = v["planner"].as_array().expect("planner rows");
-    let row = |m: &str| {
-        rows.iter()
-            .find(|r| r["planner"] == m)
-            .unwrap_or_else(|| panic!("no {m} row: {v}"))
-    };
+    let row = |m: &str| row_of(&v, "planner", "planner", m);
     let f = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap_or_else(|| panic!("no {k}: {v}"));
     let (rrt, line) = (row("rrt-dag"), row("straight-line"));
     for r in [rrt, line] {
