@@ -7,9 +7,10 @@
 //! * [`bottleneck`] fills as many vacancies as any assignment can, then minimises the
 //!   latest rendezvous (the time until the whole picture is back), then the total travel:
 //!   a threshold search over the sorted distinct rendezvous steps, each threshold checked
-//!   by a maximum-cardinality matching, then one Kuhn–Munkres run (the `pathfinding`
-//!   crate) on the pairs under the threshold with weight `BIG − travel` (forbidden pairs
-//!   weigh 0, so filling one more vacancy always beats any saving of travel).
+//!   by a maximum-cardinality matching (augmenting paths), then one Kuhn–Munkres run (the
+//!   `pathfinding` crate) on the pairs under the threshold with weight `BIG − travel`
+//!   (forbidden pairs weigh 0, so filling one more vacancy always beats any saving of
+//!   travel), on the rows and columns that still have a pair.
 //! * [`greedy`] is the baseline: each vacancy in order takes the nearest free hidden drone
 //!   that can reach it.
 
@@ -57,41 +58,121 @@ const BIG: i64 = 1 << 40;
 const MAX_TRAVEL_CM: i64 = 1_000_000;
 
 /// Maximum-weight matching with `weight(r, c)` (≥ 0); pairs of weight 0 do not count.
-/// Returns `(row, col)` pairs of positive weight.
+/// Returns `(row, col)` pairs of positive weight. Only the rows and columns with a pair
+/// of positive weight go into the Kuhn–Munkres matrix (after a merge round most of the
+/// table is taken or forbidden).
 fn matching(t: &CostTable, weight: impl Fn(usize, usize) -> i64) -> Vec<(usize, usize)> {
-    if t.rows == 0 || t.cols == 0 {
+    let mut w_all = vec![0i64; t.rows * t.cols];
+    for r in 0..t.rows {
+        for c in 0..t.cols {
+            w_all[r * t.cols + c] = weight(r, c);
+        }
+    }
+    let live_rows: Vec<usize> = (0..t.rows)
+        .filter(|&r| w_all[r * t.cols..(r + 1) * t.cols].iter().any(|&x| x > 0))
+        .collect();
+    let live_cols: Vec<usize> = (0..t.cols)
+        .filter(|&c| live_rows.iter().any(|&r| w_all[r * t.cols + c] > 0))
+        .collect();
+    if live_rows.is_empty() || live_cols.is_empty() {
         return Vec::new();
     }
     // Kuhn–Munkres needs no more rows than columns: transpose when there are more
     // vacancies than hidden drones.
-    let transpose = t.rows > t.cols;
+    let transpose = live_rows.len() > live_cols.len();
     let (n, m) = if transpose {
-        (t.cols, t.rows)
+        (live_cols.len(), live_rows.len())
     } else {
-        (t.rows, t.cols)
+        (live_rows.len(), live_cols.len())
     };
     let mut w = Matrix::new(n, m, 0i64);
     for i in 0..n {
         for j in 0..m {
-            let (r, c) = if transpose { (j, i) } else { (i, j) };
-            w[(i, j)] = weight(r, c);
+            let (r, c) = if transpose {
+                (live_rows[j], live_cols[i])
+            } else {
+                (live_rows[i], live_cols[j])
+            };
+            w[(i, j)] = w_all[r * t.cols + c];
         }
     }
     let (_, cols) = kuhn_munkres(&w);
     cols.into_iter()
         .enumerate()
         .filter(|&(i, j)| w[(i, j)] > 0)
-        .map(|(i, j)| if transpose { (j, i) } else { (i, j) })
+        .map(|(i, j)| {
+            if transpose {
+                (live_rows[j], live_cols[i])
+            } else {
+                (live_rows[i], live_cols[j])
+            }
+        })
+        .collect()
+}
+
+/// Every vacancy's reachable hidden drones, sooner rendezvous first: the pairs with
+/// `step ≤ threshold` are a prefix of each row.
+fn by_step(t: &CostTable) -> Vec<Vec<(u32, usize)>> {
+    (0..t.rows)
+        .map(|r| {
+            let mut row: Vec<(u32, usize)> = (0..t.cols)
+                .filter_map(|c| t.get(r, c).map(|x| (x.step, c)))
+                .collect();
+            row.sort_unstable();
+            row
+        })
         .collect()
 }
 
 /// The largest number of vacancies any assignment fills among pairs with
-/// `step ≤ threshold`.
-fn fill_count(t: &CostTable, threshold: u32) -> usize {
-    matching(t, |r, c| {
-        i64::from(t.get(r, c).is_some_and(|x| x.step <= threshold))
-    })
-    .len()
+/// `step ≤ threshold`: a maximum-cardinality bipartite matching by augmenting paths
+/// (Kuhn 1955), O(rows · pairs), where a Kuhn–Munkres run on the 0/1 weights is
+/// O(rows² · cols).
+fn fill_count(rows: &[Vec<(u32, usize)>], cols: usize, threshold: u32) -> usize {
+    let allowed = |r: usize| {
+        let row = &rows[r];
+        &row[..row.partition_point(|&(s, _)| s <= threshold)]
+    };
+    // Column → its row; per row the stamp of the last search that visited it.
+    let mut owner: Vec<Option<usize>> = vec![None; cols];
+    let mut seen = vec![usize::MAX; rows.len()];
+    let mut filled = 0;
+    for root in 0..rows.len() {
+        // Depth-first search for an augmenting path from `root`, on an explicit stack
+        // of (row, next pair to try) so that no row count can overflow the thread's stack.
+        let mut stack: Vec<(usize, usize)> = vec![(root, 0)];
+        seen[root] = root;
+        let mut free_col: Option<usize> = None;
+        while let Some(&mut (r, ref mut next)) = stack.last_mut() {
+            let pairs = allowed(r);
+            let Some(&(_, c)) = pairs.get(*next) else {
+                stack.pop();
+                continue;
+            };
+            *next += 1;
+            match owner[c] {
+                None => {
+                    free_col = Some(c);
+                    break;
+                }
+                Some(o) if seen[o] != root => {
+                    seen[o] = root;
+                    stack.push((o, 0));
+                }
+                Some(_) => {}
+            }
+        }
+        // Flip the path: every row on the stack takes the column it tried last (the top
+        // row the free one, each row below the one its child held).
+        if free_col.is_none() {
+            continue;
+        }
+        for &(r, next) in &stack {
+            owner[allowed(r)[next - 1].1] = Some(r);
+        }
+        filled += 1;
+    }
+    filled
 }
 
 /// The bottleneck assignment (see the module docs): `(vacancy row, hidden column)` pairs.
@@ -102,7 +183,8 @@ pub fn bottleneck(t: &CostTable) -> Vec<(usize, usize)> {
     let Some(&max) = steps.last() else {
         return Vec::new();
     };
-    let best = fill_count(t, max);
+    let rows = by_step(t);
+    let best = fill_count(&rows, t.cols, max);
     if best == 0 {
         return Vec::new();
     }
@@ -110,7 +192,7 @@ pub fn bottleneck(t: &CostTable) -> Vec<(usize, usize)> {
     let (mut lo, mut hi) = (0usize, steps.len() - 1);
     while lo < hi {
         let mid = (lo + hi) / 2;
-        if fill_count(t, steps[mid]) == best {
+        if fill_count(&rows, t.cols, steps[mid]) == best {
             hi = mid;
         } else {
             lo = mid + 1;
@@ -201,5 +283,30 @@ mod tests {
         let none = table(2, 2, |_, _| None);
         assert!(bottleneck(&none).is_empty());
         assert!(greedy(&none, |_, _| 0.0).is_empty());
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn augmenting_paths_fill_as_many_as_kuhn_munkres(
+            rows in 1usize..12,
+            cols in 1usize..12,
+            cells in proptest::collection::vec(proptest::option::weighted(0.4, 0u32..20), 144),
+            threshold in 0u32..20,
+        ) {
+            let t = table(rows, cols, |r, c| cells[r * 12 + c].map(|s| (s, 1.0)));
+            let by_kuhn_munkres = matching(&t, |r, c| {
+                i64::from(t.get(r, c).is_some_and(|x| x.step <= threshold))
+            })
+            .len();
+            proptest::prop_assert_eq!(fill_count(&by_step(&t), cols, threshold), by_kuhn_munkres);
+            // The bottleneck fills as many as any assignment, all pairs its own.
+            let b = bottleneck(&t);
+            proptest::prop_assert_eq!(b.len(), fill_count(&by_step(&t), cols, u32::MAX));
+            let mut seen_r = std::collections::HashSet::new();
+            let mut seen_c = std::collections::HashSet::new();
+            for &(r, c) in &b {
+                proptest::prop_assert!(t.get(r, c).is_some() && seen_r.insert(r) && seen_c.insert(c));
+            }
+        }
     }
 }
