@@ -1605,9 +1605,11 @@ fn grow<'p>(
         None => start,
     };
     let (end, t) = table.get_or_insert_with(|| (start, new()));
-    for (id, traj) in plans {
-        reserve(t, id, traj, from, window_end);
-    }
+    // Step by step (each step's segments written in one place), as reserving the plans
+    // one after the other would order them.
+    let plans: Vec<(DroneId, &Trajectory)> = plans.collect();
+    t.reserve_capacity(from, window_end, plans.len());
+    t.reserve_many(&plans, from, window_end, 1);
     t.seal();
     *end = window_end;
 }
