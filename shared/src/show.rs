@@ -2,7 +2,7 @@
 //! the validation of a show against the limits of show software.
 
 use crate::config::ShowLimits;
-use crate::grid::Stage;
+use crate::grid::{Grid, GridError, GridSpec, Stage};
 use crate::trajectory::{Trajectory, TrajectoryError};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
@@ -262,9 +262,117 @@ impl Show {
         Formation { t, positions }
     }
 
+    /// The grid of the show's stage at `spec`. When the stage is too large for one (a
+    /// show file whose stage comes from its trajectories, one of them with a broken
+    /// keyframe far away), the error names the sample farthest from the show.
+    pub fn grid(&self, spec: GridSpec) -> Result<Grid, ShowGridError> {
+        Grid::new(self.stage, spec).map_err(|source| {
+            let far = matches!(source, GridError::TooManyCells { .. })
+                .then(|| self.farthest_sample())
+                .flatten()
+                .map(Box::new);
+            ShowGridError {
+                source,
+                stage: self.stage,
+                far,
+            }
+        })
+    }
+
+    /// The sample farthest from the middle of the show (the per-axis median of the
+    /// drones' first positions), or `None` for a show whose positions are not finite.
+    pub fn farthest_sample(&self) -> Option<FarSample> {
+        let mid: [f64; 3] = std::array::from_fn(|ax| {
+            let mut v: Vec<f64> = self
+                .drones
+                .iter()
+                .map(|d| d.trajectory.at_clamped(0)[ax])
+                .collect();
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        });
+        let mid = Point3::from(mid);
+        let mut best: Option<FarSample> = None;
+        for d in &self.drones {
+            for s in d.trajectory.start_step()..=d.trajectory.end_step() {
+                let Some(p) = d.trajectory.at(s) else { continue };
+                let distance = (p - mid).norm();
+                let further = match &best {
+                    None => true,
+                    Some(b) => distance > b.distance || (distance.is_nan() && !b.distance.is_nan()),
+                };
+                if further {
+                    best = Some(FarSample {
+                        drone: d.id,
+                        name: d.name.clone(),
+                        t: f64::from(s) * self.dt,
+                        at: p,
+                        distance,
+                    });
+                }
+            }
+        }
+        best
+    }
+
     /// Checks the show against `limits` inside `stage`; see [`ValidationReport`].
     pub fn validate(&self, limits: &ShowLimits, stage: &Stage) -> ValidationReport {
         validate(self, limits, stage)
+    }
+}
+
+/// The sample of a show farthest from its middle ([`Show::farthest_sample`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FarSample {
+    /// The drone.
+    pub drone: DroneId,
+    /// Its name.
+    pub name: String,
+    /// When, s from the show's start.
+    pub t: f64,
+    /// Where, m.
+    pub at: Point3<f64>,
+    /// How far from the middle of the show, m.
+    pub distance: f64,
+}
+
+/// A show whose stage makes no grid ([`Show::grid`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShowGridError {
+    /// Why the grid was refused.
+    pub source: GridError,
+    /// The show's stage.
+    pub stage: Stage,
+    /// The sample farthest from the show, when the stage is too large.
+    pub far: Option<Box<FarSample>>,
+}
+
+impl std::error::Error for ShowGridError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(&self.source)
+    }
+}
+
+impl fmt::Display for ShowGridError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let (lo, hi) = (self.stage.min(), self.stage.max());
+        write!(
+            f,
+            "the show's stage ({:.0} × {:.0} × {:.0} m) makes no grid: {}",
+            hi.x - lo.x,
+            hi.y - lo.y,
+            hi.z - lo.z,
+            self.source
+        )?;
+        if let Some(far) = &self.far {
+            write!(
+                f,
+                "; drone '{}' ({}) is at ({:.1}, {:.1}, {:.1}) m at t = {:.1} s, {:.0} m from the middle \
+                 of the show: a broken keyframe? (`showguard show validate` lists every violation)",
+                far.name, far.drone, far.at.x, far.at.y, far.at.z, far.t, far.distance
+            )?;
+        }
+        Ok(())
     }
 }
 

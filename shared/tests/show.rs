@@ -206,3 +206,35 @@ fn leaving_the_stage_and_altitude_are_reported() {
     assert_eq!(low[0].names, vec!["dip"]);
     assert!((low[0].t_start - 27.0).abs() < 1e-9, "{:?}", low[0]);
 }
+
+#[test]
+fn a_stage_stretched_by_a_broken_keyframe_names_the_drone_that_stretches_it() {
+    let good = generated(100, 3);
+    let spec = showguard_shared::grid::GridSpec::default();
+    assert!(good.grid(spec).is_ok());
+    // Drone 17 is reported 1,000 km east for one sample at t = 5 s; the stage is the box
+    // of every trajectory, as a .skyc import without a configured stage makes it.
+    let mut drones = good.drones().to_vec();
+    let mut pts = drones[17].trajectory.points().to_vec();
+    pts[50].x += 1.0e6;
+    drones[17].trajectory = Trajectory::new(0, pts).unwrap();
+    let all = drones.iter().flat_map(|d| d.trajectory.points().iter().copied());
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in all {
+        for ax in 0..3 {
+            lo[ax] = lo[ax].min(p[ax]);
+            hi[ax] = hi[ax].max(p[ax]);
+        }
+    }
+    let name = drones[17].name.clone();
+    let broken = Show::new("broken", good.dt(), Stage::new(lo, hi).unwrap(), drones).unwrap();
+    let far = broken.farthest_sample().unwrap();
+    assert_eq!((far.drone, far.name.as_str()), (DroneId(17), name.as_str()));
+    assert!((far.t - 5.0).abs() < 1e-9 && far.distance > 9.9e5, "{far:?}");
+    let e = broken.grid(spec).unwrap_err().to_string();
+    assert!(e.contains("too large for 32-bit cell keys"), "{e}");
+    assert!(
+        e.contains(&format!("drone '{name}' (#17)")) && e.contains("t = 5.0 s"),
+        "{e}"
+    );
+}

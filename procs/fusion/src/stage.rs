@@ -7,7 +7,6 @@
 use crate::{DroneRollouts, FusionParams, fall_occupancy, fuse_parts};
 use nalgebra::Point3;
 use showguard_shared::config::Config;
-use showguard_shared::grid::Grid;
 use showguard_shared::ipc::{
     GridTag, MAX_FALLEN, OccupancyHeader, OccupancyItem, RolloutHeader, RolloutPoint, monotonic_ns, topic,
 };
@@ -30,7 +29,7 @@ pub fn params_of(cfg: &Config) -> FusionParams {
 pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut rt = Runtime::new("fusion")?;
     let show = pipeline_show(cfg).map_err(|e| rt.fail(e))?;
-    let grid = Grid::new(*show.stage(), cfg.grid).map_err(|e| rt.fail(e))?;
+    let grid = show.grid(cfg.grid).map_err(|e| rt.fail(e))?;
     let params = params_of(cfg);
     let input = rt
         .bus()

@@ -23,7 +23,7 @@ use crate::prioritized::RrtDagPlanner;
 use crate::straight_line::StraightLine;
 use showguard_fusion::{Fusion, ParkingSpace};
 use showguard_shared::config::Config;
-use showguard_shared::grid::{CellKey, Grid, TileKey};
+use showguard_shared::grid::{CellKey, TileKey};
 use showguard_shared::ipc::{
     GridTag, MAX_FALLEN, OccupancyHeader, OccupancyItem, PlanHeader, PlanPoint, monotonic_ns,
     plan_point_count, plans_of, topic, write_plan_points,
@@ -124,7 +124,7 @@ pub fn fusion_of(h: &OccupancyHeader, items: &[OccupancyItem]) -> Result<Fusion,
 pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut rt = Runtime::new("planner")?;
     let show = pipeline_show(cfg).map_err(|e| rt.fail(e))?;
-    let grid = Grid::new(*show.stage(), cfg.grid).map_err(|e| rt.fail(e))?;
+    let grid = show.grid(cfg.grid).map_err(|e| rt.fail(e))?;
     let tag = GridTag::of(&grid);
     let limits = MotionLimits::from(&cfg.limits);
     let pc = &cfg.planner;

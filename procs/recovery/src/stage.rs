@@ -147,7 +147,7 @@ fn input_of<'a>(
 pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut rt = Runtime::new("recovery")?;
     let show = pipeline_show(cfg).map_err(|e| rt.fail(e))?;
-    let grid = Grid::new(*show.stage(), cfg.grid).map_err(|e| rt.fail(e))?;
+    let grid = show.grid(cfg.grid).map_err(|e| rt.fail(e))?;
     let params = params_of(cfg);
     let plans_in = rt.bus().subscriber::<PlanHeader, PlanPoint>(topic::PLAN)?;
     let fleet_in = rt.bus().subscriber::<FleetHeader, DroneSample>(topic::FLEET)?;

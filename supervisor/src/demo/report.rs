@@ -243,7 +243,7 @@ fn formation_series(run: &Run) -> Vec<FormationError> {
 pub fn write(run: &Run, out: &Path, a: &DemoArgs) -> Result<Summary> {
     let rec = &run.record;
     let show = &run.show;
-    let grid = Grid::new(*show.stage(), run.cfg.grid).context("the demo's grid")?;
+    let grid = show.grid(run.cfg.grid).context("the demo's grid")?;
     let dt = show.dt();
     let spares = show.drones().iter().filter(|d| d.hidden).count();
     // Latencies of the first incident and of every plan that answers its own incident.
