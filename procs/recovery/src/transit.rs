@@ -69,17 +69,29 @@ impl Hermite {
         a0.norm().max(a1.norm())
     }
 
+    /// The square of [`max_accel`](Self::max_accel).
+    fn max_accel_squared(&self) -> f64 {
+        let d = self.q - self.p;
+        let t = self.t;
+        let a0 = (d * (6.0 / t) - self.v * 4.0 - self.u * 2.0) / t;
+        let a1 = (d * (-6.0 / t) + self.v * 2.0 + self.u * 4.0) / t;
+        a0.norm_squared().max(a1.norm_squared())
+    }
+
     /// Whether the piece keeps within `lim` (speed at the interior samples, acceleration
     /// everywhere) and inside the grid.
     pub fn within(&self, lim: &MotionLimits, grid: &Grid) -> bool {
-        if self.t.is_nan() || self.t <= 0.0 || self.max_accel() > ACCEL_MARGIN * lim.max_accel {
+        // Norms compared squared (no square root per sample: this runs for every pair of
+        // the cost table, a few times per rendezvous step tried).
+        let amax = ACCEL_MARGIN * lim.max_accel;
+        if self.t.is_nan() || self.t <= 0.0 || !(self.max_accel_squared() <= amax * amax) {
             return false;
         }
         let (vxy, vz) = (SPEED_MARGIN * lim.max_speed_xy, SPEED_MARGIN * lim.max_speed_z);
         for k in 1..SPEED_SAMPLES {
             let x = f64::from(k) / f64::from(SPEED_SAMPLES);
             let w = self.velocity(x);
-            if w.xy().norm() > vxy || w.z.abs() > vz {
+            if !(w.xy().norm_squared() <= vxy * vxy) || w.z.abs() > vz {
                 return false;
             }
         }
@@ -97,9 +109,13 @@ impl Hermite {
         lim: &MotionLimits,
     ) -> bool {
         let d = q - p;
-        d.xy().norm() <= SPEED_MARGIN * lim.max_speed_xy * t
+        let (reach_xy, dv) = (
+            SPEED_MARGIN * lim.max_speed_xy * t,
+            ACCEL_MARGIN * lim.max_accel * t,
+        );
+        d.xy().norm_squared() <= reach_xy * reach_xy
             && d.z.abs() <= SPEED_MARGIN * lim.max_speed_z * t
-            && (u - v).norm() <= ACCEL_MARGIN * lim.max_accel * t
+            && (u - v).norm_squared() <= dv * dv
     }
 
     /// Arc length, m (16 chords).
