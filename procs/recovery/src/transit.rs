@@ -84,14 +84,15 @@ impl Hermite {
         // Norms compared squared (no square root per sample: this runs for every pair of
         // the cost table, a few times per rendezvous step tried).
         let amax = ACCEL_MARGIN * lim.max_accel;
-        if self.t.is_nan() || self.t <= 0.0 || !(self.max_accel_squared() <= amax * amax) {
+        let a2 = self.max_accel_squared();
+        if self.t.is_nan() || self.t <= 0.0 || a2.is_nan() || a2 > amax * amax {
             return false;
         }
         let (vxy, vz) = (SPEED_MARGIN * lim.max_speed_xy, SPEED_MARGIN * lim.max_speed_z);
         for k in 1..SPEED_SAMPLES {
             let x = f64::from(k) / f64::from(SPEED_SAMPLES);
             let w = self.velocity(x);
-            if !(w.xy().norm_squared() <= vxy * vxy) || w.z.abs() > vz {
+            if w.xy().norm_squared() > vxy * vxy || w.z.abs() > vz {
                 return false;
             }
         }
