@@ -1605,13 +1605,34 @@ fn grow<'p>(
         None => start,
     };
     let (end, t) = table.get_or_insert_with(|| (start, new()));
-    // Step by step (each step's segments written in one place), as reserving the plans
-    // one after the other would order them.
-    let plans: Vec<(DroneId, &Trajectory)> = plans.collect();
-    t.reserve_capacity(from, window_end, plans.len());
-    t.reserve_many(&plans, from, window_end, 1);
-    t.seal();
+    fill(t, plans, from, window_end);
     *end = window_end;
+}
+
+/// Reserves `plans` over `from..=to` in `table` and seals it: step by step (each step's
+/// segments written in one place), in the order reserving the plans one after the other
+/// would give.
+fn fill<'p>(
+    table: &mut Reservations,
+    plans: impl Iterator<Item = (DroneId, &'p Trajectory)>,
+    from: u32,
+    to: u32,
+) {
+    let plans: Vec<(DroneId, &Trajectory)> = plans.collect();
+    table.reserve_capacity(from, to, plans.len());
+    table.reserve_many(&plans, from, to, 1);
+    table.seal();
+}
+
+/// `table` with `plans` reserved over `from..=to` ([`fill`]).
+fn filled<'p>(
+    mut table: Reservations,
+    plans: impl Iterator<Item = (DroneId, &'p Trajectory)>,
+    from: u32,
+    to: u32,
+) -> Reservations {
+    fill(&mut table, plans, from, to);
+    table
 }
 
 /// Gives back the slots of the transits that meet a drone of `waiting` on its idle plan
@@ -1701,35 +1722,36 @@ fn verify(
     let keep = match keep {
         Some((end, k)) if *end >= window_end => k,
         _ => {
-            let mut k = Reservations::for_plans(input.grid, &input.body);
-            for p in &input.keep_flying {
-                reserve(&mut k, p.drone, &p.trajectory, start, window_end);
-            }
-            k.seal();
-            built = k;
+            built = filled(
+                Reservations::for_plans(input.grid, &input.body),
+                input.keep_flying.iter().map(|p| (p.drone, &p.trajectory)),
+                start,
+                window_end,
+            );
             &built
         }
     };
     let assigned: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
-    let mut rest = keep.empty_like();
-    for (d, traj) in &input.commanded_transits {
-        reserve(&mut rest, *d, traj, start, window_end);
-    }
-    for (c, h) in input.hidden.iter().enumerate() {
-        if !assigned.contains(&c) {
-            reserve(&mut rest, h.id, &idles[c], start, window_end);
-        }
-    }
-    for a in accepted {
-        reserve(
-            &mut rest,
-            input.hidden[a.col].id,
-            &a.trajectory,
-            start,
-            window_end,
-        );
-    }
-    rest.seal();
+    // Recovery and idle motion: earlier recoveries' transits, the idle hidden drones, the
+    // assigned drones' plans.
+    let rest = filled(
+        keep.empty_like(),
+        input
+            .commanded_transits
+            .iter()
+            .map(|(d, t)| (*d, t))
+            .chain(
+                input
+                    .hidden
+                    .iter()
+                    .enumerate()
+                    .filter(|(c, _)| !assigned.contains(c))
+                    .map(|(c, h)| (h.id, &idles[c])),
+            )
+            .chain(accepted.iter().map(|a| (input.hidden[a.col].id, &a.trajectory))),
+        start,
+        window_end,
+    );
     let is_assigned = |d: DroneId| accepted.iter().any(|a| input.hidden[a.col].id == d);
     let collision = |me: DroneId, other: DroneId, traj: &Trajectory, step: u32| {
         let cell = input
