@@ -280,8 +280,12 @@ impl Show {
     }
 
     /// The sample farthest from the middle of the show (the per-axis median of the
-    /// drones' first positions), or `None` for a show whose positions are not finite.
+    /// drones' first positions; a position that is not a number counts as farthest), or
+    /// `None` for a show without samples.
     pub fn farthest_sample(&self) -> Option<FarSample> {
+        if self.drones.is_empty() {
+            return None;
+        }
         let mid: [f64; 3] = std::array::from_fn(|ax| {
             let mut v: Vec<f64> = self
                 .drones

@@ -133,7 +133,7 @@ fn fill_count(rows: &[Vec<(u32, usize)>], cols: usize, threshold: u32) -> usize 
         let row = &rows[r];
         &row[..row.partition_point(|&(s, _)| s <= threshold)]
     };
-    // Column → its row; per row the stamp of the last search that visited it.
+    // Column → the row matched to it; per row, the root of the last search that visited it.
     let mut owner: Vec<Option<usize>> = vec![None; cols];
     let mut seen = vec![usize::MAX; rows.len()];
     let mut filled = 0;
@@ -142,7 +142,7 @@ fn fill_count(rows: &[Vec<(u32, usize)>], cols: usize, threshold: u32) -> usize 
         // of (row, next pair to try) so that no row count can overflow the thread's stack.
         let mut stack: Vec<(usize, usize)> = vec![(root, 0)];
         seen[root] = root;
-        let mut free_col: Option<usize> = None;
+        let mut found = false;
         while let Some(&mut (r, ref mut next)) = stack.last_mut() {
             let pairs = allowed(r);
             let Some(&(_, c)) = pairs.get(*next) else {
@@ -152,7 +152,7 @@ fn fill_count(rows: &[Vec<(u32, usize)>], cols: usize, threshold: u32) -> usize 
             *next += 1;
             match owner[c] {
                 None => {
-                    free_col = Some(c);
+                    found = true;
                     break;
                 }
                 Some(o) if seen[o] != root => {
@@ -164,7 +164,7 @@ fn fill_count(rows: &[Vec<(u32, usize)>], cols: usize, threshold: u32) -> usize 
         }
         // Flip the path: every row on the stack takes the column it tried last (the top
         // row the free one, each row below the one its child held).
-        if free_col.is_none() {
+        if !found {
             continue;
         }
         for &(r, next) in &stack {

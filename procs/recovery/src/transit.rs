@@ -60,22 +60,20 @@ impl Hermite {
             + self.u * (3.0 * x * x - 2.0 * x)
     }
 
-    /// The larger acceleration norm of the two ends (the largest of the piece), m/s².
-    pub fn max_accel(&self) -> f64 {
+    /// The accelerations at the two ends, m/s² (a cubic's acceleration is linear in time,
+    /// so the larger of the two is the largest of the piece).
+    fn end_accels(&self) -> (Vector3<f64>, Vector3<f64>) {
         let d = self.q - self.p;
         let t = self.t;
         let a0 = (d * (6.0 / t) - self.v * 4.0 - self.u * 2.0) / t;
         let a1 = (d * (-6.0 / t) + self.v * 2.0 + self.u * 4.0) / t;
-        a0.norm().max(a1.norm())
+        (a0, a1)
     }
 
-    /// The square of [`max_accel`](Self::max_accel).
-    fn max_accel_squared(&self) -> f64 {
-        let d = self.q - self.p;
-        let t = self.t;
-        let a0 = (d * (6.0 / t) - self.v * 4.0 - self.u * 2.0) / t;
-        let a1 = (d * (-6.0 / t) + self.v * 2.0 + self.u * 4.0) / t;
-        a0.norm_squared().max(a1.norm_squared())
+    /// The larger acceleration norm of the two ends (the largest of the piece), m/s².
+    pub fn max_accel(&self) -> f64 {
+        let (a0, a1) = self.end_accels();
+        a0.norm().max(a1.norm())
     }
 
     /// Whether the piece keeps within `lim` (speed at the interior samples, acceleration
@@ -84,7 +82,8 @@ impl Hermite {
         // Norms compared squared (no square root per sample: this runs for every pair of
         // the cost table, a few times per rendezvous step tried).
         let amax = ACCEL_MARGIN * lim.max_accel;
-        let a2 = self.max_accel_squared();
+        let (a0, a1) = self.end_accels();
+        let a2 = a0.norm_squared().max(a1.norm_squared());
         if self.t.is_nan() || self.t <= 0.0 || a2.is_nan() || a2 > amax * amax {
             return false;
         }
@@ -114,7 +113,8 @@ impl Hermite {
             SPEED_MARGIN * lim.max_speed_xy * t,
             ACCEL_MARGIN * lim.max_accel * t,
         );
-        d.xy().norm_squared() <= reach_xy * reach_xy
+        t > 0.0
+            && d.xy().norm_squared() <= reach_xy * reach_xy
             && d.z.abs() <= SPEED_MARGIN * lim.max_speed_z * t
             && (u - v).norm_squared() <= dv * dv
     }
