@@ -192,7 +192,8 @@ impl Reservations {
 
     /// [`reserve`](Self::reserve) of every `(owner, trajectory)` of `items` over steps
     /// `from..=to`, the steps split over `threads` threads. Each step holds its segments in
-    /// the order of `items`, as reserving them one after the other would.
+    /// the order of `items`, as reserving them one after the other would, and makes room
+    /// for them all at once.
     pub fn reserve_many(&mut self, items: &[(DroneId, &Trajectory)], from: u32, to: u32, threads: usize) {
         let (Some(start), Some(end)) = (
             items.iter().map(|(_, t)| t.start_step()).min(),
@@ -207,6 +208,7 @@ impl Reservations {
         let fill = |chunk: &mut [StepIndex], first: u32| -> f64 {
             let mut half = 0.0f64;
             for (s, idx) in (first..).zip(chunk.iter_mut()) {
+                idx.segs.reserve(items.len());
                 for &(owner, traj) in items {
                     let Some(a) = traj.at(s) else { continue };
                     let b = traj.at(s + 1).unwrap_or(a);

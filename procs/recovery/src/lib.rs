@@ -1609,9 +1609,9 @@ fn grow<'p>(
     *end = window_end;
 }
 
-/// Reserves `plans` over `from..=to` in `table` and seals it: step by step (each step's
-/// segments written in one place), in the order reserving the plans one after the other
-/// would give.
+/// Reserves `plans` over `from..=to` in `table` and seals it: step by step
+/// ([`Reservations::reserve_many`] on this thread: each step's segments written in one
+/// place), in the order reserving the plans one after the other would give.
 fn fill<'p>(
     table: &mut Reservations,
     plans: impl Iterator<Item = (DroneId, &'p Trajectory)>,
@@ -1619,7 +1619,6 @@ fn fill<'p>(
     to: u32,
 ) {
     let plans: Vec<(DroneId, &Trajectory)> = plans.collect();
-    table.reserve_capacity(from, to, plans.len());
     table.reserve_many(&plans, from, to, 1);
     table.seal();
 }
