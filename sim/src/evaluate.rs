@@ -324,7 +324,9 @@ pub fn evaluate<W: Write>(
             show.dt()
         )));
     }
-    let grid = Grid::new(*show.stage(), cfg.grid).map_err(|e| crate::SimError::Scenario(e.to_string()))?;
+    let grid = show
+        .grid(cfg.grid)
+        .map_err(|e| crate::SimError::Scenario(e.to_string()))?;
     if !(cfg.latency_s.is_finite() && cfg.latency_s >= 0.0) {
         return Err(crate::SimError::Scenario(format!(
             "latency {} s: expected seconds ≥ 0",
