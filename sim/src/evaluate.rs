@@ -135,6 +135,12 @@ pub struct EvalConfig {
     /// and are handed over together (the base station's pipeline answers one incident at
     /// a time). 0 calls the strategy at every step with a new detection.
     pub replan_interval: f64,
+    /// Minimum time between a call and the next call for newly detected drones, s (at
+    /// most [`replan_interval`](Self::replan_interval), which then only paces the
+    /// refreshes of drones seen off their rollouts). 0: a detection is handed over at the
+    /// step it is made, as the pipeline's event-driven stages do, unless an answer is
+    /// still pending.
+    pub detection_interval: f64,
     /// A hit that comes sooner than this after its hitter's detection, s, counts in
     /// [`Outcome::hits_within_reaction`] (see [`reaction_time`]).
     pub reaction_s: f64,
@@ -164,6 +170,7 @@ impl Default for EvalConfig {
             tail: 5.0,
             history: 30,
             replan_interval: 1.0,
+            detection_interval: 0.0,
             reaction_s: reaction_time(
                 &Body::default(),
                 showguard_shared::config::ShowLimits::default().max_accel,
@@ -506,7 +513,11 @@ pub fn evaluate<W: Write>(
         detected.extend_from_slice(&newly);
         detected.sort();
         pending.extend_from_slice(&newly);
-        let due = last_call.is_none_or(|t| fleet.time() - t >= cfg.replan_interval - 1e-9);
+        let since = |interval: f64| last_call.is_none_or(|t| fleet.time() - t >= interval - 1e-9);
+        let (due, due_detection) = (
+            since(cfg.replan_interval),
+            since(cfg.detection_interval.min(cfg.replan_interval)),
+        );
         // The answer that takes effect now (the pipeline is free for the next call) …
         let mut landed: Vec<Response> = take_due(&mut queued, fleet.step_index()).into_iter().collect();
         let plan_from = fleet.step_index() + latency_steps;
@@ -520,9 +531,9 @@ pub fn evaluate<W: Write>(
             detected: &detected,
             truth: &fleet,
         };
-        let call = due
-            && queued.is_none()
-            && (!pending.is_empty() || (!detected.is_empty() && strategy.stale(&incident)));
+        let call = queued.is_none()
+            && ((due_detection && !pending.is_empty())
+                || (due && (!pending.is_empty() || (!detected.is_empty() && strategy.stale(&incident)))));
         if call {
             last_call = Some(fleet.time());
             let started = Instant::now();

@@ -550,3 +550,68 @@ fn the_wind_and_each_fall_are_the_same_whatever_else_fails() {
         );
     }
 }
+
+/// Never stale; records the step of each call and the drones it was handed.
+struct DetectionLog {
+    calls: Vec<(u32, Vec<DroneId>)>,
+}
+
+impl Strategy for DetectionLog {
+    fn name(&self) -> &str {
+        "detection-log"
+    }
+
+    fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
+        self.calls.push((incident.step, incident.newly_detected.to_vec()));
+        Ok(Response::default())
+    }
+}
+
+/// Two drones far apart drop half a second apart; the calls the strategy gets.
+fn two_drops(tweak: impl Fn(&mut EvalConfig)) -> Vec<(u32, Vec<DroneId>)> {
+    let stage = Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 100.0]).unwrap();
+    let a = hover("A", Point3::new(-20.0, 0.0, 50.0));
+    let b = hover("B", Point3::new(20.0, 0.0, 50.0));
+    let c = hover("C", Point3::new(0.0, 20.0, 30.0));
+    let show = Arc::new(Show::new("scripted", 0.1, stage, vec![a, b, c]).unwrap());
+    let scenario = Scenario {
+        show,
+        failures: [(0, 10.0), (1, 10.5)]
+            .into_iter()
+            .map(|(d, onset)| ScheduledFailure {
+                drone: DroneId(d),
+                onset,
+                mode: FailureMode::Drop,
+            })
+            .collect(),
+        wind: WindParams {
+            mean: [0.0, 0.0],
+            gust_sigma: 0.0,
+            gust_tau: 5.0,
+        },
+        seed: 1,
+    };
+    let mut cfg = EvalConfig::default();
+    tweak(&mut cfg);
+    let mut log = DetectionLog { calls: Vec::new() };
+    evaluate::<std::io::Sink>(&scenario, &mut log, &cfg, None).unwrap();
+    log.calls
+}
+
+#[test]
+fn a_detection_is_handed_over_at_once_unless_a_detection_interval_holds_it() {
+    // By default each detection gets its own call at the step it is made.
+    let at_once = two_drops(|_| {});
+    assert_eq!(at_once.len(), 2, "{at_once:?}");
+    assert_eq!(at_once[0].1, vec![DroneId(0)]);
+    assert_eq!(at_once[1].1, vec![DroneId(1)]);
+    let gap = at_once[1].0 - at_once[0].0;
+    assert!((1..10).contains(&gap), "{at_once:?}");
+    // With a 1 s detection interval the second drop waits for it: one second after the
+    // first call at the earliest (the same detections, so the same first call).
+    let held = two_drops(|c| c.detection_interval = 1.0);
+    assert_eq!(held.len(), 2, "{held:?}");
+    assert_eq!(held[0], at_once[0]);
+    assert_eq!(held[1].0, at_once[0].0 + 10, "{held:?}");
+    assert_eq!(held[1].1, vec![DroneId(1)]);
+}

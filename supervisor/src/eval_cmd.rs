@@ -81,6 +81,11 @@ pub enum EvalCmd {
         /// Minimum time between two calls of a strategy, s (detections wait meanwhile).
         #[arg(long, default_value_t = 1.0)]
         replan_interval: f64,
+        /// Minimum time between a call and a call for newly detected drones, s (0: each
+        /// detection is handed over at the step it is made, as the pipeline's stages do;
+        /// capped by the replan interval, which then paces only the refreshes).
+        #[arg(long, default_value_t = 0.0)]
+        detection_interval: f64,
         /// How long after a call its answer takes effect, s: plans start that much after
         /// the telemetry they are made from, and the next call waits for the answer
         /// (e.g. the pipeline's measured p99; 0 applies answers at once, optimistic).
@@ -140,6 +145,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
             strategies,
             recovery,
             replan_interval,
+            detection_interval,
             latency_s,
             jobs,
             out,
@@ -148,6 +154,9 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
         } => {
             if !(replan_interval.is_finite() && replan_interval >= 0.0) {
                 anyhow::bail!("--replan-interval {replan_interval}: expected seconds ≥ 0");
+            }
+            if !(detection_interval.is_finite() && detection_interval >= 0.0) {
+                anyhow::bail!("--detection-interval {detection_interval}: expected seconds ≥ 0");
             }
             if !(latency_s.is_finite() && latency_s >= 0.0) {
                 anyhow::bail!("--latency-s {latency_s}: expected seconds ≥ 0");
@@ -177,6 +186,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
                 seed,
                 layouts: if cluster { Layouts::Clustered } else { layouts },
                 replan_interval,
+                detection_interval,
                 latency_s,
                 jobs: jobs
                     .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))

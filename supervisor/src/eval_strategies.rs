@@ -78,6 +78,9 @@ pub struct RunParams {
     pub strategies: Vec<String>,
     /// Minimum time between two calls of a strategy, s.
     pub replan_interval: f64,
+    /// Minimum time between a call and a call for newly detected drones, s
+    /// ([`EvalConfig::detection_interval`](showguard_sim::evaluate::EvalConfig::detection_interval)).
+    pub detection_interval: f64,
     /// How long after a call its answer takes effect, s
     /// ([`EvalConfig::latency_s`](showguard_sim::evaluate::EvalConfig::latency_s)).
     pub latency_s: f64,
@@ -262,6 +265,10 @@ pub struct RunIdentity {
     pub layouts: Layouts,
     /// Minimum time between two strategy calls, s.
     pub replan_interval: f64,
+    /// Minimum time before a call for new detections, s (absent in the files of builds
+    /// before it: the replan interval).
+    #[serde(default)]
+    pub detection_interval: Option<f64>,
     /// Answer latency, s (absent in the files of builds before it: 0).
     #[serde(default)]
     pub latency_s: f64,
@@ -304,6 +311,7 @@ impl RunIdentity {
             fallen: [run.fallen.0, run.fallen.1],
             layouts: run.layouts,
             replan_interval: run.replan_interval,
+            detection_interval: Some(run.detection_interval),
             latency_s: run.latency_s,
         })
     }
@@ -320,6 +328,14 @@ impl RunIdentity {
             (
                 "replan interval",
                 self.replan_interval.to_bits() != other.replan_interval.to_bits(),
+            ),
+            (
+                "detection interval",
+                self.detection_interval.unwrap_or(self.replan_interval).to_bits()
+                    != other
+                        .detection_interval
+                        .unwrap_or(other.replan_interval)
+                        .to_bits(),
             ),
             ("latency", self.latency_s.to_bits() != other.latency_s.to_bits()),
         ]
@@ -484,6 +500,7 @@ pub fn run(
         grid: cfg.grid,
         body: cfg.drone,
         replan_interval: run.replan_interval,
+        detection_interval: run.detection_interval,
         latency_s: run.latency_s,
         reaction_s: showguard_sim::evaluate::reaction_time(&cfg.drone, cfg.limits.max_accel),
         ..EvalConfig::default()

@@ -334,6 +334,9 @@ impl RrtDagPlanner {
         let batch = self.batch.max(1);
         // Drones that gave way to a mover boxing them in, and how often.
         let mut yielded: std::collections::HashMap<DroneId, u32> = std::collections::HashMap::new();
+        // Drones of the show moved because a mover was boxed in by them (`base` passes
+        // over their show paths).
+        let mut promoted_from_show: Vec<DroneId> = Vec::new();
         // Time in the parallel DAG rounds, and their number (for the debug log).
         let (mut t_round, mut rounds) = (std::time::Duration::ZERO, 0usize);
         while !pending.is_empty() {
@@ -441,6 +444,28 @@ impl RrtDagPlanner {
                             accept(p, &mut fixed, &mut accepted, fusion.t0, park_by);
                             continue;
                         }
+                        // Boxed in by a drone that keeps flying the show right beside it
+                        // (a formation neighbour: every way out meets it): that one moves
+                        // too, planned first, around this one held where it is. Bounded by
+                        // the give-ways of this drone; a drone moved this way does not move others.
+                        if let Unreached::NoParkingVertex { refused, .. } = &why
+                            && let Some((b, n)) = refused.blocker
+                            && 2 * n >= refused.reserved
+                            && b != id
+                            && !promoted_from_show.contains(&id)
+                            && !failed.contains(&b)
+                            && !movers.iter().any(|(m, _)| *m == b)
+                            && show.drone(b).is_some()
+                            && give_way(&mut yielded, id)
+                        {
+                            tracing::debug!(drone = %id, blocker = %b, "boxed in by a drone that keeps flying: it moves too, first");
+                            movers.push((b, crate::MoveReason::Detour));
+                            promoted_from_show.push(b);
+                            base.set_ignored(promoted_from_show.iter().copied());
+                            taken_back.push((b, 0));
+                            deferred.push((id, attempt));
+                            continue;
+                        }
                         let speed = show
                             .drone(id)
                             .map(|d| d.trajectory.velocity(fusion.t0, dt).norm());
@@ -496,6 +521,15 @@ impl RrtDagPlanner {
             pending = next_pending(&pending[take..], again, &promoted, taken_back, deferred, batch);
         }
         unplaced.retain(|d| !kept.contains(d));
+        // A drone moved off the show that found no plan flies its show after all (it never
+        // had to move: not a failure); the plans were made around its show path.
+        let stay_in_show: Vec<DroneId> = promoted_from_show
+            .iter()
+            .copied()
+            .filter(|d| unplaced.contains(d))
+            .collect();
+        unplaced.retain(|d| !stay_in_show.contains(d));
+        movers.retain(|(d, _)| !stay_in_show.contains(d));
         // The fallbacks: accepted paths that rest outside the parking space.
         let outside_parking = accepted
             .iter()
@@ -514,6 +548,9 @@ impl RrtDagPlanner {
                 .collect(),
         };
         let t_merge = clock.elapsed();
+        // A drone moved off the show that found no plan flies its show after all.
+        promoted_from_show.retain(|d| plan.plans.iter().any(|p| p.drone == *d));
+        base.set_ignored(promoted_from_show.iter().copied());
         let collision = verify(&plan, &base, fusion.t0, self.threads);
         tracing::debug!(
             movers = movers.len(),
