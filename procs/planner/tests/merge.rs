@@ -610,3 +610,39 @@ fn a_show_drone_that_jumps_far_away_does_not_stall_the_planner() {
     // stage); the movers' plans pass it on the show as it should have been.
     assert_eq!(full_check(&inc, &out), Ok(()));
 }
+
+/// A mover whose every way out meets one drone that keeps flying the show beside it (a
+/// formation neighbour) is not left flying its show into the hit zone: that drone moves
+/// too, planned first, and the mover is planned around it. Small DAGs make movers boxed in
+/// often; every drone moved this way has a plan, and the whole formation stays
+/// collision-free.
+#[test]
+fn a_mover_boxed_in_by_a_drone_that_keeps_flying_moves_that_drone_first() {
+    let mut small = planner();
+    small.dag.vertex_budget = 12;
+    small.max_attempts = 1;
+    small.rest_fallback = false;
+    let mut promoted = 0;
+    for seed in 1..=6 {
+        let inc = incident(150, 6, seed);
+        let must = showguard_planner::who_moves(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed);
+        let out = small
+            .plan(&inc.show, &inc.grid, &inc.body, &inc.fusion, &inc.failed, seed)
+            .unwrap();
+        full_check(&inc, &out).unwrap();
+        assert!(out.collision.is_ok(), "{:?}", out.collision);
+        for (d, _) in &out.movers {
+            if must.iter().any(|(m, _)| m == d) {
+                continue;
+            }
+            promoted += 1;
+            assert!(!inc.failed.contains(d));
+            assert!(
+                out.plan.plans.iter().any(|p| p.drone == *d),
+                "seed {seed}: {d} was moved off the show without a plan"
+            );
+            assert!(!out.unplaced.contains(d));
+        }
+    }
+    assert!(promoted > 0, "no mover was boxed in by a drone that keeps flying");
+}
