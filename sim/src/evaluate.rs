@@ -86,7 +86,7 @@ pub trait Strategy {
     /// Called before each scenario with its seed: forget the previous scenario.
     fn reset(&mut self, _seed: u64) {}
     /// Called when new failures have been detected (at most every
-    /// [`EvalConfig::replan_interval`]), and when [`stale`](Strategy::stale) says so.
+    /// [`EvalConfig::detection_interval`]), and when [`stale`](Strategy::stale) says so.
     fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError>;
     /// Called when no detection is pending but some drone has failed (at most every
     /// [`EvalConfig::replan_interval`]): whether what the strategy assumed about the
@@ -131,15 +131,16 @@ pub struct EvalConfig {
     pub tail: f64,
     /// Steps of telemetry history handed to the strategy.
     pub history: usize,
-    /// Minimum time between two calls of the strategy, s: detections made meanwhile wait
-    /// and are handed over together (the base station's pipeline answers one incident at
-    /// a time). 0 calls the strategy at every step with a new detection.
+    /// Minimum time between a call and a refresh (a call because the strategy is
+    /// [`stale`](Strategy::stale)), s; it also caps
+    /// [`detection_interval`](Self::detection_interval). 0 may call the strategy at every
+    /// step.
     pub replan_interval: f64,
     /// Minimum time between a call and the next call for newly detected drones, s (at
-    /// most [`replan_interval`](Self::replan_interval), which then only paces the
-    /// refreshes of drones seen off their rollouts). 0: a detection is handed over at the
-    /// step it is made, as the pipeline's event-driven stages do, unless an answer is
-    /// still pending.
+    /// most [`replan_interval`](Self::replan_interval)); detections made meanwhile wait
+    /// and are handed over together. 0: a detection is handed over at the step it is
+    /// made, as the pipeline's event-driven stages do, unless an answer is still pending
+    /// (the base station's pipeline answers one call at a time).
     pub detection_interval: f64,
     /// A hit that comes sooner than this after its hitter's detection, s, counts in
     /// [`Outcome::hits_within_reaction`] (see [`reaction_time`]).
@@ -531,9 +532,10 @@ pub fn evaluate<W: Write>(
             detected: &detected,
             truth: &fleet,
         };
+        // (`due` implies `due_detection`: the detection interval is capped by the other.)
         let call = queued.is_none()
             && ((due_detection && !pending.is_empty())
-                || (due && (!pending.is_empty() || (!detected.is_empty() && strategy.stale(&incident)))));
+                || (due && !detected.is_empty() && strategy.stale(&incident)));
         if call {
             last_call = Some(fleet.time());
             let started = Instant::now();

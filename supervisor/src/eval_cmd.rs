@@ -78,7 +78,8 @@ pub enum EvalCmd {
         /// goes on with holes); default: `recovery.assigner` of the config.
         #[arg(long)]
         recovery: Option<String>,
-        /// Minimum time between two calls of a strategy, s (detections wait meanwhile).
+        /// Minimum time between a call and a refresh of a strategy whose picture of a
+        /// fallen drone went stale, s (also caps --detection-interval).
         #[arg(long, default_value_t = 1.0)]
         replan_interval: f64,
         /// Minimum time between a call and a call for newly detected drones, s (0: each

@@ -76,7 +76,8 @@ pub struct RunParams {
     pub layouts: Layouts,
     /// Strategy names (see [`strategies::NAMES`]).
     pub strategies: Vec<String>,
-    /// Minimum time between two calls of a strategy, s.
+    /// Minimum time between a call and a refresh, s
+    /// ([`EvalConfig::replan_interval`](showguard_sim::evaluate::EvalConfig::replan_interval)).
     pub replan_interval: f64,
     /// Minimum time between a call and a call for newly detected drones, s
     /// ([`EvalConfig::detection_interval`](showguard_sim::evaluate::EvalConfig::detection_interval)).
@@ -263,7 +264,7 @@ pub struct RunIdentity {
     pub fallen: [usize; 2],
     /// Layouts.
     pub layouts: Layouts,
-    /// Minimum time between two strategy calls, s.
+    /// Minimum time between a call and a refresh, s.
     pub replan_interval: f64,
     /// Minimum time before a call for new detections, s (absent in the files of builds
     /// before it: the replan interval).

@@ -548,7 +548,7 @@ impl RrtDagPlanner {
                 .collect(),
         };
         let t_merge = clock.elapsed();
-        // A drone moved off the show that found no plan flies its show after all.
+        // The check passes over the show paths of the drones moved off the show only.
         promoted_from_show.retain(|d| plan.plans.iter().any(|p| p.drone == *d));
         base.set_ignored(promoted_from_show.iter().copied());
         let collision = verify(&plan, &base, fusion.t0, self.threads);
