@@ -444,13 +444,14 @@ impl RrtDagPlanner {
                             accept(p, &mut fixed, &mut accepted, fusion.t0, park_by);
                             continue;
                         }
-                        // Boxed in by a drone that keeps flying the show right beside it
-                        // (a formation neighbour: every way out meets it): that one moves
-                        // too, planned first, around this one held where it is. Bounded by
-                        // the give-ways of this drone; a drone moved this way does not move others.
+                        // Boxed in by drones that keep flying the show right beside it
+                        // (formation neighbours: every way out meets one): the one that
+                        // refused most moves too, planned first, around this one held
+                        // where it is, and this one is planned again. Bounded by the
+                        // give-ways of this drone (so up to three of them move); a drone
+                        // moved this way does not move others.
                         if let Unreached::NoParkingVertex { refused, .. } = &why
-                            && let Some((b, n)) = refused.blocker
-                            && 2 * n >= refused.reserved
+                            && let Some((b, _)) = refused.blocker
                             && b != id
                             && !promoted_from_show.contains(&id)
                             && !failed.contains(&b)
