@@ -786,6 +786,8 @@ struct Prepared<'a> {
     legs: Vec<Vec<Leg<'a>>>,
     idles: Vec<Trajectory>,
     idle_conflict: Vec<Option<PlanConflict>>,
+    /// The vacancies each parked drone's idle plan stays in the way of ([`Idles::closes`]).
+    closes: Vec<Vec<usize>>,
     table: CostTable,
     /// The obstacles' table ([`RecoveryInput::obstacles`]).
     obstacles: Reservations,
@@ -823,7 +825,11 @@ fn prepare<'a>(input: &RecoveryInput<'a>, params: &RecoveryParams) -> Result<Pre
         })
         .collect();
     let clock = std::time::Instant::now();
-    let (idles, idle_conflict) = choose_idles(input, &slots)?;
+    let Idles {
+        plans: idles,
+        unresolved: idle_conflict,
+        closes,
+    } = choose_idles(input, &slots)?;
     tracing::debug!(
         ms = clock.elapsed().as_secs_f64() * 1e3,
         "idle plans of the parked drones"
@@ -860,6 +866,7 @@ fn prepare<'a>(input: &RecoveryInput<'a>, params: &RecoveryParams) -> Result<Pre
         legs,
         idles,
         idle_conflict,
+        closes,
         table,
         obstacles,
     })
@@ -880,6 +887,7 @@ fn merge_with(
         legs,
         idles,
         idle_conflict,
+        closes,
         table,
         obstacles,
     } = prep;
@@ -1070,6 +1078,25 @@ fn merge_with(
         rounds,
         "assigned and merged"
     );
+    // A parked drone left idle in the way of vacant slots keeps them vacant: a drone given
+    // one of them goes idle instead (and may leave slots vacant in turn).
+    loop {
+        let idle_in_way: HashSet<usize> = (0..cols)
+            .filter(|&c| !closes[c].is_empty() && accepted.iter().all(|a| a.col != c))
+            .flat_map(|c| closes[c].iter().copied())
+            .collect();
+        let before = accepted.len();
+        accepted.retain(|a| {
+            let keep = !idle_in_way.contains(&a.row);
+            if !keep {
+                tracing::debug!(slot = %input.vacancies[a.row], hidden = %input.hidden[a.col].id, "slot given back: a parked drone left idle stays in its way");
+            }
+            keep
+        });
+        if accepted.len() == before {
+            break;
+        }
+    }
     // Final check; an assignment still in conflict (with a drone that fell back to idle)
     // is dropped and its drone goes idle, until none is left in conflict.
     let keep = keep_table;
@@ -1084,6 +1111,17 @@ fn merge_with(
         collision = verify(input, idles, &accepted, keep.as_ref(), obstacles);
     }
     let taken: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
+    for (c, rows) in closes
+        .iter()
+        .enumerate()
+        .filter(|(c, r)| !r.is_empty() && !taken.contains(c))
+    {
+        tracing::info!(
+            drone = %input.hidden[c].id,
+            slots = ?rows.iter().map(|&r| input.vacancies[r]).collect::<Vec<_>>(),
+            "a parked drone with no way clear of the show stays in the way of vacant slots: they stay vacant"
+        );
+    }
     let inherited = collision.clone().unwrap_or_default();
     if !inherited.is_empty() {
         tracing::warn!(
@@ -1096,7 +1134,7 @@ fn merge_with(
         && let Some(c) = idle_conflict
             .iter()
             .enumerate()
-            .find_map(|(c, x)| x.as_ref().filter(|_| !taken.contains(&c)))
+            .find_map(|(c, x)| x.as_ref().filter(|_| !taken.contains(&c) && closes[c].is_empty()))
     {
         // A vacant slot's path: a pair of drones once the slot is taken over.
         let c = match *c {
@@ -1380,24 +1418,36 @@ fn slot_owner(r: usize) -> DroneId {
     DroneId(u32::MAX - r as u32)
 }
 
+/// What [`choose_idles`] decided, per hidden drone.
+struct Idles {
+    /// The idle plan.
+    plans: Vec<Trajectory>,
+    /// The first conflict of a parked drone no clear choice avoids.
+    unresolved: Vec<Option<PlanConflict>>,
+    /// The vacancies (indices) whose slots such a drone's plan meets, when it meets no
+    /// one else: they stay vacant unless the drone takes one itself.
+    closes: Vec<Vec<usize>>,
+}
+
 /// The idle plan of every hidden drone: its own, except for a parked drone whose
 /// hovering would meet a show trajectory (of the drones that keep flying, the idle spares
 /// or any vacant slot, its own included) before the show ends; it moves out of the way
 /// instead (straight down, up, to the rear or a side edge, then the rest spots of a stage
 /// lattice nearest first: the first clear one, see [`rest_spots`]). Returns
 /// the plans and the first conflict no choice avoids.
-#[allow(clippy::type_complexity)]
-fn choose_idles(
-    input: &RecoveryInput<'_>,
-    slots: &[&Trajectory],
-) -> Result<(Vec<Trajectory>, Vec<Option<PlanConflict>>), RecoveryError> {
+fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idles, RecoveryError> {
     let mut idles: Vec<Trajectory> = input.hidden.iter().map(|h| h.idle.clone()).collect();
     let mut unresolved = vec![None; input.hidden.len()];
+    let mut closes = vec![Vec::new(); input.hidden.len()];
     let parked: Vec<usize> = (0..input.hidden.len())
         .filter(|&c| input.hidden[c].parked)
         .collect();
     if parked.is_empty() {
-        return Ok((idles, unresolved));
+        return Ok(Idles {
+            plans: idles,
+            unresolved,
+            closes,
+        });
     }
     let start = input.start;
     let end = input
@@ -1473,13 +1523,17 @@ fn choose_idles(
         ];
         let spacing = input.limits.parking_spacing.max(2.0 * body.radius) * REST_LATTICE_SPACINGS;
         // (The lattice is built only when the fixed moves are spent.)
-        let lattice = std::iter::once(()).flat_map(|()| rest_spots(&h.p, &lo, &hi, margin, spacing));
-        let targets = fixed.into_iter().chain(lattice.take(MAX_REST_SPOTS));
-        let options = std::iter::once(Ok(h.idle.clone())).chain(targets.map(|to| {
-            showguard_planner::straight_move(h.id, h.p, to, start, end, dt, &input.limits)
-                .map_err(|e| RecoveryError::Setup(e.to_string()))
-        }));
+        let options = || {
+            let lattice = std::iter::once(()).flat_map(|()| rest_spots(&h.p, &lo, &hi, margin, spacing));
+            let targets = fixed.into_iter().chain(lattice.take(MAX_REST_SPOTS));
+            std::iter::once(Ok(h.idle.clone())).chain(targets.map(|to| {
+                showguard_planner::straight_move(h.id, h.p, to, start, end, dt, &input.limits)
+                    .map_err(|e| RecoveryError::Setup(e.to_string()))
+            }))
+        };
         let mut first_hit = None;
+        // Whom each option met first.
+        let mut hits = Vec::new();
         let mut pick = None;
         // Whether hovering on where it is parked meets someone during step `s`: only
         // there is a move forgiven a conflict near the start.
@@ -1490,7 +1544,7 @@ fn choose_idles(
                     || undecided_hover(h.id, &w, &decided).is_some()
             })
         };
-        for option in options {
+        for option in options() {
             let option = option?;
             // A conflict of a pair already in conflict at the start step, while the two
             // separate, is inherited (see `RecoveryPlan::inherited`), where hovering on
@@ -1518,7 +1572,56 @@ fn choose_idles(
                 }
                 Some(x) => {
                     first_hit.get_or_insert(x);
+                    hits.push(x.1);
                 }
+            }
+        }
+        // With no clear choice: the one that meets vacant slots only, the fewest of them
+        // (each then stays vacant: nobody flies it past the drone).
+        if pick.is_none() {
+            let mut fewest: Option<(Trajectory, Vec<usize>)> = None;
+            // (An option that met a drone first meets it here too.)
+            let slots_first = options()
+                .zip(&hits)
+                .filter(|(_, other)| named(**other) != **other);
+            for (option, _) in slots_first {
+                let option = option?;
+                // Only vacant slots may be met: no other parked drone (decided, or hovering
+                // until it is) and no one flying.
+                let slot = |d: DroneId| named(d) != d;
+                let clear_of_parked = others.all_conflicts(h.id, &option, slot).is_some()
+                    && hovers
+                        .all_conflicts(h.id, &option, |d| decided.contains(&d))
+                        .is_some();
+                let Some(met) = clear_of_parked
+                    .then(|| index.all_conflicts(h.id, &option, slot))
+                    .flatten()
+                else {
+                    continue;
+                };
+                let mut slots_met: Vec<usize> = met.iter().map(|(_, d)| (u32::MAX - d.0) as usize).collect();
+                slots_met.sort_unstable();
+                slots_met.dedup();
+                if fewest.as_ref().is_none_or(|(_, f)| slots_met.len() < f.len()) {
+                    let done = slots_met.len() <= 1;
+                    fewest = Some((option, slots_met));
+                    if done {
+                        break;
+                    }
+                }
+            }
+            match fewest {
+                Some((t, slots_met)) if slots_met.is_empty() => pick = Some(t),
+                Some((t, slots_met)) => {
+                    tracing::debug!(
+                        drone = %h.id,
+                        slots = ?slots_met.iter().map(|&r| input.vacancies[r]).collect::<Vec<_>>(),
+                        "a parked drone with no clear idle plan stays in the way of vacant slots only"
+                    );
+                    idles[c] = t;
+                    closes[c] = slots_met;
+                }
+                None => {}
             }
         }
         match pick {
@@ -1549,7 +1652,11 @@ fn choose_idles(
         others.push(h.id, std::borrow::Cow::Owned(idles[c].clone()));
         decided.insert(h.id);
     }
-    Ok((idles, unresolved))
+    Ok(Idles {
+        plans: idles,
+        unresolved,
+        closes,
+    })
 }
 
 /// Rest spots tried for an idle parked drone once its fixed moves all meet someone, at
@@ -2237,7 +2344,11 @@ mod tests {
         assert_eq!(input.vacancies, vec![me]);
         let c = input.hidden.iter().position(|h| h.id == me).unwrap();
         let slots: Vec<&Trajectory> = vec![slot];
-        let (idles, unresolved) = choose_idles(&input, &slots).unwrap();
+        let Idles {
+            plans: idles,
+            unresolved,
+            ..
+        } = choose_idles(&input, &slots).unwrap();
         // Whoever takes the slot over would meet it: it moves away, or says it cannot.
         assert!(
             idles[c] != input.hidden[c].idle || unresolved[c].is_some(),
@@ -2257,6 +2368,85 @@ mod tests {
                         (p - q).norm() > 2.0 * Body::default().radius,
                         "meets its slot at step {s}"
                     );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_parked_drone_with_no_way_out_keeps_the_slots_it_is_in_the_way_of_vacant() {
+        let (show, grid) = sixty();
+        let start = (show.n_steps() / 2) as u32;
+        let end = show.n_steps() as u32 - 1;
+        let (lo, hi) = (grid.stage().min(), grid.stage().max());
+        let inside = |p: &Point3<f64>| (0..3).all(|a| p[a] - lo[a] > 3.0 && hi[a] - p[a] > 3.0);
+        let clear_of_others = |me: DroneId, p: &Point3<f64>| {
+            show.drones().iter().filter(|d| d.id != me).all(|d| {
+                (start..=d.trajectory.end_step()).all(|s| (d.trajectory.at_clamped(s) - p).norm() > 2.0)
+            })
+        };
+        // Parked where its own slot passes later, away from everyone else.
+        let (me, at) = (0..show.drones().len() as u32)
+            .map(DroneId)
+            .filter(|d| !show.drone(*d).unwrap().hidden)
+            .find_map(|d| {
+                let slot = &show.drone(d).unwrap().trajectory;
+                (100..end - start)
+                    .step_by(10)
+                    .filter_map(|k| slot.at(start + k))
+                    .find(|p| (slot.at_clamped(start) - p).norm() > 4.0 && inside(p) && clear_of_others(d, p))
+                    .map(|p| (d, p))
+            })
+            .expect("precondition: a point only its own slot passes");
+        let mut input = RecoveryInput::from_incident(
+            &show,
+            &grid,
+            Body::default(),
+            MotionLimits::default(),
+            start,
+            start,
+            &[],
+            &[(me, at)],
+        )
+        .unwrap();
+        assert_eq!(input.vacancies, vec![me]);
+        // A shell of hovering drones 2.5 m around it: every way out meets one of them,
+        // hovering meets none (only its slot, later).
+        let n = 80;
+        for k in 0..n {
+            let z = 1.0 - 2.0 * (k as f64 + 0.5) / n as f64;
+            let phi = k as f64 * std::f64::consts::PI * (3.0 - 5f64.sqrt());
+            let r = (1.0 - z * z).sqrt();
+            let dir = Vector3::new(r * phi.cos(), r * phi.sin(), z);
+            input.keep_flying.push(hovering(&show, k, at + 2.5 * dir, start));
+        }
+        let c = input.hidden.iter().position(|h| h.id == me).unwrap();
+        let slot = &show.drone(me).unwrap().trajectory;
+        let idles = choose_idles(&input, &[slot]).unwrap();
+        assert!(
+            idles.unresolved[c].is_some(),
+            "precondition: no way clear of everyone"
+        );
+        assert_eq!(
+            idles.closes[c],
+            vec![0],
+            "it stays in the way of its own slot only"
+        );
+        assert_eq!(idles.plans[c], input.hidden[c].idle, "it hovers on");
+        // The spares would take the slot over and fly into it: nobody does.
+        let plan = plan_recovery(&input, &RecoveryParams::default()).unwrap();
+        assert_eq!(plan.collision, Ok(()));
+        assert!(
+            plan.assignments.iter().all(|a| a.slot != me),
+            "{:?}",
+            plan.assignments
+        );
+        assert_eq!(plan.unfilled, vec![me]);
+        let contact = 2.0 * Body::default().radius;
+        for a in &plan.assignments {
+            for s in start..=a.trajectory.end_step() {
+                if let Some(p) = a.trajectory.at(s) {
+                    assert!((p - at).norm() > contact, "{} meets it at step {s}", a.hidden);
                 }
             }
         }
@@ -2316,7 +2506,11 @@ mod tests {
         }
         let c = input.hidden.iter().position(|h| h.id == me).unwrap();
         let slot = &show.drone(me).unwrap().trajectory;
-        let (idles, unresolved) = choose_idles(&input, &[slot]).unwrap();
+        let Idles {
+            plans: idles,
+            unresolved,
+            ..
+        } = choose_idles(&input, &[slot]).unwrap();
         assert!(unresolved[c].is_none(), "no rest spot: {:?}", unresolved[c]);
         let rest = *idles[c].points().last().unwrap();
         assert!(
@@ -2349,7 +2543,11 @@ mod tests {
         let later = later.trajectory;
         let c = input.hidden.iter().position(|h| h.id == spare).unwrap();
         assert!(input.hidden[c].parked && input.hidden[c].own_slot.is_none());
-        let (idles, unresolved) = choose_idles(&input, &[]).unwrap();
+        let Idles {
+            plans: idles,
+            unresolved,
+            ..
+        } = choose_idles(&input, &[]).unwrap();
         assert!(unresolved[c].is_none(), "no way out: {:?}", unresolved[c]);
         assert!(idles[c] != input.hidden[c].idle, "it hovers where the show flies");
         for s in later.start_step()..=later.end_step() {

@@ -143,6 +143,63 @@ impl<'a> SweepIndex<'a> {
         }
         best
     }
+
+    /// Every drone (other than `me`) whose swept body shares a cell with `traj`'s during a
+    /// step of `from..=to`, each with the first such step, in index order; `None` as soon
+    /// as one of them is not `allowed`.
+    pub fn all_conflicts(
+        &self,
+        me: DroneId,
+        traj: &Trajectory,
+        allowed: impl Fn(DroneId) -> bool,
+    ) -> Option<Vec<(u32, DroneId)>> {
+        let near = 2.0 * self.body.radius + 3f64.sqrt() * self.grid.spec().cell;
+        let n_chunks = ((self.to.saturating_sub(self.from)) / CHUNK + 1) as usize;
+        let boxes: Vec<Option<Aabb>> = (0..n_chunks)
+            .map(|c| {
+                let a = self.from + c as u32 * CHUNK;
+                let b = (a + CHUNK).min(self.to.saturating_add(1));
+                Aabb::of((a..=b).filter_map(|s| traj.at(s)))
+            })
+            .collect();
+        let (mut mine, mut theirs) = (Vec::new(), Vec::new());
+        let mut found = Vec::new();
+        for (id, t, theirs_boxes) in &self.items {
+            if *id == me {
+                continue;
+            }
+            'item: for (c, bx) in boxes.iter().enumerate() {
+                let Some(bx) = bx else { continue };
+                if !theirs_boxes[c].is_some_and(|o| o.near(bx, near)) {
+                    continue;
+                }
+                let a = self.from + c as u32 * CHUNK;
+                let b = (a + CHUNK).min(self.to.saturating_add(1));
+                for s in a..b.min(self.to + 1) {
+                    let (Some(p0), Some(q0)) = (traj.at(s), t.at(s)) else {
+                        continue;
+                    };
+                    let p1 = traj.at(s + 1).unwrap_or(p0);
+                    let q1 = t.at(s + 1).unwrap_or(q0);
+                    if segment_distance(&p0, &p1, &q0, &q1) > near {
+                        continue;
+                    }
+                    mine.clear();
+                    theirs.clear();
+                    capsule_cells(&self.grid, &p0, &p1, self.body.radius, &mut mine);
+                    capsule_cells(&self.grid, &q0, &q1, self.body.radius, &mut theirs);
+                    if intersect(&mine, &theirs) {
+                        if !allowed(*id) {
+                            return None;
+                        }
+                        found.push((s, *id));
+                        break 'item;
+                    }
+                }
+            }
+        }
+        Some(found)
+    }
 }
 
 fn intersect(a: &[CellKey], b: &[CellKey]) -> bool {
@@ -182,5 +239,30 @@ mod tests {
         assert!((260..=300).contains(&s), "{s}");
         assert_eq!(idx.first_conflict(DroneId(3), &far), None);
         assert_eq!(idx.first_conflict(DroneId(1), &mover), None);
+        // Every drone met, with its first step: the crossing one only.
+        let both = SweepIndex::new(
+            &g,
+            &Body::default(),
+            [(DroneId(1), &mover), (DroneId(4), &far)],
+            0,
+            400,
+        );
+        let any = |_| true;
+        assert_eq!(
+            both.all_conflicts(DroneId(2), &hover, any),
+            Some(vec![(s, DroneId(1))])
+        );
+        assert_eq!(both.all_conflicts(DroneId(2), &hover, |d| d != DroneId(1)), None);
+        // Beside the far hover from the start, and crossed by the mover later.
+        let beside = Trajectory::hover(0, Point3::new(0.0, 4.6, 10.0), 401).unwrap();
+        assert_eq!(
+            both.all_conflicts(DroneId(2), &beside, any),
+            Some(vec![(0, DroneId(4))])
+        );
+        let between = Trajectory::hover(0, Point3::new(0.0, 0.4, 10.0), 401).unwrap();
+        let met = both.all_conflicts(DroneId(2), &between, any).unwrap();
+        assert_eq!(met.len(), 1, "{met:?}");
+        assert_eq!(met[0].1, DroneId(1));
+        assert_eq!(both.all_conflicts(DroneId(1), &mover, any), Some(vec![]));
     }
 }
