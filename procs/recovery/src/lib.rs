@@ -1433,8 +1433,9 @@ struct Idles {
 /// hovering would meet a show trajectory (of the drones that keep flying, the idle spares
 /// or any vacant slot, its own included) before the show ends; it moves out of the way
 /// instead (straight down, up, to the rear or a side edge, then the rest spots of a stage
-/// lattice nearest first: the first clear one, see [`rest_spots`]). Returns
-/// the plans and the first conflict no choice avoids.
+/// lattice nearest first: the first clear one, see [`rest_spots`]). When none is clear,
+/// the choice that meets vacant slots only, the fewest of them (they are to stay vacant,
+/// [`Idles::closes`]); the first conflict no clear choice avoids is reported either way.
 fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idles, RecoveryError> {
     let mut idles: Vec<Trajectory> = input.hidden.iter().map(|h| h.idle.clone()).collect();
     let mut unresolved = vec![None; input.hidden.len()];
