@@ -76,13 +76,10 @@ impl<'a> SweepIndex<'a> {
 
     /// Adds one trajectory (borrowed or owned).
     pub fn push(&mut self, id: DroneId, t: Cow<'a, Trajectory>) {
-        let (from, to) = (self.from, self.to);
-        let n_chunks = ((to.saturating_sub(from)) / CHUNK + 1) as usize;
         let pts = t.points();
-        let boxes = (0..n_chunks)
+        let boxes = (0..self.n_chunks())
             .map(|c| {
-                let a = from + c as u32 * CHUNK;
-                let b = (a + CHUNK).min(to.saturating_add(1));
+                let (a, b) = self.chunk(c);
                 // The samples a..=b the trajectory has, straight from its slice.
                 let lo = a.max(t.start_step());
                 let hi = b.min(t.end_step());
@@ -100,14 +97,11 @@ impl<'a> SweepIndex<'a> {
     /// The first step and drone (other than `me`) whose swept body shares a cell with
     /// `traj`'s during a step of `from..=to`.
     pub fn first_conflict(&self, me: DroneId, traj: &Trajectory) -> Option<(u32, DroneId)> {
-        let near = 2.0 * self.body.radius + 3f64.sqrt() * self.grid.spec().cell;
-        let n_chunks = ((self.to.saturating_sub(self.from)) / CHUNK + 1) as usize;
-        let mut mine = Vec::new();
-        let mut theirs = Vec::new();
+        let near = self.near();
+        let mut scratch = Scratch::default();
         let mut best: Option<(u32, DroneId)> = None;
-        for c in 0..n_chunks {
-            let a = self.from + c as u32 * CHUNK;
-            let b = (a + CHUNK).min(self.to.saturating_add(1));
+        for c in 0..self.n_chunks() {
+            let (a, b) = self.chunk(c);
             let Some(bx) = Aabb::of((a..=b).filter_map(|s| traj.at(s))) else {
                 continue;
             };
@@ -119,19 +113,7 @@ impl<'a> SweepIndex<'a> {
                     if best.is_some_and(|(bs, _)| bs <= s) {
                         break;
                     }
-                    let (Some(p0), Some(q0)) = (traj.at(s), t.at(s)) else {
-                        continue;
-                    };
-                    let p1 = traj.at(s + 1).unwrap_or(p0);
-                    let q1 = t.at(s + 1).unwrap_or(q0);
-                    if segment_distance(&p0, &p1, &q0, &q1) > near {
-                        continue;
-                    }
-                    mine.clear();
-                    theirs.clear();
-                    capsule_cells(&self.grid, &p0, &p1, self.body.radius, &mut mine);
-                    capsule_cells(&self.grid, &q0, &q1, self.body.radius, &mut theirs);
-                    if intersect(&mine, &theirs) {
+                    if self.meet_at(traj, t, s, &mut scratch) {
                         best = Some((s, *id));
                         break;
                     }
@@ -153,53 +135,78 @@ impl<'a> SweepIndex<'a> {
         traj: &Trajectory,
         allowed: impl Fn(DroneId) -> bool,
     ) -> Option<Vec<(u32, DroneId)>> {
-        let near = 2.0 * self.body.radius + 3f64.sqrt() * self.grid.spec().cell;
-        let n_chunks = ((self.to.saturating_sub(self.from)) / CHUNK + 1) as usize;
-        let boxes: Vec<Option<Aabb>> = (0..n_chunks)
+        let near = self.near();
+        let boxes: Vec<Option<Aabb>> = (0..self.n_chunks())
             .map(|c| {
-                let a = self.from + c as u32 * CHUNK;
-                let b = (a + CHUNK).min(self.to.saturating_add(1));
+                let (a, b) = self.chunk(c);
                 Aabb::of((a..=b).filter_map(|s| traj.at(s)))
             })
             .collect();
-        let (mut mine, mut theirs) = (Vec::new(), Vec::new());
+        let mut scratch = Scratch::default();
         let mut found = Vec::new();
-        for (id, t, theirs_boxes) in &self.items {
+        for (id, t, theirs) in &self.items {
             if *id == me {
                 continue;
             }
-            'item: for (c, bx) in boxes.iter().enumerate() {
-                let Some(bx) = bx else { continue };
-                if !theirs_boxes[c].is_some_and(|o| o.near(bx, near)) {
-                    continue;
+            let near_chunks = boxes
+                .iter()
+                .enumerate()
+                .filter(|(c, bx)| bx.is_some_and(|bx| theirs[*c].is_some_and(|o| o.near(&bx, near))));
+            let met = near_chunks
+                .flat_map(|(c, _)| {
+                    let (a, b) = self.chunk(c);
+                    a..b.min(self.to + 1)
+                })
+                .find(|&s| self.meet_at(traj, t, s, &mut scratch));
+            if let Some(s) = met {
+                if !allowed(*id) {
+                    return None;
                 }
-                let a = self.from + c as u32 * CHUNK;
-                let b = (a + CHUNK).min(self.to.saturating_add(1));
-                for s in a..b.min(self.to + 1) {
-                    let (Some(p0), Some(q0)) = (traj.at(s), t.at(s)) else {
-                        continue;
-                    };
-                    let p1 = traj.at(s + 1).unwrap_or(p0);
-                    let q1 = t.at(s + 1).unwrap_or(q0);
-                    if segment_distance(&p0, &p1, &q0, &q1) > near {
-                        continue;
-                    }
-                    mine.clear();
-                    theirs.clear();
-                    capsule_cells(&self.grid, &p0, &p1, self.body.radius, &mut mine);
-                    capsule_cells(&self.grid, &q0, &q1, self.body.radius, &mut theirs);
-                    if intersect(&mine, &theirs) {
-                        if !allowed(*id) {
-                            return None;
-                        }
-                        found.push((s, *id));
-                        break 'item;
-                    }
-                }
+                found.push((s, *id));
             }
         }
         Some(found)
     }
+
+    /// Two swept bodies share a cell only within this distance of their segments.
+    fn near(&self) -> f64 {
+        2.0 * self.body.radius + 3f64.sqrt() * self.grid.spec().cell
+    }
+
+    fn n_chunks(&self) -> usize {
+        ((self.to.saturating_sub(self.from)) / CHUNK + 1) as usize
+    }
+
+    /// Chunk `c`'s first step and the step after its last (its box covers both).
+    fn chunk(&self, c: usize) -> (u32, u32) {
+        let a = self.from + c as u32 * CHUNK;
+        (a, (a + CHUNK).min(self.to.saturating_add(1)))
+    }
+
+    /// Whether the swept bodies of `traj` and `t` share a cell during step `s`.
+    fn meet_at(&self, traj: &Trajectory, t: &Trajectory, s: u32, scratch: &mut Scratch) -> bool {
+        let (Some(p0), Some(q0)) = (traj.at(s), t.at(s)) else {
+            return false;
+        };
+        let p1 = traj.at(s + 1).unwrap_or(p0);
+        let q1 = t.at(s + 1).unwrap_or(q0);
+        if segment_distance(&p0, &p1, &q0, &q1) > self.near() {
+            return false;
+        }
+        let Scratch { mine, theirs } = scratch;
+        mine.clear();
+        theirs.clear();
+        capsule_cells(&self.grid, &p0, &p1, self.body.radius, mine);
+        capsule_cells(&self.grid, &q0, &q1, self.body.radius, theirs);
+        intersect(mine, theirs)
+    }
+}
+
+/// Cell buffers of [`SweepIndex::meet_at`], reused across its calls.
+#[derive(Default)]
+struct Scratch {
+    mine: Vec<CellKey>,
+    theirs: Vec<CellKey>,
 }
 
 fn intersect(a: &[CellKey], b: &[CellKey]) -> bool {
