@@ -2308,27 +2308,38 @@ mod tests {
         );
     }
 
-    #[test]
-    fn a_parked_drone_does_not_hover_where_its_own_slot_flies_later() {
-        let (show, grid) = sixty();
-        let start = (show.n_steps() / 2) as u32;
-        // Parked where its own slot will pass later and no other drone ever does.
+    /// A visible drone of `show` and a point `ok` accepts that its own slot passes `k`
+    /// steps after `start` (for a `k` of `ks`), more than 4 m from where the slot is at
+    /// `start`, and that no other drone comes within 2 m of from `start` on.
+    fn own_slot_point(
+        show: &Show,
+        start: u32,
+        ks: impl Iterator<Item = u32> + Clone,
+        ok: impl Fn(&Point3<f64>) -> bool,
+    ) -> Option<(DroneId, Point3<f64>)> {
         let clear_of_others = |me: DroneId, p: &Point3<f64>| {
             show.drones().iter().filter(|d| d.id != me).all(|d| {
                 (start..=d.trajectory.end_step()).all(|s| (d.trajectory.at_clamped(s) - p).norm() > 2.0)
             })
         };
-        let (me, at) = (0..show.drones().len() as u32)
+        (0..show.drones().len() as u32)
             .map(DroneId)
             .filter(|d| !show.drone(*d).unwrap().hidden)
             .find_map(|d| {
                 let slot = &show.drone(d).unwrap().trajectory;
-                (50..400)
-                    .step_by(25)
+                ks.clone()
                     .filter_map(|k| slot.at(start + k))
-                    .find(|p| (slot.at_clamped(start) - p).norm() > 4.0 && clear_of_others(d, p))
+                    .find(|p| (slot.at_clamped(start) - p).norm() > 4.0 && ok(p) && clear_of_others(d, p))
                     .map(|p| (d, p))
             })
+    }
+
+    #[test]
+    fn a_parked_drone_does_not_hover_where_its_own_slot_flies_later() {
+        let (show, grid) = sixty();
+        let start = (show.n_steps() / 2) as u32;
+        // Parked where its own slot will pass later and no other drone ever does.
+        let (me, at) = own_slot_point(&show, start, (50..400).step_by(25), |_| true)
             .expect("precondition: a point only its own slot passes");
         let slot = &show.drone(me).unwrap().trajectory;
         let input = RecoveryInput::from_incident(
@@ -2381,23 +2392,8 @@ mod tests {
         let end = show.n_steps() as u32 - 1;
         let (lo, hi) = (grid.stage().min(), grid.stage().max());
         let inside = |p: &Point3<f64>| (0..3).all(|a| p[a] - lo[a] > 3.0 && hi[a] - p[a] > 3.0);
-        let clear_of_others = |me: DroneId, p: &Point3<f64>| {
-            show.drones().iter().filter(|d| d.id != me).all(|d| {
-                (start..=d.trajectory.end_step()).all(|s| (d.trajectory.at_clamped(s) - p).norm() > 2.0)
-            })
-        };
         // Parked where its own slot passes later, away from everyone else.
-        let (me, at) = (0..show.drones().len() as u32)
-            .map(DroneId)
-            .filter(|d| !show.drone(*d).unwrap().hidden)
-            .find_map(|d| {
-                let slot = &show.drone(d).unwrap().trajectory;
-                (100..end - start)
-                    .step_by(10)
-                    .filter_map(|k| slot.at(start + k))
-                    .find(|p| (slot.at_clamped(start) - p).norm() > 4.0 && inside(p) && clear_of_others(d, p))
-                    .map(|p| (d, p))
-            })
+        let (me, at) = own_slot_point(&show, start, (100..end - start).step_by(10), inside)
             .expect("precondition: a point only its own slot passes");
         let mut input = RecoveryInput::from_incident(
             &show,
