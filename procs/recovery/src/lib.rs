@@ -2342,17 +2342,7 @@ mod tests {
         let (me, at) = own_slot_point(&show, start, (50..400).step_by(25), |_| true)
             .expect("precondition: a point only its own slot passes");
         let slot = &show.drone(me).unwrap().trajectory;
-        let input = RecoveryInput::from_incident(
-            &show,
-            &grid,
-            Body::default(),
-            MotionLimits::default(),
-            start,
-            start,
-            &[],
-            &[(me, at)],
-        )
-        .unwrap();
+        let (_, input) = mid_show(&show, &grid, &[], &[(me, at)]);
         assert_eq!(input.vacancies, vec![me]);
         let c = input.hidden.iter().position(|h| h.id == me).unwrap();
         let slots: Vec<&Trajectory> = vec![slot];
@@ -2395,17 +2385,7 @@ mod tests {
         // Parked where its own slot passes later, away from everyone else.
         let (me, at) = own_slot_point(&show, start, (100..end - start).step_by(10), inside)
             .expect("precondition: a point only its own slot passes");
-        let mut input = RecoveryInput::from_incident(
-            &show,
-            &grid,
-            Body::default(),
-            MotionLimits::default(),
-            start,
-            start,
-            &[],
-            &[(me, at)],
-        )
-        .unwrap();
+        let (_, mut input) = mid_show(&show, &grid, &[], &[(me, at)]);
         assert_eq!(input.vacancies, vec![me]);
         // A shell of hovering drones 2.5 m around it: every way out meets one of them,
         // hovering meets none (only its slot, later).
