@@ -1532,9 +1532,8 @@ fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idle
                     .map_err(|e| RecoveryError::Setup(e.to_string()))
             }))
         };
-        let mut first_hit = None;
-        // Whom each option met first.
-        let mut hits = Vec::new();
+        // Where and whom each option met first.
+        let mut hits: Vec<(u32, DroneId)> = Vec::new();
         let mut pick = None;
         // Whether hovering on where it is parked meets someone during step `s`: only
         // there is a move forgiven a conflict near the start.
@@ -1572,8 +1571,7 @@ fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idle
                     break;
                 }
                 Some(x) => {
-                    first_hit.get_or_insert(x);
-                    hits.push(x.1);
+                    hits.push(x);
                 }
             }
         }
@@ -1584,7 +1582,7 @@ fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idle
             // (An option that met a drone first meets it here too.)
             let slots_first = options()
                 .zip(&hits)
-                .filter(|(_, other)| named(**other) != **other);
+                .filter(|(_, (_, other))| named(*other) != *other);
             for (option, _) in slots_first {
                 let option = option?;
                 // Only vacant slots may be met: no other parked drone (decided, or hovering
@@ -1628,7 +1626,7 @@ fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idle
         match pick {
             Some(t) => idles[c] = t,
             None => {
-                if let Some((step, other)) = first_hit {
+                if let Some(&(step, other)) = hits.first() {
                     let at = h.idle.at_clamped(step);
                     unresolved[c] = Some(match input.grid.cell_of(&at) {
                         Ok(cell) if named(other) != other => PlanConflict::OnVacantSlot {
