@@ -273,6 +273,11 @@ pub struct RunIdentity {
     /// Answer latency, s (absent in the files of builds before it: 0).
     #[serde(default)]
     pub latency_s: f64,
+    /// FNV-1a 64 hash of the learned predictor's weights when `pipeline.model` names a
+    /// file (retrained weights under the same path fly differently); absent for the
+    /// shipped model, which `build` covers.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
 }
 
 /// 64-bit FNV-1a over `words`.
@@ -304,6 +309,15 @@ impl RunIdentity {
             )
         }));
         let config = serde_json::to_vec(cfg).map_err(|e| EvalError::Args(format!("configuration: {e}")))?;
+        let model = match cfg.pipeline.model.as_str() {
+            "builtin" => None,
+            path => Some(
+                showguard_predictor::learned::Learned::load(Some(Path::new(path)))
+                    .map_err(|e| EvalError::Args(format!("pipeline.model: {e}")))?
+                    .weights_fnv1a64()
+                    .to_string(),
+            ),
+        };
         Ok(Self {
             build: format!("{build:016x}"),
             show: format!("{} ({} drones) {traj:016x}", show.name(), show.drones().len()),
@@ -314,6 +328,7 @@ impl RunIdentity {
             replan_interval: run.replan_interval,
             detection_interval: Some(run.detection_interval),
             latency_s: run.latency_s,
+            model,
         })
     }
 
@@ -339,6 +354,10 @@ impl RunIdentity {
                         .to_bits(),
             ),
             ("latency", self.latency_s.to_bits() != other.latency_s.to_bits()),
+            (
+                "model (the learned predictor's weights)",
+                self.model != other.model,
+            ),
         ]
         .into_iter()
         .find_map(|(name, d)| d.then_some(name))

@@ -105,6 +105,8 @@ pub struct StrategyParams {
     pub recovery: showguard_recovery::RecoveryParams,
     /// Limits of the recovery transits (the show's, slower horizontally).
     pub transit_limits: MotionLimits,
+    /// The learned predictor's model manifest (`pipeline.model`; `None`: the shipped one).
+    pub model: Option<std::path::PathBuf>,
 }
 
 impl StrategyParams {
@@ -124,14 +126,18 @@ impl StrategyParams {
             body: cfg.drone,
             recovery: showguard_recovery::stage::params_of(cfg),
             transit_limits: showguard_recovery::stage::transit_limits(cfg),
+            model: (cfg.pipeline.model != "builtin").then(|| cfg.pipeline.model.clone().into()),
         }
     }
 }
 
 /// The strategy called `name` (one of [`NAMES`]).
 pub fn build(name: &str, params: &StrategyParams) -> Result<Box<dyn Strategy>, StrategyBuildError> {
-    let learned =
-        || -> Result<Source, StrategyBuildError> { Ok(Source::Predicted(Box::new(Learned::builtin()?))) };
+    let learned = || -> Result<Source, StrategyBuildError> {
+        Ok(Source::Predicted(Box::new(Learned::load(
+            params.model.as_deref(),
+        )?)))
+    };
     let (motion, source) = match name {
         "do-nothing" => return Ok(Box::new(DoNothing)),
         "hover" => (Motion::Hover, learned()?),
@@ -609,5 +615,27 @@ mod tests {
         let p = StrategyParams::from_config(&cfg);
         assert_eq!(p.fusion.parking_band, [35.0, 80.0]);
         assert_eq!(p.fusion.hit_threshold, 0.02);
+    }
+
+    #[test]
+    fn the_learned_strategies_load_the_configured_model() {
+        let mut cfg = Config::default();
+        assert!(StrategyParams::from_config(&cfg).model.is_none());
+        assert!(build("rrt-dag-learned", &StrategyParams::from_config(&cfg)).is_ok());
+        let missing = std::env::temp_dir().join(format!("showguard-no-model-{}.toml", std::process::id()));
+        cfg.pipeline.model = missing.display().to_string();
+        let p = StrategyParams::from_config(&cfg);
+        assert_eq!(p.model.as_deref(), Some(missing.as_path()));
+        for name in ["rrt-dag-learned", "straight-line", "hover"] {
+            match build(name, &p) {
+                Err(StrategyBuildError::Model(e)) => {
+                    assert!(e.to_string().contains("showguard-no-model"), "{name}: {e}")
+                }
+                Err(e) => panic!("{name}: {e}"),
+                Ok(_) => panic!("{name} built without its model"),
+            }
+        }
+        // The baselines that use no model do not care.
+        assert!(build("rrt-dag-oracle", &p).is_ok() && build("rrt-dag-cv", &p).is_ok());
     }
 }

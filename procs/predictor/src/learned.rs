@@ -62,6 +62,8 @@ pub unsafe fn fix_candle_threads() -> usize {
 pub struct Learned {
     net: Net,
     origin: String,
+    /// FNV-1a 64 hash of the weights file, as its manifest records it.
+    weights: String,
     dev: Device,
 }
 
@@ -80,6 +82,7 @@ impl Learned {
         Ok(Self {
             net,
             origin: files.origin.clone(),
+            weights: files.manifest.weights.fnv1a64.clone(),
             dev: Device::Cpu,
         })
     }
@@ -100,6 +103,11 @@ impl Learned {
     /// Where the weights came from.
     pub fn origin(&self) -> &str {
         &self.origin
+    }
+
+    /// FNV-1a 64 hash of the weights file (hex, as the manifest records it).
+    pub fn weights_fnv1a64(&self) -> &str {
+        &self.weights
     }
 
     /// The hyper-parameters.
