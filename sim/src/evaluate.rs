@@ -313,6 +313,20 @@ impl<W: Write> Trace<W> {
 }
 
 /// The held answer, if it takes effect at step `now`.
+/// The failure mode of a drone that hit another, for the log (`cascade` when it was
+/// itself knocked down, `active` when it had not failed).
+fn hitter_mode(status: &Status) -> &'static str {
+    match status {
+        Status::Failed {
+            cause: FailureCause::Cascade,
+            ..
+        } => "cascade",
+        Status::Failed { guidance, .. } => guidance.mode().class().name(),
+        Status::Down { mode: Some(m), .. } => m.class().name(),
+        Status::Down { mode: None, .. } | Status::Active => "active",
+    }
+}
+
 fn take_due(queued: &mut Option<(u32, Response)>, now: u32) -> Option<Response> {
     queued.take_if(|(at, _)| now >= *at).map(|(_, r)| r)
 }
@@ -500,6 +514,7 @@ pub fn evaluate<W: Write>(
                 hit_on = commanded.get(&h.b).map_or("show".to_string(), |(t, _)| {
                     format!("plan {}..{}", t.start_step(), t.end_step())
                 }),
+                hitter_mode = hitter_mode(&fleet.status()[h.a.0 as usize]),
                 "secondary hit"
             );
         }
