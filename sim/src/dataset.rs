@@ -10,6 +10,11 @@
 //! * `future`: its true positions from the step after detection until ground contact, stage
 //!   exit or the step cap.
 //!
+//! A share of the episodes ([`DatasetParams::late_share`]) is cut later in the same
+//! failure: the window ends at a random step between the detection and
+//! [`DatasetParams::late_max_s`] after the onset, as when the base station predicts a
+//! fallen drone again from its newest telemetry; "detection" below is then that step.
+//!
 //! The failure mode is *not* part of the input: it is kept in [`Episode::label`], for
 //! evaluation only.
 //!
@@ -94,6 +99,15 @@ pub struct DatasetParams {
     pub show_drones: usize,
     /// Mix of failure modes.
     pub modes: ModeWeights,
+    /// Share of episodes whose window ends later in the failure than its detection (a
+    /// uniform time in `[detection, onset + late_max_s]`, re-drawn with the episode when
+    /// the drone is down by then): the closed loop predicts a fallen drone again from its
+    /// newest window when its rollouts no longer describe it (`RolloutSet::is_stale` in
+    /// the predictor), and those windows must be in the training data too. 0 gives
+    /// windows at detection only (and the datasets of earlier builds).
+    pub late_share: f64,
+    /// Latest end of a late window after the onset, s.
+    pub late_max_s: f64,
     /// Simulator parameters; the wind mean and gust sigma are redrawn per episode (see the
     /// module documentation), the gust correlation time is kept.
     pub sim: SimParams,
@@ -113,6 +127,8 @@ impl Default for DatasetParams {
             shows: 8,
             show_drones: 200,
             modes: ModeWeights::default(),
+            late_share: 0.5,
+            late_max_s: 30.0,
             sim: SimParams::default(),
             threads: 2,
         }
@@ -227,7 +243,8 @@ pub struct Episode {
     pub dt: f32,
     /// Step of the failure's onset.
     pub onset_step: u32,
-    /// Step at which the failure is detected (0.2–0.5 s after the onset by default).
+    /// Step at which the failure is detected (0.2–0.5 s after the onset by default), or
+    /// for a late window ([`DatasetParams::late_share`]) the later step it ends at.
     pub detection_step: u32,
     /// The last `window_steps` reported poses, ending at `detection_step` (inclusive).
     pub window: Vec<PoseSample>,
@@ -383,6 +400,15 @@ fn validate(p: &DatasetParams) -> Result<(), DatasetError> {
     if p.max_future_steps == 0 {
         return bad("max_future_steps must be at least 1".into());
     }
+    if !(0.0..=1.0).contains(&p.late_share) {
+        return bad(format!("late_share {} must be in 0..=1", p.late_share));
+    }
+    if !(p.late_max_s.is_finite() && p.late_max_s >= 0.0) {
+        return bad(format!(
+            "late_max_s {} must be finite and non-negative",
+            p.late_max_s
+        ));
+    }
     if !(p.neighbour_radius.is_finite() && p.neighbour_radius >= 0.0) {
         return bad(format!(
             "neighbour_radius {} must be finite and non-negative",
@@ -528,7 +554,15 @@ fn try_episode(
     let mode = p.modes.draw(rng);
     let [d0, d1] = p.sim.telemetry.detection_delay;
     let delay = if d1 > d0 { rng.random_range(d0..=d1) } else { d0 };
-    let detection = onset.saturating_add((delay / dt).round() as u32);
+    let detected = onset.saturating_add((delay / dt).round() as u32);
+    // A late window: the prediction made again from a later frame of the same failure.
+    let late = p.late_share > 0.0 && rng.random_bool(p.late_share);
+    let last = onset.saturating_add((p.late_max_s.max(0.0) / dt).round() as u32);
+    let detection = if late && last > detected {
+        rng.random_range(detected..=last)
+    } else {
+        detected
+    };
     let speed = rng.random_range(0.0..=WIND_SPEED_MAX);
     let dir = rng.random_range(0.0..std::f64::consts::TAU);
     let gust_sigma = rng.random_range(GUST_SIGMA_RANGE[0]..=GUST_SIGMA_RANGE[1]);
@@ -541,8 +575,16 @@ fn try_episode(
         ..p.sim
     };
     let w = p.window_steps as u32;
-    let start = detection.saturating_sub(w + LEAD_STEPS);
-    let budget = p.max_future_steps.saturating_add(w).saturating_add(SPARE_STEPS);
+    // Healthy tracking for the lead steps before the window or the onset, whichever is
+    // first (a late window starts after the onset).
+    let start = detection
+        .saturating_sub(w + LEAD_STEPS)
+        .min(onset.saturating_sub(LEAD_STEPS));
+    let budget = p
+        .max_future_steps
+        .saturating_add(detection - onset)
+        .saturating_add(w)
+        .saturating_add(SPARE_STEPS);
     let flown = fly_failure(
         &focal.trajectory,
         dt,

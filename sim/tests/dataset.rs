@@ -145,17 +145,41 @@ fn round_trip_and_corrupt_files() {
 }
 
 #[test]
+fn windows_end_at_detection_or_later_in_the_failure() {
+    // At detection only: 0.2–0.5 s after the onset.
+    let det = generate_dataset(
+        &DatasetParams {
+            late_share: 0.0,
+            ..small(100, 7)
+        },
+        None,
+    )
+    .unwrap();
+    for ep in &det.episodes {
+        let delay = ep.detection_step - ep.onset_step;
+        assert!((2..=5).contains(&delay), "episode {}: {delay} steps", ep.id);
+    }
+    // The default mix: about half the windows end later, none after `late_max_s`.
+    let ds = ds300();
+    let last = (ds.params.late_max_s / 0.1).round() as u32;
+    let mut late = 0;
+    for ep in &ds.episodes {
+        let delay = ep.detection_step - ep.onset_step;
+        assert!((2..=last).contains(&delay), "episode {}: {delay} steps", ep.id);
+        late += usize::from(delay > 5);
+    }
+    let share = late as f64 / ds.episodes.len() as f64;
+    assert!((0.2..=0.6).contains(&share), "late share {share}");
+}
+
+#[test]
 fn window_ends_at_detection_and_future_follows() {
     let ds = ds300();
     let w = ds.params.window_steps;
     for ep in &ds.episodes {
         assert!((ep.dt - 0.1).abs() < 1e-6);
-        let delay = ep.detection_step - ep.onset_step;
-        assert!(
-            (2..=5).contains(&delay),
-            "episode {}: detection {delay} steps after onset",
-            ep.id
-        );
+        // A late window may end close to the ground (a LAND about to touch down).
+        let late = ep.detection_step - ep.onset_step > 5;
         assert_eq!(ep.window.len(), w);
         assert!(!ep.future.is_empty(), "episode {}", ep.id);
         assert!(ep.future.len() <= ds.params.max_future_steps as usize);
@@ -190,7 +214,8 @@ fn window_ends_at_detection_and_future_follows() {
             assert!(p[2] > 0.0, "episode {}", ep.id);
         }
         // The onset is inside the performance: the drone is airborne at detection.
-        assert!(last[2] > 5.0, "episode {}: detected at {} m", ep.id, last[2]);
+        let floor = if late { 0.0 } else { 5.0 };
+        assert!(last[2] > floor, "episode {}: detected at {} m", ep.id, last[2]);
     }
 }
 
@@ -280,6 +305,14 @@ fn bad_params_are_rejected() {
         },
         DatasetParams {
             neighbour_radius: f64::NAN,
+            ..small(1, 1)
+        },
+        DatasetParams {
+            late_share: 1.5,
+            ..small(1, 1)
+        },
+        DatasetParams {
+            late_max_s: f64::INFINITY,
             ..small(1, 1)
         },
         DatasetParams {

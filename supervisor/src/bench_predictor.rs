@@ -94,6 +94,8 @@ pub fn run(
             shows: 1,
             show_drones: 200,
             max_future_steps: 10,
+            // Windows at detection, as the first prediction of each fallen drone.
+            late_share: 0.0,
             ..DatasetParams::default()
         },
         None,

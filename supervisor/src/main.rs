@@ -371,6 +371,13 @@ struct DatasetArgs {
     /// Worker threads.
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// Share of episodes cut later in the failure than its detection (0: at detection
+    /// only, as the datasets of earlier builds).
+    #[arg(long, default_value_t = dataset::DatasetParams::default().late_share)]
+    late_share: f64,
+    /// Latest end of a late window after the onset, s.
+    #[arg(long, default_value_t = dataset::DatasetParams::default().late_max_s)]
+    late_max_s: f64,
 }
 
 impl FleetArgs {
@@ -782,6 +789,8 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                     episodes: args.episodes,
                     seed: args.seed,
                     threads: args.threads.max(1),
+                    late_share: args.late_share,
+                    late_max_s: args.late_max_s,
                     ..dataset::DatasetParams::default()
                 };
                 let t0 = Instant::now();
