@@ -111,6 +111,14 @@ pub struct PipelineConfig {
     pub capacity: crate::ipc::Capacity,
 }
 
+impl PipelineConfig {
+    /// The learned predictor's manifest path, or `None` for the shipped model
+    /// (`model = "builtin"`).
+    pub fn model_path(&self) -> Option<&std::path::Path> {
+        (self.model != "builtin").then(|| std::path::Path::new(&self.model))
+    }
+}
+
 impl Default for PipelineConfig {
     fn default() -> Self {
         Self {

@@ -309,15 +309,14 @@ impl RunIdentity {
             )
         }));
         let config = serde_json::to_vec(cfg).map_err(|e| EvalError::Args(format!("configuration: {e}")))?;
-        let model = match cfg.pipeline.model.as_str() {
-            "builtin" => None,
-            path => Some(
-                showguard_predictor::learned::Learned::load(Some(Path::new(path)))
-                    .map_err(|e| EvalError::Args(format!("pipeline.model: {e}")))?
-                    .weights_fnv1a64()
-                    .to_string(),
-            ),
-        };
+        let model = cfg
+            .pipeline
+            .model_path()
+            .map(|p| {
+                showguard_predictor::learned::Learned::load(Some(p)).map(|m| m.weights_fnv1a64().to_string())
+            })
+            .transpose()
+            .map_err(|e| EvalError::Args(format!("pipeline.model: {e}")))?;
         Ok(Self {
             build: format!("{build:016x}"),
             show: format!("{} ({} drones) {traj:016x}", show.name(), show.drones().len()),

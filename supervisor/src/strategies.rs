@@ -126,7 +126,7 @@ impl StrategyParams {
             body: cfg.drone,
             recovery: showguard_recovery::stage::params_of(cfg),
             transit_limits: showguard_recovery::stage::transit_limits(cfg),
-            model: (cfg.pipeline.model != "builtin").then(|| cfg.pipeline.model.clone().into()),
+            model: cfg.pipeline.model_path().map(Into::into),
         }
     }
 }

@@ -18,7 +18,6 @@ use showguard_shared::ipc::{
 };
 use showguard_shared::runtime::{Runtime, StageError, Wake};
 use std::collections::BTreeMap;
-use std::path::Path;
 use std::time::Duration;
 
 /// Regroups an incident's window samples per fallen drone (focal window and neighbours).
@@ -67,23 +66,20 @@ pub fn inputs_of(header: &IncidentHeader, items: &[WindowSample]) -> Vec<FallenI
 pub fn select(p: &PipelineConfig) -> Result<Box<dyn Predictor>, ModelError> {
     match p.predictor.as_str() {
         "cv" => Ok(Box::new(ConstantVelocity::default())),
-        "learned" => {
-            let path = (p.model != "builtin").then(|| Path::new(&p.model));
-            match Learned::load(path) {
-                Ok(m) => {
-                    tracing::info!(model = m.origin(), "learned predictor loaded");
-                    Ok(Box::new(m))
-                }
-                Err(e) if p.model_fallback => {
-                    tracing::warn!(
-                        "LEARNED PREDICTOR UNAVAILABLE: {e}; pipeline.model_fallback = true, so the \
-                         stage runs the BALLISTIC BASELINE instead"
-                    );
-                    Ok(Box::new(Ballistic::default()))
-                }
-                Err(e) => Err(e),
+        "learned" => match Learned::load(p.model_path()) {
+            Ok(m) => {
+                tracing::info!(model = m.origin(), "learned predictor loaded");
+                Ok(Box::new(m))
             }
-        }
+            Err(e) if p.model_fallback => {
+                tracing::warn!(
+                    "LEARNED PREDICTOR UNAVAILABLE: {e}; pipeline.model_fallback = true, so the \
+                         stage runs the BALLISTIC BASELINE instead"
+                );
+                Ok(Box::new(Ballistic::default()))
+            }
+            Err(e) => Err(e),
+        },
         _ => Ok(Box::new(Ballistic::default())),
     }
 }
