@@ -557,7 +557,7 @@ fn try_episode(
     let detected = onset.saturating_add((delay / dt).round() as u32);
     // A late window: the prediction made again from a later frame of the same failure.
     let late = p.late_share > 0.0 && rng.random_bool(p.late_share);
-    let last = onset.saturating_add((p.late_max_s.max(0.0) / dt).round() as u32);
+    let last = onset.saturating_add((p.late_max_s / dt).round() as u32);
     let detection = if late && last > detected {
         rng.random_range(detected..=last)
     } else {

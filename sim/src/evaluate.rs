@@ -312,7 +312,6 @@ impl<W: Write> Trace<W> {
     }
 }
 
-/// The held answer, if it takes effect at step `now`.
 /// The failure mode of a drone that hit another, for the log (`cascade` when it was
 /// itself knocked down, `active` when it had not failed).
 fn hitter_mode(status: &Status) -> &'static str {
@@ -327,6 +326,7 @@ fn hitter_mode(status: &Status) -> &'static str {
     }
 }
 
+/// The held answer, if it takes effect at step `now`.
 fn take_due(queued: &mut Option<(u32, Response)>, now: u32) -> Option<Response> {
     queued.take_if(|(at, _)| now >= *at).map(|(_, r)| r)
 }
