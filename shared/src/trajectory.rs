@@ -115,6 +115,21 @@ impl Trajectory {
         }
     }
 
+    /// The trajectory standing still at its last point until `until` (unchanged when it
+    /// already reaches `until`): a drone that stays where its plan leaves it.
+    pub fn held_until(&self, until: u32) -> Self {
+        let mut points = self.points.clone();
+        let last = points[points.len() - 1];
+        points.extend(std::iter::repeat_n(
+            last,
+            until.saturating_sub(self.end_step()) as usize,
+        ));
+        Self {
+            start_step: self.start_step,
+            points,
+        }
+    }
+
     /// The part of the trajectory from `from` to `to` (inclusive), if it covers both.
     pub fn window(&self, from: u32, to: u32) -> Option<Self> {
         if from < self.start_step || to > self.end_step() || from > to {
@@ -126,5 +141,23 @@ impl Trajectory {
             start_step: from,
             points: self.points[a..=b].to_vec(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_held_trajectory_stays_at_its_last_point_until_the_step_asked() {
+        let t = Trajectory::new(10, vec![Point3::new(0.0, 0.0, 1.0), Point3::new(1.0, 0.0, 1.0)]).unwrap();
+        let h = t.held_until(14);
+        assert_eq!((h.start_step(), h.end_step()), (10, 14));
+        assert_eq!(h.at(11), t.at(11));
+        assert_eq!(h.at(14), Some(Point3::new(1.0, 0.0, 1.0)));
+        assert_eq!(h.at_rest_from(), 11);
+        // Already long enough: unchanged.
+        assert_eq!(t.held_until(11), t);
+        assert_eq!(t.held_until(3), t);
     }
 }

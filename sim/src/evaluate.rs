@@ -133,8 +133,9 @@ pub struct EvalConfig {
     pub history: usize,
     /// Minimum time between a call and a refresh (a call because the strategy is
     /// [`stale`](Strategy::stale)), s; it also caps
-    /// [`detection_interval`](Self::detection_interval). 0 may call the strategy at every
-    /// step.
+    /// [`detection_interval`](Self::detection_interval), and it is the least time between
+    /// two recoveries an answer's own recovery step asks for (the one at the incident's
+    /// end excepted). 0 may call the strategy at every step.
     pub replan_interval: f64,
     /// Minimum time between a call and the next call for newly detected drones, s (at
     /// most [`replan_interval`](Self::replan_interval)); detections made meanwhile wait
@@ -393,9 +394,13 @@ pub fn evaluate<W: Write>(
         recovery_s: None,
         hits: Vec::new(),
     };
-    // When to ask for a recovery: from the strategy's own recovery step, and again at the
-    // incident's end (the latest `t_end` answered).
+    // When to ask for a recovery: at each answer's own recovery step (its movers at rest,
+    // whatever later answers moved since), at most once per replan interval, and again at
+    // the incident's end (the latest `t_end` answered, and never before the latest
+    // recovery step).
+    let mut recover_steps: std::collections::BTreeSet<u32> = std::collections::BTreeSet::new();
     let mut recover_at: Option<u32> = None;
+    let recover_every = (cfg.replan_interval / show.dt()).round().max(1.0) as u32;
     let mut t_end_at: Option<u32> = None;
     let mut recovered_at: Option<u32> = None;
     let mut recoveries: Vec<Recovery> = Vec::new();
@@ -573,6 +578,7 @@ pub fn evaluate<W: Write>(
             }
             if let Some(t) = response.recover_at.or(response.t_end) {
                 recover_at = Some(recover_at.map_or(t, |r| r.max(t)));
+                recover_steps.insert(t);
             }
             if let Some(plan) = response.plan {
                 let movers = plan.plans.iter().map(|p| p.drone).collect();
@@ -630,16 +636,15 @@ pub fn evaluate<W: Write>(
                     matches!(fleet.status()[i], Status::Active) && (fleet.states()[i].p - end).norm() <= 1.0;
             }
         }
-        // Never while a mover is still on its way (a drone that has not come to rest would
-        // be planned as if it hovered where it is).
-        let targets = [recover_at, t_end_at.map(|t| recover_at.map_or(t, |r| t.max(r)))];
-        let due = |recovered_at: Option<u32>| {
-            targets
-                .into_iter()
-                .flatten()
-                .any(|t| now >= t && recovered_at.is_none_or(|r| r < t))
-        };
-        if pending.is_empty() && queued.is_none() && due(recovered_at) {
+        // An answer's recovery step comes once its movers are at rest; the strategy plans
+        // around the drones later answers still have on their way.
+        let reached = recover_steps.range(..=now).next_back().copied();
+        let end = t_end_at.map(|t| recover_at.map_or(t, |r| t.max(r)));
+        let targets = [reached, end];
+        let after = |t: u32| now >= t && recovered_at.is_none_or(|r| r < t);
+        let rested = recovered_at.is_none_or(|r| now - r >= recover_every);
+        let due = reached.is_some_and(|t| after(t) && rested) || end.is_some_and(after);
+        if pending.is_empty() && queued.is_none() && due {
             recovered_at = Some(now);
             first_recovery.get_or_insert(now);
             let incident = Incident {
@@ -753,9 +758,10 @@ pub fn evaluate<W: Write>(
                 .map_err(|e| crate::SimError::Io(format!("trace: {e}")))?;
         }
         // Flying on while an incident, a plan or a recovery that is due is not over.
-        let recovery_due = targets
-            .into_iter()
-            .flatten()
+        let recovery_due = recover_steps
+            .iter()
+            .copied()
+            .chain(targets.into_iter().flatten())
             .any(|t| recovered_at.is_none_or(|r| r < t));
         if fleet.incident_in_progress()
             || fleet.step_index() < plans_until

@@ -369,6 +369,68 @@ fn a_strategy_recovering_early_is_asked_at_its_step_and_again_at_t_end() {
     assert_eq!(s.recovered, vec![t0 + 20, t0 + 100], "answered at {t0}");
 }
 
+/// Answers every call with its own recovery step, and asks to be called again (its
+/// picture of the fallen drone stale) `refreshes` times.
+struct StaleRecoverer {
+    refreshes: usize,
+    answered: Vec<u32>,
+    recovered: Vec<u32>,
+}
+
+impl Strategy for StaleRecoverer {
+    fn name(&self) -> &str {
+        "stale"
+    }
+
+    fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
+        self.answered.push(incident.step);
+        Ok(Response {
+            t_end: Some(incident.step + 100),
+            recover_at: Some(incident.step + 20),
+            ..Response::default()
+        })
+    }
+
+    fn stale(&mut self, _incident: &Incident<'_>) -> bool {
+        self.answered.len() <= self.refreshes
+    }
+
+    fn recover(
+        &mut self,
+        incident: &Incident<'_>,
+    ) -> Result<Option<showguard_sim::evaluate::Recovery>, StrategyError> {
+        self.recovered.push(incident.step);
+        Ok(None)
+    }
+}
+
+#[test]
+fn a_strategy_refreshed_again_and_again_recovers_at_each_answers_step_not_after_the_last() {
+    let mut s = StaleRecoverer {
+        refreshes: 3,
+        answered: Vec::new(),
+        recovered: Vec::new(),
+    };
+    drop_onto_with(3.0, &mut s);
+    assert_eq!(s.answered.len(), 4, "{:?}", s.answered);
+    // Calls are a replan interval (10 steps) apart at least, so each answer's recovery
+    // step comes in turn, the first long before the last call; then the incident's end.
+    let last = *s.answered.last().unwrap();
+    let expected: Vec<u32> = s
+        .answered
+        .iter()
+        .map(|t| t + 20)
+        .chain(std::iter::once(last + 100))
+        .collect();
+    assert!(
+        s.answered.windows(2).all(|w| w[1] - w[0] >= 10),
+        "{:?}",
+        s.answered
+    );
+    assert!(expected[0] < last, "{:?}", s.answered);
+    assert_eq!(s.recovered, expected, "answered at {:?}", s.answered);
+}
+
 #[test]
 fn drop_beside_a_drone_is_no_hit() {
     let o = drop_onto(3.0);

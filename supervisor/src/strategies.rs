@@ -515,6 +515,10 @@ impl Strategy for PipelineStrategy {
             "strategy answered"
         );
         self.commanded.record(By::Planner, &plan);
+        // A drone sent away from a slot it had taken over leaves the slot vacant again.
+        for p in &plan.plans {
+            self.took_over.remove(&p.drone);
+        }
         self.last = Some(Decision {
             fusion,
             movers,
@@ -550,14 +554,23 @@ impl Strategy for PipelineStrategy {
             return Ok(None);
         };
         let active = |d: DroneId| incident.detected.binary_search(&d).is_err() && !frame.failed[d.0 as usize];
-        // Parked drones: every drone sent away that is still flying (all dark now), where
-        // its plan holds it (the reference, not the noisy telemetry: transits start there).
-        let parked: Vec<(DroneId, Point3<f64>)> = self
-            .commanded
-            .iter()
-            .filter(|&(d, by, _)| by == By::Planner && active(d))
-            .map(|(d, _, t)| (d, t.at_clamped(now)))
-            .collect();
+        // Parked drones: every drone sent away that is still flying and holds no slot
+        // (all dark now: sent by the planner, or moved out of the show's way by an
+        // earlier recovery), where its plan has it (the reference, not the noisy
+        // telemetry: transits start there). One still on its way there (a later call
+        // sent it) goes on from where it is now.
+        let mut parked: Vec<(DroneId, Point3<f64>)> = Vec::new();
+        let mut on_the_way: Vec<(DroneId, Trajectory)> = Vec::new();
+        for (d, by, t) in self.commanded.iter() {
+            let holds_a_slot = by == By::Recovery && self.took_over.contains_key(&d);
+            if holds_a_slot || !active(d) {
+                continue;
+            }
+            parked.push((d, t.at_clamped(now)));
+            if t.at_rest_from() > now {
+                on_the_way.push((d, t.clone()));
+            }
+        }
         let mut input = showguard_recovery::RecoveryInput::from_incident(
             show,
             incident.grid,
@@ -568,12 +581,25 @@ impl Strategy for PipelineStrategy {
             incident.detected,
             &parked,
         )?;
-        // Drones an earlier recovery sent (into a slot, or down): they fly that plan, and a
-        // slot taken over by a drone still flying is not vacant again.
+        // Drones an earlier recovery sent into a slot: they fly that plan, and a slot
+        // taken over by a drone still flying is not vacant again; the own slot of a show
+        // drone that flies another one is vacant.
+        let holding: Vec<DroneId> = self
+            .commanded
+            .iter()
+            .filter(|&(d, by, _)| by == By::Recovery && active(d))
+            .filter_map(|(d, _, _)| self.took_over.get(&d).filter(|&&slot| slot != d).map(|_| d))
+            .collect();
+        input = input.with_vacancies(holding);
         for (d, by, t) in self.commanded.iter() {
-            if by == By::Recovery && active(d) {
-                input = input.with_commanded(d, t, self.took_over.get(&d).copied());
+            if let (By::Recovery, Some(&slot)) = (by, self.took_over.get(&d))
+                && active(d)
+            {
+                input = input.with_commanded(d, t, Some(slot));
             }
+        }
+        for (d, t) in &on_the_way {
+            input = input.with_parked_on_the_way(*d, t);
         }
         let input = input.with_obstacles(self.airborne_rollouts(incident));
         let plan = showguard_recovery::plan_recovery(&input, &self.params.recovery)?;
@@ -584,8 +610,22 @@ impl Strategy for PipelineStrategy {
                 "recovery: not collision-free: {c}"
             );
         }
+        tracing::debug!(
+            strategy = self.name,
+            step = now,
+            vacancies = input.vacancies.len(),
+            hidden = input.hidden.len(),
+            parked = parked.len(),
+            on_the_way = on_the_way.len(),
+            assigned = plan.assignments.len(),
+            idle_moves = plan.idle_moves.len(),
+            "recovery planned"
+        );
         let formation = plan.formation();
         self.commanded.record(By::Recovery, &formation);
+        for m in &plan.idle_moves {
+            self.took_over.remove(&m.drone);
+        }
         for a in &plan.assignments {
             self.took_over.insert(a.hidden, a.slot);
         }

@@ -144,17 +144,6 @@ fn full_check(inc: &Incident, out: &PlanOutcome) -> Result<(), showguard_shared:
     whole.check_collision_free_for(&inc.grid, &Body::of_radius(inc.body.planning_radius()), &movers)
 }
 
-/// `t` holding its last point until `until`.
-fn held_until(t: &showguard_shared::Trajectory, until: u32) -> showguard_shared::Trajectory {
-    let mut pts = t.points().to_vec();
-    let last = *pts.last().unwrap();
-    pts.extend(std::iter::repeat_n(
-        last,
-        until.saturating_sub(t.end_step()) as usize,
-    ));
-    showguard_shared::Trajectory::new(t.start_step(), pts).unwrap()
-}
-
 #[test]
 fn rrt_dag_plans_are_valid_collision_free_and_parked() {
     for seed in 1..=6 {
@@ -196,7 +185,7 @@ fn rrt_dag_plans_are_valid_collision_free_and_parked() {
                 .iter()
                 .map(|p| DronePlan {
                     drone: p.drone,
-                    trajectory: held_until(&p.trajectory, until),
+                    trajectory: p.trajectory.held_until(until),
                 })
                 .collect(),
         };

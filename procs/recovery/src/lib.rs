@@ -183,6 +183,42 @@ impl<'a> RecoveryInput<'a> {
         self
     }
 
+    /// The show slots of `drones` are vacant too (visible drones that fly some other
+    /// slot now, or nothing of the show): each hidden or unknown id is ignored. Call it
+    /// before [`with_commanded`](Self::with_commanded), which takes the slots other
+    /// drones fly out of the vacancies again.
+    pub fn with_vacancies(mut self, drones: impl IntoIterator<Item = DroneId>) -> Self {
+        let show = self.show;
+        self.vacancies.extend(
+            drones
+                .into_iter()
+                .filter(|id| show.drone(*id).is_some_and(|d| !d.hidden)),
+        );
+        self.vacancies.sort();
+        self.vacancies.dedup();
+        self
+    }
+
+    /// Parked `drone` is still on its way to where it parks, flying `plan` (a move it was
+    /// sent on before `start`): it is hidden from where the plan has it at `start`, with
+    /// the plan's velocity, and when it gets no slot it flies on and stays where the plan
+    /// ends (or moves on from there out of the show's way). No-op unless `drone` is a
+    /// parked drone of the input and `plan` covers `start`.
+    pub fn with_parked_on_the_way(mut self, drone: DroneId, plan: &Trajectory) -> Self {
+        let dt = self.show.dt();
+        let last = self.show.n_steps().saturating_sub(1) as u32;
+        let start = self.start;
+        let Some(idle) = plan.held_until(last.max(start)).window(start, last.max(start)) else {
+            return self;
+        };
+        if let Some(h) = self.hidden.iter_mut().find(|h| h.id == drone && h.parked) {
+            h.p = idle.at_clamped(start);
+            h.v = plan.velocity(start, dt);
+            h.idle = idle;
+        }
+        self
+    }
+
     /// The last step of non-show motion every assigned drone is checked against, along
     /// its slot too: the obstacles and the commanded transits (`None` without either).
     fn hazards_end(&self) -> Option<u32> {
@@ -1510,26 +1546,42 @@ fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idle
     let margin = input.body.radius + 0.5;
     for &c in &parked {
         let h = &input.hidden[c];
+        // Where it comes to rest: at once, or where the move it is still on ends (see
+        // `RecoveryInput::with_parked_on_the_way`); any other choice leaves from there.
+        let rest = h.idle.at_rest_from().clamp(start, end);
+        let p = h.idle.at_clamped(rest);
+        let on_the_way = h
+            .idle
+            .window(start, rest.saturating_sub(1))
+            .filter(|_| rest > start);
         // Hover, land straight down, climb to the ceiling, back off to the stage's rear
         // edge (at its height or down at the floor), or to a side edge; when none is
         // clear, the rest spots of a lattice over the stage, nearest first.
-        let rear = (hi.y - margin).max(h.p.y);
+        let rear = (hi.y - margin).max(p.y);
         let fixed = [
-            Point3::new(h.p.x, h.p.y, (lo.z + margin).min(h.p.z)),
-            Point3::new(h.p.x, h.p.y, (hi.z - margin).max(h.p.z)),
-            Point3::new(h.p.x, rear, h.p.z),
-            Point3::new(h.p.x, rear, (lo.z + margin).min(h.p.z)),
-            Point3::new((lo.x + margin).min(h.p.x), h.p.y, h.p.z),
-            Point3::new((hi.x - margin).max(h.p.x), h.p.y, h.p.z),
+            Point3::new(p.x, p.y, (lo.z + margin).min(p.z)),
+            Point3::new(p.x, p.y, (hi.z - margin).max(p.z)),
+            Point3::new(p.x, rear, p.z),
+            Point3::new(p.x, rear, (lo.z + margin).min(p.z)),
+            Point3::new((lo.x + margin).min(p.x), p.y, p.z),
+            Point3::new((hi.x - margin).max(p.x), p.y, p.z),
         ];
         let spacing = input.limits.parking_spacing.max(2.0 * body.radius) * REST_LATTICE_SPACINGS;
         // (The lattice is built only when the fixed moves are spent.)
         let options = || {
-            let lattice = std::iter::once(()).flat_map(|()| rest_spots(&h.p, &lo, &hi, margin, spacing));
+            let lattice = std::iter::once(()).flat_map(|()| rest_spots(&p, &lo, &hi, margin, spacing));
             let targets = fixed.into_iter().chain(lattice.take(MAX_REST_SPOTS));
             std::iter::once(Ok(h.idle.clone())).chain(targets.map(|to| {
-                showguard_planner::straight_move(h.id, h.p, to, start, end, dt, &input.limits)
-                    .map_err(|e| RecoveryError::Setup(e.to_string()))
+                let moved = showguard_planner::straight_move(h.id, p, to, rest, end, dt, &input.limits)
+                    .map_err(|e| RecoveryError::Setup(e.to_string()))?;
+                match &on_the_way {
+                    None => Ok(moved),
+                    Some(before) => {
+                        let points = before.points().iter().chain(moved.points()).copied().collect();
+                        Trajectory::new(start, points)
+                            .map_err(|source| RecoveryError::Trajectory { drone: h.id, source })
+                    }
+                }
             }))
         };
         // Where and whom each option met first.
@@ -2371,6 +2423,68 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_parked_drone_still_on_its_way_goes_on_from_where_it_is_and_moves_on_from_where_it_stops() {
+        let (show, grid) = sixty();
+        let start = (show.n_steps() / 2) as u32;
+        // On its way to a point its own slot passes later (and no other drone does),
+        // 3 m below it: it arrives after the recovery's start.
+        let (me, at) = own_slot_point(&show, start, (80..400).step_by(25), |p| p.z > 8.0)
+            .expect("precondition: a point only its own slot passes");
+        let from = at - nalgebra::Vector3::new(0.0, 0.0, 3.0);
+        let limits = MotionLimits::default();
+        let on_its_way =
+            showguard_planner::straight_move(me, from, at, start - 5, start + 60, show.dt(), &limits)
+                .unwrap();
+        let arrives = on_its_way.at_rest_from();
+        assert!(
+            arrives > start + 1,
+            "precondition: still moving at the start ({arrives})"
+        );
+        let (_, input) = mid_show(&show, &grid, &[], &[(me, on_its_way.at_clamped(start))]);
+        let input = input.with_parked_on_the_way(me, &on_its_way);
+        let c = input.hidden.iter().position(|h| h.id == me).unwrap();
+        let h = &input.hidden[c];
+        assert!(h.parked && h.own_slot == Some(me));
+        assert_eq!(h.p, on_its_way.at_clamped(start));
+        assert_eq!(h.v, on_its_way.velocity(start, show.dt()));
+        assert!(h.v.norm() > 0.0);
+        // Idle, it flies on and stays where its move ends.
+        assert_eq!(h.idle.at(arrives), Some(at));
+        assert_eq!(h.idle.end_step(), show.n_steps() as u32 - 1);
+        assert_eq!(h.idle.at(h.idle.end_step()), Some(at));
+        // Where it stops the slot passes later: it moves on from there (the way it was
+        // going until it stops), or says it cannot.
+        let slot = &show.drone(me).unwrap().trajectory;
+        let Idles {
+            plans: idles,
+            unresolved,
+            ..
+        } = choose_idles(&input, &[slot]).unwrap();
+        assert!(
+            idles[c] != h.idle || unresolved[c].is_some(),
+            "it stays on its slot's path"
+        );
+        if idles[c] != h.idle {
+            assert_eq!(idles[c].start_step(), start);
+            for s in start..=arrives {
+                assert_eq!(idles[c].at(s), on_its_way.at(s), "off its way at step {s}");
+            }
+            for s in start..=slot.end_step() {
+                if let (Some(p), Some(q)) = (idles[c].at(s), slot.at(s)) {
+                    assert!(
+                        (p - q).norm() > 2.0 * Body::default().radius,
+                        "meets its slot at step {s}"
+                    );
+                }
+            }
+        }
+        // A drone that is no parked drone of the input is left as it is.
+        let spare = input.hidden.iter().find(|h| !h.parked).unwrap().clone();
+        let same = input.clone().with_parked_on_the_way(spare.id, &on_its_way);
+        assert_eq!(same.hidden.iter().find(|h| h.id == spare.id), Some(&spare));
     }
 
     #[test]
