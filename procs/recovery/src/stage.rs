@@ -134,7 +134,15 @@ fn input_of<'a>(
         &parked,
     )?;
     // A drone that took a slot over flies that plan, and the slot is not vacant while it
-    // does; a slot whose new drone is gone is vacant again (the drone is out of the show).
+    // does; a slot whose new drone is gone is vacant again (the drone is out of the show),
+    // and so is the own slot of a show drone that took another one over.
+    input = input.with_vacancies(
+        flying
+            .took_over
+            .iter()
+            .filter(|&(&h, (slot, _))| *slot != h && !gone(h))
+            .map(|(&h, _)| h),
+    );
     for (&h, (slot, plan)) in &flying.took_over {
         if !gone(h) {
             input = input.with_commanded(h, plan, Some(*slot));
@@ -236,7 +244,10 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                 let plans = plans_of(&items);
                 let min_steps = planner.min_steps(dt);
                 let parked_from = crate::earliest_start(plans.iter().map(|(_, t)| t), h.t0_step, min_steps);
+                // A drone the planner sends away from a slot it had taken over is parked
+                // again, and the slot vacant.
                 for (d, t) in plans {
+                    flying.took_over.remove(&DroneId(d));
                     flying.parked.insert(DroneId(d), t);
                 }
                 let first = pending.as_ref().map_or(first, |p| p.first.min(first));
@@ -387,6 +398,61 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_show_drone_on_another_slot_leaves_its_own_vacant_and_fills_the_one_it_took() {
+        use showguard_shared::grid::GridSpec;
+        use showguard_shared::showgen::{GenerateParams, generate};
+        let show = generate(&GenerateParams {
+            drones: 60,
+            spares: Some(6),
+            seed: 2,
+            ..GenerateParams::default()
+        })
+        .unwrap();
+        let grid = Grid::new(*show.stage(), GridSpec::default()).unwrap();
+        let start = (show.n_steps() / 2) as u32;
+        let fleet = FleetView {
+            step: Some(start),
+            status: vec![status::ACTIVE; show.drones().len()],
+            seen: None,
+        };
+        let slot = &show.drone(DroneId(3)).unwrap().trajectory;
+        let mut flying = Flying::default();
+        // Drone 7 of the show took over fallen drone 3's slot in an earlier recovery.
+        flying.took_over.insert(
+            DroneId(7),
+            (DroneId(3), slot.window(start, slot.end_step()).unwrap()),
+        );
+        let input = input_of(
+            &show,
+            &grid,
+            &Config::default(),
+            start,
+            start,
+            &[DroneId(3)],
+            &fleet,
+            &flying,
+        )
+        .unwrap();
+        assert_eq!(input.vacancies, vec![DroneId(7)]);
+        assert!(input.hidden.iter().all(|h| h.id != DroneId(7)));
+        // Once it is gone too, both slots are vacant.
+        let mut down = fleet;
+        down.status[7] = status::DOWN;
+        let input = input_of(
+            &show,
+            &grid,
+            &Config::default(),
+            start,
+            start,
+            &[DroneId(3)],
+            &down,
+            &flying,
+        )
+        .unwrap();
+        assert_eq!(input.vacancies, vec![DroneId(3), DroneId(7)]);
+    }
 
     #[test]
     fn transits_fly_below_the_show_speed_only_where_the_cap_is_lower() {
