@@ -1114,37 +1114,46 @@ fn merge_with(
         rounds,
         "assigned and merged"
     );
-    // A parked drone left idle in the way of vacant slots keeps them vacant: a drone given
-    // one of them goes idle instead (and may leave slots vacant in turn).
+    let keep = keep_table;
+    let mut collision;
     loop {
-        let idle_in_way: HashSet<usize> = (0..cols)
-            .filter(|&c| !closes[c].is_empty() && accepted.iter().all(|a| a.col != c))
-            .flat_map(|c| closes[c].iter().copied())
-            .collect();
-        let before = accepted.len();
-        accepted.retain(|a| {
-            let keep = !idle_in_way.contains(&a.row);
-            if !keep {
-                tracing::debug!(slot = %input.vacancies[a.row], hidden = %input.hidden[a.col].id, "slot given back: a parked drone left idle stays in its way");
+        // A parked drone left idle in the way of vacant slots keeps them vacant: a drone given
+        // one of them goes idle instead (and may leave slots vacant in turn).
+        loop {
+            let idle_in_way: HashSet<usize> = (0..cols)
+                .filter(|&c| !closes[c].is_empty() && accepted.iter().all(|a| a.col != c))
+                .flat_map(|c| closes[c].iter().copied())
+                .collect();
+            let before = accepted.len();
+            accepted.retain(|a| {
+                let keep = !idle_in_way.contains(&a.row);
+                if !keep {
+                    tracing::debug!(slot = %input.vacancies[a.row], hidden = %input.hidden[a.col].id, "slot given back: a parked drone left idle stays in its way");
+                }
+                keep
+            });
+            if accepted.len() == before {
+                break;
             }
-            keep
-        });
-        if accepted.len() == before {
+        }
+        // Final check; an assignment still in conflict (with a drone that fell back to
+        // idle) is dropped and its drone goes idle, until none is left in conflict. A
+        // parked drone gone idle that way may be in the way of slots others took: again.
+        let checked = accepted.len();
+        collision = verify(input, idles, &accepted, keep.as_ref(), obstacles);
+        while let Err((conflict, culprit)) = &collision {
+            let Some(i) = culprit.and_then(|d| accepted.iter().position(|a| input.hidden[a.col].id == d))
+            else {
+                tracing::warn!("recovery formation not collision-free: {conflict}");
+                break;
+            };
+            let a = accepted.remove(i);
+            tracing::debug!(slot = %input.vacancies[a.row], "assignment dropped in the final check: {conflict}");
+            collision = verify(input, idles, &accepted, keep.as_ref(), obstacles);
+        }
+        if accepted.len() == checked {
             break;
         }
-    }
-    // Final check; an assignment still in conflict (with a drone that fell back to idle)
-    // is dropped and its drone goes idle, until none is left in conflict.
-    let keep = keep_table;
-    let mut collision = verify(input, idles, &accepted, keep.as_ref(), obstacles);
-    while let Err((conflict, culprit)) = &collision {
-        let Some(i) = culprit.and_then(|d| accepted.iter().position(|a| input.hidden[a.col].id == d)) else {
-            tracing::warn!("recovery formation not collision-free: {conflict}");
-            break;
-        };
-        let a = accepted.remove(i);
-        tracing::debug!(slot = %input.vacancies[a.row], "assignment dropped in the final check: {conflict}");
-        collision = verify(input, idles, &accepted, keep.as_ref(), obstacles);
     }
     let taken: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
     for (c, rows) in closes
