@@ -1449,6 +1449,14 @@ fn merge_one(
     Ok(None)
 }
 
+/// How many steps before hovering would meet someone a parked drone with no clear move
+/// at once tries to leave (see [`choose_idles`]), in the order tried.
+const LATE_DEPARTURES: [u32; 4] = [10, 30, 80, 160];
+
+/// The targets (the fixed moves, then the rest spots nearest first) tried at each late
+/// departure.
+const MAX_LATE_TARGETS: usize = 46;
+
 /// A hidden drone slower than this (m/s) can hover where it is before it leaves.
 const REST_SPEED: f64 = 0.05;
 
@@ -1478,9 +1486,13 @@ struct Idles {
 /// hovering would meet a show trajectory (of the drones that keep flying, the idle spares
 /// or any vacant slot, its own included) before the show ends; it moves out of the way
 /// instead (straight down, up, to the rear or a side edge, then the rest spots of a stage
-/// lattice nearest first: the first clear one, see [`rest_spots`]). When none is clear,
-/// the choice that meets vacant slots only, the fewest of them (they are to stay vacant,
-/// [`Idles::closes`]); the first conflict no clear choice avoids is reported either way.
+/// lattice nearest first: the first clear one, see [`rest_spots`]). When every move
+/// leaving at once meets someone, it hovers on and leaves later, a while before hovering
+/// would meet someone ([`LATE_DEPARTURES`]). When none is clear, the choice that meets
+/// vacant slots only, the fewest of them (they are to stay vacant, [`Idles::closes`]); the
+/// first conflict no clear choice avoids is reported either way. An option's first
+/// conflict is the earliest over the index, the other idle plans and the undecided
+/// drones' hovering (a forgiven later one never hides an earlier one).
 fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idles, RecoveryError> {
     let mut idles: Vec<Trajectory> = input.hidden.iter().map(|h| h.idle.clone()).collect();
     let mut unresolved = vec![None; input.hidden.len()];
@@ -1559,10 +1571,6 @@ fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idle
         // `RecoveryInput::with_parked_on_the_way`); any other choice leaves from there.
         let rest = h.idle.at_rest_from().clamp(start, end);
         let p = h.idle.at_clamped(rest);
-        let on_the_way = h
-            .idle
-            .window(start, rest.saturating_sub(1))
-            .filter(|_| rest > start);
         // Hover, land straight down, climb to the ceiling, back off to the stage's rear
         // edge (at its height or down at the floor), or to a side edge; when none is
         // clear, the rest spots of a lattice over the stage, nearest first.
@@ -1576,23 +1584,29 @@ fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idle
             Point3::new((hi.x - margin).max(p.x), p.y, p.z),
         ];
         let spacing = input.limits.parking_spacing.max(2.0 * body.radius) * REST_LATTICE_SPACINGS;
-        // (The lattice is built only when the fixed moves are spent.)
-        let options = || {
-            let lattice = std::iter::once(()).flat_map(|()| rest_spots(&p, &lo, &hi, margin, spacing));
-            let targets = fixed.into_iter().chain(lattice.take(MAX_REST_SPOTS));
-            std::iter::once(Ok(h.idle.clone())).chain(targets.map(|to| {
-                let moved = showguard_planner::straight_move(h.id, p, to, rest, end, dt, &input.limits)
-                    .map_err(|e| RecoveryError::Setup(e.to_string()))?;
-                match &on_the_way {
-                    None => Ok(moved),
-                    Some(before) => {
-                        let points = before.points().iter().chain(moved.points()).copied().collect();
-                        Trajectory::new(start, points)
-                            .map_err(|source| RecoveryError::Trajectory { drone: h.id, source })
-                    }
+        // A move that leaves at step `depart` (≥ `rest`): the idle plan until then.
+        let move_to = |to: Point3<f64>, depart: u32| -> Result<Trajectory, RecoveryError> {
+            let moved = showguard_planner::straight_move(h.id, p, to, depart, end, dt, &input.limits)
+                .map_err(|e| RecoveryError::Setup(e.to_string()))?;
+            match h
+                .idle
+                .window(start, depart.saturating_sub(1))
+                .filter(|_| depart > start)
+            {
+                None => Ok(moved),
+                Some(before) => {
+                    let points = before.points().iter().chain(moved.points()).copied().collect();
+                    Trajectory::new(start, points)
+                        .map_err(|source| RecoveryError::Trajectory { drone: h.id, source })
                 }
-            }))
+            }
         };
+        // (The lattice is built only when the fixed moves are spent.)
+        let targets = || {
+            let lattice = std::iter::once(()).flat_map(|()| rest_spots(&p, &lo, &hi, margin, spacing));
+            fixed.into_iter().chain(lattice.take(MAX_REST_SPOTS))
+        };
+        let options = || std::iter::once(Ok(h.idle.clone())).chain(targets().map(|to| move_to(to, rest)));
         // Where and whom each option met first.
         let mut hits: Vec<(u32, DroneId)> = Vec::new();
         let mut pick = None;
@@ -1605,34 +1619,78 @@ fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idle
                     || undecided_hover(h.id, &w, &decided).is_some()
             })
         };
-        for option in options() {
-            let option = option?;
-            // A conflict of a pair already in conflict at the start step, while the two
-            // separate, is inherited (see `RecoveryPlan::inherited`), where hovering on
-            // would meet someone too.
+        // Where `option` first meets someone. A conflict of a pair already in conflict at
+        // the start step, while the two separate, is inherited (see
+        // `RecoveryPlan::inherited`), where hovering on would meet someone too.
+        let first_hit = |option: &Trajectory| {
             let mut from = start;
             let mut inherited = Inherited::new(start);
-            let hit = loop {
-                let Some(ahead) = option.window(from, option.end_step()) else {
-                    break None;
+            loop {
+                // The earliest of the three, each asked up to the step found before it.
+                let ahead = option.window(from, option.end_step())?;
+                let upto = |hit: Option<(u32, DroneId)>| match hit {
+                    Some((s, _)) => ahead.window(from, (s + 1).min(ahead.end_step())),
+                    None => Some(ahead.clone()),
                 };
-                let hit = index
-                    .first_conflict(h.id, &ahead)
-                    .or_else(|| others.first_conflict(h.id, &ahead))
-                    .or_else(|| undecided_hover(h.id, &ahead, &decided));
-                match hit {
-                    Some((step, other)) if inherited.forgives(step, other, || idle_meets(step)) => {}
-                    found => break found,
+                let earlier = |hit: Option<(u32, DroneId)>, x: Option<(u32, DroneId)>| match (hit, x) {
+                    (Some((s, _)), Some((t, _))) if t < s => x,
+                    (None, x) => x,
+                    (hit, _) => hit,
+                };
+                let mut hit = index.first_conflict(h.id, &ahead);
+                hit = earlier(hit, upto(hit).and_then(|w| others.first_conflict(h.id, &w)));
+                hit = earlier(hit, upto(hit).and_then(|w| undecided_hover(h.id, &w, &decided)));
+                let (step, other) = hit?;
+                if !inherited.forgives(step, other, || idle_meets(step)) {
+                    return hit;
                 }
-                from = hit.map_or(from, |(step, _)| step + 1);
-            };
-            match hit {
+                // Forgiven: so must be everyone else it meets during that step.
+                let everyone = index
+                    .conflicts_at(h.id, option, step)
+                    .into_iter()
+                    .chain(others.conflicts_at(h.id, option, step))
+                    .chain(
+                        hovers
+                            .conflicts_at(h.id, option, step)
+                            .into_iter()
+                            .filter(|d| !decided.contains(d)),
+                    );
+                for o in everyone.filter(|&o| o != other) {
+                    if !inherited.forgives(step, o, || idle_meets(step)) {
+                        return Some((step, o));
+                    }
+                }
+                from = step + 1;
+            }
+        };
+        for option in options() {
+            let option = option?;
+            match first_hit(&option) {
                 None => {
                     pick = Some(option);
                     break;
                 }
-                Some(x) => {
-                    hits.push(x);
+                Some(x) => hits.push(x),
+            }
+        }
+        // Every move leaving at once meets someone, but hovering is clear for a while: it
+        // hovers on and leaves later, shortly before hovering would meet someone (the
+        // formation has moved on by then).
+        if pick.is_none()
+            && let Some(&(hover_hit, _)) = hits.first()
+        {
+            let departs = LATE_DEPARTURES
+                .iter()
+                .filter_map(|&lead| hover_hit.checked_sub(lead))
+                .filter(|&d| d > rest);
+            'late: for depart in departs {
+                for to in targets().take(MAX_LATE_TARGETS) {
+                    let option = move_to(to, depart)?;
+                    if first_hit(&option).is_none() {
+                        tracing::debug!(drone = %h.id, depart, hover_hit, "a parked drone hovers on and moves out of the way later");
+                        pick = Some(option);
+                        break 'late;
+                    }
                 }
             }
         }
@@ -1706,6 +1764,7 @@ fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idle
                             source,
                         },
                     });
+                    tracing::debug!(drone = %h.id, step, other = %named(other), "a parked drone has no idle plan clear of everyone");
                 }
             }
         }
@@ -2619,6 +2678,53 @@ mod tests {
         for b in input.keep_flying.iter().map(|b| &b.trajectory).chain([slot]) {
             for s in start..=b.end_step() {
                 if let (Some(a), Some(q)) = (idles[c].at(s), b.at(s)) {
+                    assert!((a - q).norm() > contact, "meets a blocker at step {s}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_parked_drone_caged_for_a_while_hovers_on_and_leaves_later() {
+        let (show, grid) = sixty();
+        let spare = show
+            .drones()
+            .iter()
+            .find(|d| d.hidden)
+            .expect("precondition: a spare")
+            .id;
+        let (start, p, mut input) = parked_alone(&show, &grid, spare);
+        // A cage of blockers on a sphere around it (no cell shared with its hovering, no
+        // gap a body gets through) until `open`; someone flies to its spot at `met`.
+        let (open, met) = (start + 150, start + 300);
+        let n = 220;
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        for k in 0..n {
+            let y = 1.0 - 2.0 * (f64::from(k) + 0.5) / f64::from(n);
+            let r = (1.0 - y * y).sqrt();
+            let a = golden * f64::from(k);
+            let at = p + 1.7 * Vector3::new(r * a.cos(), y, r * a.sin());
+            let len = (open - start) as usize;
+            input.keep_flying.push(DronePlan {
+                drone: DroneId(20_000 + k),
+                trajectory: Trajectory::new(start, vec![at; len]).unwrap(),
+            });
+        }
+        input.keep_flying.push(hovering(&show, 0, p, met));
+        let c = input.hidden.iter().position(|h| h.id == spare).unwrap();
+        let Idles {
+            plans: idles,
+            unresolved,
+            ..
+        } = choose_idles(&input, &[]).unwrap();
+        assert!(unresolved[c].is_none(), "no way out: {:?}", unresolved[c]);
+        let plan = &idles[c];
+        assert!((plan.at(open).unwrap() - p).norm() < 1e-9, "it left while caged");
+        assert!((plan.at(met).unwrap() - p).norm() > 1.0, "still there when met");
+        let contact = 2.0 * Body::default().radius;
+        for b in input.keep_flying.iter().map(|b| &b.trajectory) {
+            for s in start..=b.end_step() {
+                if let (Some(a), Some(q)) = (plan.at(s), b.at(s)) {
                     assert!((a - q).norm() > contact, "meets a blocker at step {s}");
                 }
             }

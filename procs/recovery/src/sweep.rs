@@ -126,6 +126,29 @@ impl<'a> SweepIndex<'a> {
         best
     }
 
+    /// Every drone (other than `me`) whose swept body shares a cell with `traj`'s during
+    /// step `s`, in index order.
+    pub fn conflicts_at(&self, me: DroneId, traj: &Trajectory, s: u32) -> Vec<DroneId> {
+        let Some(p0) = traj.at(s) else {
+            return Vec::new();
+        };
+        if s < self.from || s > self.to {
+            return Vec::new();
+        }
+        let c = ((s - self.from) / CHUNK) as usize;
+        let bx = Aabb::of([p0, traj.at(s + 1).unwrap_or(p0)].into_iter());
+        let near = self.near();
+        let mut scratch = Scratch::default();
+        self.items
+            .iter()
+            .filter(|(id, _, boxes)| {
+                *id != me && bx.is_some_and(|bx| boxes[c].is_some_and(|o| o.near(&bx, near)))
+            })
+            .filter(|(_, t, _)| self.meet_at(traj, t, s, &mut scratch))
+            .map(|(id, _, _)| *id)
+            .collect()
+    }
+
     /// Every drone (other than `me`) whose swept body shares a cell with `traj`'s during a
     /// step of `from..=to`, each with the first such step, in index order; `None` as soon
     /// as one of them is not `allowed`.
@@ -271,5 +294,21 @@ mod tests {
         assert_eq!(met.len(), 1, "{met:?}");
         assert_eq!(met[0].1, DroneId(1));
         assert_eq!(both.all_conflicts(DroneId(1), &mover, any), Some(vec![]));
+        // Step by step: everyone met during that step, each once.
+        assert_eq!(both.conflicts_at(DroneId(2), &beside, 0), vec![DroneId(4)]);
+        assert_eq!(both.conflicts_at(DroneId(2), &hover, 0), vec![]);
+        assert_eq!(both.conflicts_at(DroneId(2), &hover, s), vec![DroneId(1)]);
+        assert_eq!(both.conflicts_at(DroneId(2), &hover, s - 1), vec![]);
+        let stuck = SweepIndex::new(
+            &g,
+            &Body::default(),
+            [(DroneId(1), &mover), (DroneId(4), &far), (DroneId(5), &hover)],
+            0,
+            400,
+        );
+        let mut met = stuck.conflicts_at(DroneId(2), &hover, s);
+        met.sort();
+        assert_eq!(met, vec![DroneId(1), DroneId(5)]);
+        assert_eq!(stuck.conflicts_at(DroneId(2), &hover, 401), vec![]);
     }
 }
