@@ -188,7 +188,8 @@ impl Default for EvalConfig {
 /// `secondary_hits`, `hits_undetected`, `hits_on_planned`, `hits_within_reaction`, `hits_plan_late`, `cascade_failures`,
 /// `active_conflicts`, `down`, `planned_drones`, `parked`, `plan_collision_free`, `plan_valid`, `compute_time_s`, `t_first_onset_s`,
 /// `t_last_down_s`, `t_end_s`, `responses`, `response_ms`, `expected_hits`, `path_m`,
-/// `vacancies`, `refilled`, `hidden`, `recovery_collision_free`, `recovery_s`, `hits`.
+/// `vacancies`, `refilled`, `hidden`, `recovery_collision_free`, `recovery_s`,
+/// `max_transit_s`, `hits`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Outcome {
     /// Strategy name.
@@ -269,6 +270,10 @@ pub struct Outcome {
     /// strategy recovers around the fallen drones still in the air) until the last
     /// refilled slot is back, s.
     pub recovery_s: Option<f64>,
+    /// Longest transit of any recovery: from the recovery's step to the drone's
+    /// rendezvous with its slot, s (`None` without an assignment).
+    #[serde(default)]
+    pub max_transit_s: Option<f64>,
     /// Every secondary hit.
     pub hits: Vec<Contact>,
 }
@@ -392,6 +397,7 @@ pub fn evaluate<W: Write>(
         hidden: 0,
         recovery_collision_free: None,
         recovery_s: None,
+        max_transit_s: None,
         hits: Vec::new(),
     };
     // When to ask for a recovery: at each answer's own recovery step (its movers at rest,
@@ -728,6 +734,10 @@ pub fn evaluate<W: Write>(
                 out.recovery_collision_free =
                     Some(out.recovery_collision_free.unwrap_or(true) && check.is_ok());
                 let back = rec.assignments.iter().map(|a| a.2).max().unwrap_or(now);
+                if let Some(longest) = rec.assignments.iter().map(|a| a.2.saturating_sub(now)).max() {
+                    let s = f64::from(longest) * show.dt();
+                    out.max_transit_s = Some(out.max_transit_s.map_or(s, |m| m.max(s)));
+                }
                 plans_until = plans_until.max(back + (2.0 / show.dt()).ceil() as u32);
                 for p in &rec.plan.plans {
                     // A parked drone the recovery takes before its evacuation plan ends

@@ -211,6 +211,8 @@ fn a_recovery_is_checked_until_the_show_ends_with_the_drones_it_leaves_parked() 
     // D's show runs through the spot where B stays parked, 30 s after the recovery.
     let o = park_b_and_fly_past(0.0);
     assert_eq!(o.recovery_collision_free, Some(false), "{o:?}");
+    // It assigned nobody: no transit.
+    assert_eq!(o.max_transit_s, None);
     // 10 m to the side it meets nobody.
     let o = park_b_and_fly_past(10.0);
     assert_eq!(o.recovery_collision_free, Some(true), "{o:?}");
@@ -356,6 +358,71 @@ impl Strategy for EarlyRecoverer {
         self.recovered.push(incident.step);
         Ok(None)
     }
+}
+
+/// Parks drone B and, at each recovery (early, then at `t_end`), sends C to B's slot,
+/// meeting it 3 s (the first) or 1.5 s (the later ones) after the recovery's step.
+struct SendC {
+    recovered: Vec<u32>,
+}
+
+impl Strategy for SendC {
+    fn name(&self) -> &str {
+        "send-c"
+    }
+
+    fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
+        Ok(Response {
+            plan: Some(hover_here(incident, 1, 10)),
+            t_end: Some(incident.step + 100),
+            recover_at: Some(incident.step + 20),
+            ..Response::default()
+        })
+    }
+
+    fn recover(
+        &mut self,
+        incident: &Incident<'_>,
+    ) -> Result<Option<showguard_sim::evaluate::Recovery>, StrategyError> {
+        let transit = if self.recovered.is_empty() { 30 } else { 15 };
+        self.recovered.push(incident.step);
+        Ok(Some(showguard_sim::evaluate::Recovery {
+            plan: hover_here(incident, 2, 10),
+            vacancies: vec![DroneId(1)],
+            assignments: vec![(DroneId(1), DroneId(2), incident.step + transit)],
+            hidden: 1,
+        }))
+    }
+}
+
+#[test]
+fn the_longest_transit_of_any_recovery_is_reported() {
+    let stage = Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 100.0]).unwrap();
+    let a = hover("A", Point3::new(0.0, 0.0, 52.0));
+    let b = hover("B", Point3::new(3.0, 0.0, 50.0));
+    let c = hover("C", Point3::new(20.0, 0.0, 30.0));
+    let show = Arc::new(Show::new("scripted", 0.1, stage, vec![a, b, c]).unwrap());
+    let scenario = Scenario {
+        show,
+        failures: vec![ScheduledFailure {
+            drone: DroneId(0),
+            onset: 10.0,
+            mode: FailureMode::Drop,
+        }],
+        wind: WindParams {
+            mean: [0.0, 0.0],
+            gust_sigma: 0.0,
+            gust_tau: 5.0,
+        },
+        seed: 1,
+    };
+    let mut s = SendC {
+        recovered: Vec::new(),
+    };
+    let o = evaluate::<std::io::Sink>(&scenario, &mut s, &EvalConfig::default(), None).unwrap();
+    assert_eq!(s.recovered.len(), 2, "precondition: early and at t_end");
+    let longest = o.max_transit_s.expect("a transit");
+    assert!((longest - 3.0).abs() < 1e-9, "{longest} s over {:?}", s.recovered);
 }
 
 #[test]

@@ -95,7 +95,7 @@ pub struct RunParams {
 /// `collision_free_rate`, `parked_rate`, `conflicts`, `mean_path_m`, `plan_ms_p50`, `plan_ms_p99`,
 /// `responses`, `vacancies_refilled_rate`, `vacancies_refilled_rate_qualifying`,
 /// `qualifying_scenarios`, `recovery_collision_free_rate`, `recovery_s_p50`,
-/// `recovery_s_max`.
+/// `recovery_s_max`, `max_transit_s`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct StrategySummary {
     /// Strategy name.
@@ -154,6 +154,8 @@ pub struct StrategySummary {
     pub recovery_s_p50: Option<f64>,
     /// Same, maximum, s.
     pub recovery_s_max: Option<f64>,
+    /// Longest transit of any recovery over the scenarios (recovery step to rendezvous), s.
+    pub max_transit_s: Option<f64>,
 }
 
 /// One scenario flown by one strategy (a row of `results.csv`).
@@ -651,6 +653,7 @@ fn summarize(show: &Show, run: &RunParams, rows: Vec<Row>) -> Report {
                 recovery_collision_free_rate: rate(&|o| o.recovery_collision_free),
                 recovery_s_p50: (!rec_s.is_empty()).then(|| percentile(&rec_s, 0.5)),
                 recovery_s_max: rec_s.last().copied(),
+                max_transit_s: mine.iter().filter_map(|o| o.max_transit_s).max_by(f64::total_cmp),
             }
         })
         .collect();
@@ -717,13 +720,13 @@ impl Report {
             self.latency_s
         );
         s.push_str(
-            "| strategy | secondary hits | vs do-nothing | by undetected drones | on planned drones | within reaction time | plan too late | cascades | expected hits | valid | parked | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max |\n\
-             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+            "| strategy | secondary hits | vs do-nothing | by undetected drones | on planned drones | within reaction time | plan too late | cascades | expected hits | valid | parked | collision-free | active conflicts | mean path m | plan ms p50 | plan ms p99 | refilled | refilled where hidden ≥ vacancies | recovery collision-free | recovery s p50 | recovery s max | max transit s |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for r in &self.strategies {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} | {} |",
                 r.strategy,
                 r.secondary_hits,
                 r.hits_vs_do_nothing
@@ -749,7 +752,8 @@ impl Report {
                 ),
                 opt(r.recovery_collision_free_rate, 3),
                 opt(r.recovery_s_p50, 1),
-                opt(r.recovery_s_max, 1)
+                opt(r.recovery_s_max, 1),
+                opt(r.max_transit_s, 1)
             );
         }
         if let Some(a) = &self.acceptance {
@@ -771,7 +775,7 @@ impl Report {
     /// `results.csv`: one row per scenario and strategy.
     pub fn csv(&self) -> String {
         let mut s = String::from(
-            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,hits_undetected,hits_on_planned,hits_within_reaction,hits_plan_late,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m,vacancies,refilled,hidden,recovery_collision_free,recovery_s\n",
+            "scenario,seed,layout,fallen,strategy,detected,secondary_hits,hits_undetected,hits_on_planned,hits_within_reaction,hits_plan_late,cascade_failures,active_conflicts,down,planned_drones,parked,plan_collision_free,plan_valid,responses,plan_ms_max,expected_hits,mean_path_m,vacancies,refilled,hidden,recovery_collision_free,recovery_s,max_transit_s\n",
         );
         let b = |v: Option<bool>| v.map_or(String::new(), |x| x.to_string());
         for r in &self.rows {
@@ -780,7 +784,7 @@ impl Report {
             let path = (!o.path_m.is_empty()).then(|| o.path_m.iter().sum::<f64>() / o.path_m.len() as f64);
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{},{}",
                 r.scenario,
                 r.seed,
                 match r.layout {
@@ -810,7 +814,8 @@ impl Report {
                 o.refilled,
                 o.hidden,
                 b(o.recovery_collision_free),
-                o.recovery_s.map_or(String::new(), |x| format!("{x:.2}"))
+                o.recovery_s.map_or(String::new(), |x| format!("{x:.2}")),
+                o.max_transit_s.map_or(String::new(), |x| format!("{x:.2}"))
             );
         }
         s

@@ -343,6 +343,7 @@ fn eval_strategies_scores_every_strategy_on_the_same_scenarios() {
             "recovery_collision_free_rate",
             "recovery_s_p50",
             "recovery_s_max",
+            "max_transit_s",
         ] {
             assert!(r.get(key).is_some(), "missing key {key} in {r}");
         }
