@@ -962,21 +962,8 @@ fn merge_with(
         if first_assignment.is_none() {
             first_assignment = Some((pairs.len(), assign::latest(&t, &pairs)));
         }
-        // A parked drone with nowhere to wait takes a slot it can reach, from a drone that
-        // can wait.
-        let stuck = |c: usize| idle_conflict[c].is_some();
-        for c in (0..cols).filter(|&c| stuck(c)) {
-            if pairs.iter().any(|p| p.1 == c) {
-                continue;
-            }
-            let best = (0..rows)
-                .filter(|&r| t.get(r, c).is_some())
-                .filter(|&r| pairs.iter().find(|p| p.0 == r).is_none_or(|p| !stuck(p.1)))
-                .min_by_key(|&r| t.get(r, c).map_or(u32::MAX, |x| x.step));
-            if let Some(r) = best {
-                pairs.retain(|p| p.0 != r);
-                pairs.push((r, c));
-            }
+        if assigner != Assigner::Off {
+            give_stuck_a_slot(&t, &mut pairs, |c| idle_conflict[c].is_some());
         }
         if pairs.is_empty() {
             break;
@@ -1214,6 +1201,25 @@ fn merge_with(
     plan.idle_moves = idle_moves;
     plan.inherited = inherited;
     Ok(Some(plan))
+}
+
+/// A parked drone with nowhere to wait (`stuck`) and no pair in `pairs` takes the slot
+/// it can reach soonest on `t`, from a drone that can wait (never with
+/// [`Assigner::Off`]: no recovery fills no slot, whoever is in the way).
+fn give_stuck_a_slot(t: &CostTable, pairs: &mut Vec<(usize, usize)>, stuck: impl Fn(usize) -> bool) {
+    for c in (0..t.cols).filter(|&c| stuck(c)) {
+        if pairs.iter().any(|p| p.1 == c) {
+            continue;
+        }
+        let best = (0..t.rows)
+            .filter(|&r| t.get(r, c).is_some())
+            .filter(|&r| pairs.iter().find(|p| p.0 == r).is_none_or(|p| !stuck(p.1)))
+            .min_by_key(|&r| t.get(r, c).map_or(u32::MAX, |x| x.step));
+        if let Some(r) = best {
+            pairs.retain(|p| p.0 != r);
+            pairs.push((r, c));
+        }
+    }
 }
 
 /// Rejects inputs the planner cannot work with.
@@ -2762,6 +2768,52 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_stuck_parked_drone_takes_the_slot_it_reaches_soonest_from_one_that_can_wait() {
+        // Two vacancies, three drones; drone 2 is stuck and reaches both, vacancy 1 sooner.
+        let cost = |step| Some(Cost { step, travel: 1.0 });
+        let t = CostTable {
+            rows: 2,
+            cols: 3,
+            cells: vec![cost(10), cost(12), cost(30), cost(11), None, cost(20)],
+        };
+        let stuck = |c: usize| c == 2;
+        let mut pairs = vec![(0, 0), (1, 1)];
+        give_stuck_a_slot(&t, &mut pairs, stuck);
+        assert_eq!(pairs, vec![(0, 0), (1, 2)]);
+        // Already paired, or stuck itself: nothing changes.
+        let mut pairs = vec![(0, 2)];
+        give_stuck_a_slot(&t, &mut pairs, stuck);
+        assert_eq!(pairs, vec![(0, 2)]);
+        let mut pairs = vec![(0, 0), (1, 2)];
+        give_stuck_a_slot(&t, &mut pairs, |c| c != 1);
+        assert_eq!(pairs, vec![(0, 0), (1, 2)]);
+    }
+
+    #[test]
+    fn with_recovery_off_no_slot_is_filled() {
+        let (show, grid) = sixty();
+        let spare = show
+            .drones()
+            .iter()
+            .find(|d| d.hidden)
+            .expect("precondition: a spare")
+            .id;
+        let (start, p, mut input) = parked_alone(&show, &grid, spare);
+        // Someone flies to its spot 5 steps on and stays: the parked spare must get away.
+        input.keep_flying.push(hovering(&show, 0, p, start + 5));
+        input.vacancies = vec![DroneId(3)];
+        let params = |assigner| RecoveryParams {
+            assigner,
+            ..RecoveryParams::default()
+        };
+        let off = plan_recovery(&input, &params(Assigner::Off)).unwrap();
+        assert!(off.assignments.is_empty(), "{:?}", off.assignments);
+        assert_eq!(off.unfilled, vec![DroneId(3)]);
+        let on = plan_recovery(&input, &params(Assigner::Bottleneck)).unwrap();
+        assert_eq!(on.assignments.len(), 1, "{:?}", on.unfilled);
     }
 
     #[test]
