@@ -141,8 +141,15 @@ fn a_hit_sooner_than_the_reaction_time_after_the_first_plan_is_a_plan_too_late()
     assert_eq!(o.hits_within_reaction, 0);
 }
 
-/// Parks drone B where it is at its call and recovers 2 s later by moving C (hovering) only.
-struct ParkB;
+/// Parks drone B where it is at its call and recovers 2 s later (and again at `t_end`,
+/// when it gives one) by moving C: the `k`-th recovery sends C to B's slot, meeting it
+/// `transits[k]` steps after the recovery's step, or only hovers C past the list.
+#[derive(Default)]
+struct ParkB {
+    t_end_after: Option<u32>,
+    transits: Vec<u32>,
+    recovered: Vec<u32>,
+}
 
 impl Strategy for ParkB {
     fn name(&self) -> &str {
@@ -152,6 +159,7 @@ impl Strategy for ParkB {
     fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
         Ok(Response {
             plan: Some(hover_here(incident, 1, 10)),
+            t_end: self.t_end_after.map(|d| incident.step + d),
             recover_at: Some(incident.step + 20),
             ..Response::default()
         })
@@ -161,35 +169,29 @@ impl Strategy for ParkB {
         &mut self,
         incident: &Incident<'_>,
     ) -> Result<Option<showguard_sim::evaluate::Recovery>, StrategyError> {
+        let transit = self.transits.get(self.recovered.len()).copied();
+        self.recovered.push(incident.step);
         Ok(Some(showguard_sim::evaluate::Recovery {
             plan: hover_here(incident, 2, 10),
             vacancies: vec![DroneId(1)],
-            assignments: vec![],
+            assignments: transit
+                .map(|t| (DroneId(1), DroneId(2), incident.step + t))
+                .into_iter()
+                .collect(),
             hidden: 1,
         }))
     }
 }
 
-/// A drops beside B; D flies along y = `d_y` through x = 3 (where B hovers) 30 s after the
-/// onset, long after the recovery's plan has ended.
-fn park_b_and_fly_past(d_y: f64) -> showguard_sim::evaluate::Outcome {
+/// A (at the origin, 52 m up) drops 10 s in beside B, C and the `others`: no wind.
+fn a_drops_beside_b_and_c(others: Vec<Drone>) -> Scenario {
     let stage = Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 100.0]).unwrap();
     let a = hover("A", Point3::new(0.0, 0.0, 52.0));
     let b = hover("B", Point3::new(3.0, 0.0, 50.0));
     let c = hover("C", Point3::new(20.0, 0.0, 30.0));
-    // D waits at x = -20 until 40 s, then flies +x at 2 m/s.
-    let pts = (0..600)
-        .map(|s| {
-            let t = f64::from(s) * 0.1;
-            Point3::new(-20.0 + 2.0 * (t - 40.0).max(0.0), d_y, 50.0)
-        })
-        .collect();
-    let d = Drone {
-        trajectory: Trajectory::new(0, pts).unwrap(),
-        ..hover("D", Point3::origin())
-    };
-    let show = Arc::new(Show::new("scripted", 0.1, stage, vec![a, b, c, d]).unwrap());
-    let scenario = Scenario {
+    let drones = [a, b, c].into_iter().chain(others).collect();
+    let show = Arc::new(Show::new("scripted", 0.1, stage, drones).unwrap());
+    Scenario {
         show,
         failures: vec![ScheduledFailure {
             drone: DroneId(0),
@@ -202,8 +204,25 @@ fn park_b_and_fly_past(d_y: f64) -> showguard_sim::evaluate::Outcome {
             gust_tau: 5.0,
         },
         seed: 1,
+    }
+}
+
+/// A drops beside B; D flies along y = `d_y` through x = 3 (where B hovers) 30 s after the
+/// onset, long after the recovery's plan has ended.
+fn park_b_and_fly_past(d_y: f64) -> showguard_sim::evaluate::Outcome {
+    // D waits at x = -20 until 40 s, then flies +x at 2 m/s.
+    let pts = (0..600)
+        .map(|s| {
+            let t = f64::from(s) * 0.1;
+            Point3::new(-20.0 + 2.0 * (t - 40.0).max(0.0), d_y, 50.0)
+        })
+        .collect();
+    let d = Drone {
+        trajectory: Trajectory::new(0, pts).unwrap(),
+        ..hover("D", Point3::origin())
     };
-    evaluate::<std::io::Sink>(&scenario, &mut ParkB, &EvalConfig::default(), None).unwrap()
+    let scenario = a_drops_beside_b_and_c(vec![d]);
+    evaluate::<std::io::Sink>(&scenario, &mut ParkB::default(), &EvalConfig::default(), None).unwrap()
 }
 
 #[test]
@@ -360,65 +379,15 @@ impl Strategy for EarlyRecoverer {
     }
 }
 
-/// Parks drone B and, at each recovery (early, then at `t_end`), sends C to B's slot,
-/// meeting it 3 s (the first) or 1.5 s (the later ones) after the recovery's step.
-struct SendC {
-    recovered: Vec<u32>,
-}
-
-impl Strategy for SendC {
-    fn name(&self) -> &str {
-        "send-c"
-    }
-
-    fn respond(&mut self, incident: &Incident<'_>) -> Result<Response, StrategyError> {
-        Ok(Response {
-            plan: Some(hover_here(incident, 1, 10)),
-            t_end: Some(incident.step + 100),
-            recover_at: Some(incident.step + 20),
-            ..Response::default()
-        })
-    }
-
-    fn recover(
-        &mut self,
-        incident: &Incident<'_>,
-    ) -> Result<Option<showguard_sim::evaluate::Recovery>, StrategyError> {
-        let transit = if self.recovered.is_empty() { 30 } else { 15 };
-        self.recovered.push(incident.step);
-        Ok(Some(showguard_sim::evaluate::Recovery {
-            plan: hover_here(incident, 2, 10),
-            vacancies: vec![DroneId(1)],
-            assignments: vec![(DroneId(1), DroneId(2), incident.step + transit)],
-            hidden: 1,
-        }))
-    }
-}
-
 #[test]
 fn the_longest_transit_of_any_recovery_is_reported() {
-    let stage = Stage::new([-50.0, -50.0, 0.0], [50.0, 50.0, 100.0]).unwrap();
-    let a = hover("A", Point3::new(0.0, 0.0, 52.0));
-    let b = hover("B", Point3::new(3.0, 0.0, 50.0));
-    let c = hover("C", Point3::new(20.0, 0.0, 30.0));
-    let show = Arc::new(Show::new("scripted", 0.1, stage, vec![a, b, c]).unwrap());
-    let scenario = Scenario {
-        show,
-        failures: vec![ScheduledFailure {
-            drone: DroneId(0),
-            onset: 10.0,
-            mode: FailureMode::Drop,
-        }],
-        wind: WindParams {
-            mean: [0.0, 0.0],
-            gust_sigma: 0.0,
-            gust_tau: 5.0,
-        },
-        seed: 1,
+    // The early recovery sends C on a 3 s transit, the one at `t_end` on a 1.5 s one.
+    let mut s = ParkB {
+        t_end_after: Some(100),
+        transits: vec![30, 15],
+        ..ParkB::default()
     };
-    let mut s = SendC {
-        recovered: Vec::new(),
-    };
+    let scenario = a_drops_beside_b_and_c(Vec::new());
     let o = evaluate::<std::io::Sink>(&scenario, &mut s, &EvalConfig::default(), None).unwrap();
     assert_eq!(s.recovered.len(), 2, "precondition: early and at t_end");
     let longest = o.max_transit_s.expect("a transit");

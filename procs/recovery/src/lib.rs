@@ -2634,6 +2634,27 @@ mod tests {
         (start, p, input)
     }
 
+    /// The first hidden spare of `show`.
+    fn first_spare(show: &Show) -> DroneId {
+        show.drones()
+            .iter()
+            .find(|d| d.hidden)
+            .expect("precondition: a spare")
+            .id
+    }
+
+    /// `plan` keeps more than a contact from each of `others` at every step from `start`.
+    fn assert_clear_of<'a>(plan: &Trajectory, others: impl IntoIterator<Item = &'a Trajectory>, start: u32) {
+        let contact = 2.0 * Body::default().radius;
+        for b in others {
+            for s in start..=b.end_step() {
+                if let (Some(a), Some(q)) = (plan.at(s), b.at(s)) {
+                    assert!((a - q).norm() > contact, "meets a blocker at step {s}");
+                }
+            }
+        }
+    }
+
     /// Blocker `k`: hovering at `at` from step `from` to the end of `show`.
     fn hovering(show: &Show, k: u32, at: Point3<f64>, from: u32) -> DronePlan {
         let n = (show.n_steps() as u32).saturating_sub(from).max(1) as usize;
@@ -2680,25 +2701,17 @@ mod tests {
             fixed.iter().all(|f| (f - rest).norm() > 1.0),
             "a fixed move got through"
         );
-        let contact = 2.0 * Body::default().radius;
-        for b in input.keep_flying.iter().map(|b| &b.trajectory).chain([slot]) {
-            for s in start..=b.end_step() {
-                if let (Some(a), Some(q)) = (idles[c].at(s), b.at(s)) {
-                    assert!((a - q).norm() > contact, "meets a blocker at step {s}");
-                }
-            }
-        }
+        assert_clear_of(
+            &idles[c],
+            input.keep_flying.iter().map(|b| &b.trajectory).chain([slot]),
+            start,
+        );
     }
 
     #[test]
     fn a_parked_drone_caged_for_a_while_hovers_on_and_leaves_later() {
         let (show, grid) = sixty();
-        let spare = show
-            .drones()
-            .iter()
-            .find(|d| d.hidden)
-            .expect("precondition: a spare")
-            .id;
+        let spare = first_spare(&show);
         let (start, p, mut input) = parked_alone(&show, &grid, spare);
         // A cage of blockers on a sphere around it (no cell shared with its hovering, no
         // gap a body gets through) until `open`; someone flies to its spot at `met`.
@@ -2727,25 +2740,13 @@ mod tests {
         let plan = &idles[c];
         assert!((plan.at(open).unwrap() - p).norm() < 1e-9, "it left while caged");
         assert!((plan.at(met).unwrap() - p).norm() > 1.0, "still there when met");
-        let contact = 2.0 * Body::default().radius;
-        for b in input.keep_flying.iter().map(|b| &b.trajectory) {
-            for s in start..=b.end_step() {
-                if let (Some(a), Some(q)) = (plan.at(s), b.at(s)) {
-                    assert!((a - q).norm() > contact, "meets a blocker at step {s}");
-                }
-            }
-        }
+        assert_clear_of(plan, input.keep_flying.iter().map(|b| &b.trajectory), start);
     }
 
     #[test]
     fn a_parked_spare_does_not_hover_where_the_show_flies_later() {
         let (show, grid) = sixty();
-        let spare = show
-            .drones()
-            .iter()
-            .find(|d| d.hidden)
-            .expect("precondition: a spare")
-            .id;
+        let spare = first_spare(&show);
         let (start, p, mut input) = parked_alone(&show, &grid, spare);
         // A show drone flies through its parking point later.
         let later = hovering(&show, 0, p, start + 100);
@@ -2760,14 +2761,7 @@ mod tests {
         } = choose_idles(&input, &[]).unwrap();
         assert!(unresolved[c].is_none(), "no way out: {:?}", unresolved[c]);
         assert!(idles[c] != input.hidden[c].idle, "it hovers where the show flies");
-        for s in later.start_step()..=later.end_step() {
-            if let (Some(a), Some(q)) = (idles[c].at(s), later.at(s)) {
-                assert!(
-                    (a - q).norm() > 2.0 * Body::default().radius,
-                    "meets it at step {s}"
-                );
-            }
-        }
+        assert_clear_of(&idles[c], [&later], later.start_step());
     }
 
     #[test]
@@ -2795,12 +2789,7 @@ mod tests {
     #[test]
     fn with_recovery_off_no_slot_is_filled() {
         let (show, grid) = sixty();
-        let spare = show
-            .drones()
-            .iter()
-            .find(|d| d.hidden)
-            .expect("precondition: a spare")
-            .id;
+        let spare = first_spare(&show);
         let (start, p, mut input) = parked_alone(&show, &grid, spare);
         // Someone flies to its spot 5 steps on and stays: the parked spare must get away.
         input.keep_flying.push(hovering(&show, 0, p, start + 5));
