@@ -1635,8 +1635,10 @@ fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idle
                 // The earliest of the three, each asked up to the step found before it.
                 let ahead = option.window(from, option.end_step())?;
                 let upto = |hit: Option<(u32, DroneId)>| match hit {
-                    Some((s, _)) => ahead.window(from, (s + 1).min(ahead.end_step())),
-                    None => Some(ahead.clone()),
+                    Some((s, _)) => ahead
+                        .window(from, (s + 1).min(ahead.end_step()))
+                        .map(std::borrow::Cow::Owned),
+                    None => Some(std::borrow::Cow::Borrowed(&ahead)),
                 };
                 let earlier = |hit: Option<(u32, DroneId)>, x: Option<(u32, DroneId)>| match (hit, x) {
                     (Some((s, _)), Some((t, _))) if t < s => x,
