@@ -531,6 +531,10 @@ fn simulated_incident(
     Ok(Some((h, windows)))
 }
 
+/// How many incidents `bench planner` simulates at most per incident asked for, looking
+/// for ones in its movers range.
+const MAX_DRAWS: usize = 20;
+
 /// The planners of `bench planner`, in row order.
 const PLANNERS: [&str; 2] = ["rrt-dag", "straight-line"];
 
@@ -539,6 +543,13 @@ const PLANNERS: [&str; 2] = ["rrt-dag", "straight-line"];
 pub struct PlannerRow {
     /// Planner (`rrt-dag` or `straight-line`).
     pub planner: String,
+    /// Predictor whose rollouts the fusion takes (`ballistic`, `learned` or `cv`); its own
+    /// time is not counted.
+    pub predictor: String,
+    /// Movers an incident must have to be measured (`--movers`), inclusive.
+    pub movers_range: [usize; 2],
+    /// Incidents simulated to find the measured ones.
+    pub simulated: usize,
     /// Drones in the show.
     pub drones: usize,
     /// Incidents measured.
@@ -581,7 +592,20 @@ pub struct PlannerReport {
 impl PlannerReport {
     /// A readable table.
     pub fn table(&self) -> String {
-        let mut s = String::from(
+        let mut s = String::new();
+        if let Some(r) = self.planner.first() {
+            let [lo, hi] = r.movers_range;
+            let range = if hi == usize::MAX {
+                format!("{lo} or more")
+            } else {
+                format!("{lo}–{hi}")
+            };
+            s.push_str(&format!(
+                "rollouts of the {} predictor; incidents with {range} movers: {} of {} simulated\n",
+                r.predictor, r.incidents, r.simulated
+            ));
+        }
+        s.push_str(
             "planner        drones  incidents  movers  evacuees  p50 ms  p99 ms  plan p50 ms  plan p99 ms  cpu p50 ms  cpu p99 ms  valid  collision-free  psafe   ×p99 vs straight-line\n",
         );
         for r in &self.planner {
@@ -613,26 +637,32 @@ fn cpu_ms() -> f64 {
     showguard_shared::ipc::process_cpu_ms().unwrap_or(0.0)
 }
 
-/// Fusion + planning in process, on simulated incidents of the built-in show: ballistic
-/// rollouts, the real fusion, then the RRT-DAG and the straight-line baseline on the same
+/// Fusion + planning in process, on simulated incidents of the built-in show: the
+/// rollouts of `pipeline`'s predictor (its own time not counted), the real fusion, then the RRT-DAG and the straight-line baseline on the same
 /// fusion, each plan re-checked with the shared formation check. The RRT-DAG is the one
 /// of `planner` (the `[planner]` section of the configuration: budget, early stop, …).
 pub fn run_planner(
     planner: &showguard_shared::config::PlannerConfig,
+    pipeline: &showguard_shared::config::PipelineConfig,
     drones: usize,
     incidents: usize,
     fallen: usize,
+    (movers_lo, movers_hi): (usize, usize),
     progress: &indicatif::ProgressBar,
 ) -> Result<PlannerReport> {
     use showguard_fusion::{DroneRollouts, FusionParams, fuse};
     use showguard_planner::prioritized::RrtDagPlanner;
     use showguard_planner::straight_line::StraightLine;
     use showguard_planner::{MotionLimits, PlanOutcome, formation_with_show};
-    use showguard_predictor::baseline::Ballistic;
-    use showguard_predictor::{Predictor, RolloutSpec};
+    use showguard_predictor::RolloutSpec;
     let mut cfg =
         showguard_shared::Config::from_toml(&format!("[pipeline]\ndrones = {drones}\n"), "bench planner")?;
     cfg.planner = planner.clone();
+    cfg.pipeline.predictor.clone_from(&pipeline.predictor);
+    cfg.pipeline.model.clone_from(&pipeline.model);
+    cfg.pipeline.model_fallback = pipeline.model_fallback;
+    let mut predictor = showguard_predictor::stage::select(&cfg.pipeline)
+        .with_context(|| format!("loading the predictor {:?}", cfg.pipeline.predictor))?;
     let show = std::sync::Arc::new(showguard_shared::showfile::pipeline_show(&cfg)?);
     let grid = showguard_shared::grid::Grid::new(*show.stage(), cfg.grid)?;
     let limits = MotionLimits::from(&cfg.limits);
@@ -644,11 +674,15 @@ pub fn run_planner(
     // [fusion + plan ms, plan ms, movers, valid, collision-free, mean psafe, evacuees,
     // fusion + plan CPU ms] per planner.
     let mut stats: [Vec<[f64; 8]>; 2] = Default::default();
-    for k in 0..incidents {
-        progress.inc(1);
+    let mut simulated = 0usize;
+    for k in 0..incidents.saturating_mul(MAX_DRAWS) {
+        if stats[0].len() >= incidents {
+            break;
+        }
         let Some((h, windows)) = simulated_incident(&show, &cfg, fallen, k)? else {
             continue;
         };
+        simulated += 1;
         let inputs = showguard_predictor::stage::inputs_of(&h, &windows);
         let spec = RolloutSpec {
             n: cfg.pipeline.rollouts,
@@ -656,7 +690,7 @@ pub fn run_planner(
             dt: cfg.grid.dt,
             seed: h.incident_id,
         };
-        let sets = Ballistic::default().predict(&inputs, &spec)?;
+        let sets = predictor.predict(&inputs, &spec)?;
         let rollouts: Vec<DroneRollouts<'_>> = sets
             .iter()
             .map(|s| DroneRollouts {
@@ -674,6 +708,17 @@ pub fn run_planner(
         let fusion = fuse(&grid, &cfg.drone, h.t0_step, &rollouts, &FusionParams::default())?;
         let fusion_ms = started.elapsed().as_secs_f64() * 1e3;
         let fusion_cpu_ms = cpu_ms() - cpu0;
+        // The workload asked for: who moves, found once more outside the timed span.
+        let n_movers = showguard_planner::who_moves(&show, &grid, &cfg.drone, &fusion, &failed).len();
+        if !(movers_lo..=movers_hi).contains(&n_movers) {
+            tracing::debug!(
+                incident = k,
+                movers = n_movers,
+                "bench planner incident outside the movers range"
+            );
+            continue;
+        }
+        progress.inc(1);
         for (i, stat) in stats.iter_mut().enumerate() {
             let started = Instant::now();
             let cpu0 = cpu_ms();
@@ -740,6 +785,9 @@ pub fn run_planner(
             let (cpu_p50, cpu_p99, _) = percentiles(col(v, 7));
             PlannerRow {
                 planner: (*name).to_string(),
+                predictor: predictor.name().to_string(),
+                movers_range: [movers_lo, movers_hi],
+                simulated,
                 drones,
                 incidents: v.len(),
                 mean_movers: mean(col(v, 2)),

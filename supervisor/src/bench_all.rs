@@ -102,8 +102,8 @@ pub struct Sizes {
     pub predictor: (usize, usize, usize, usize),
     /// `bench pipeline`: fleet sizes, incidents per size, fallen per incident.
     pub pipeline: (Vec<usize>, usize, usize),
-    /// `bench planner`: drones, incidents, fallen per incident.
-    pub planner: (usize, usize, usize),
+    /// `bench planner`: drones, incidents, fallen per incident, movers range counted.
+    pub planner: (usize, usize, usize, (usize, usize)),
     /// `bench recovery`: seeds, plans per method and seed.
     pub recovery: (Vec<u64>, usize),
     /// `bench telemetry`: latency-run drones, fallen, load-run drones, load-run seconds.
@@ -119,7 +119,7 @@ impl Sizes {
         Self {
             predictor: (50, 64, 60, 30),
             pipeline: (vec![1000], 10, 10),
-            planner: (1000, 50, 12),
+            planner: (1000, 50, 12, (40, 60)),
             recovery: (vec![1, 2, 3], 20),
             telemetry: (200, 40, 1000, 30.0),
             quick: false,
@@ -133,7 +133,7 @@ impl Sizes {
         Self {
             predictor: (10, 16, 30, 3),
             pipeline: (vec![200], 1, 5),
-            planner: (300, 3, 8),
+            planner: (300, 3, 8, (0, usize::MAX)),
             recovery: (vec![1], 2),
             telemetry: (60, 6, 200, 3.0),
             quick: true,
@@ -462,9 +462,15 @@ fn run_group(g: Group, exe: &Path, cfg: &Config, sizes: &Sizes, bar: &ProgressBa
             Ok(predictor_rows(&report))
         }
         Group::Planner => {
-            let (drones, incidents, fallen) = sizes.planner;
+            let (drones, incidents, fallen, movers) = sizes.planner;
+            // The workload of `bench planner`'s default (`--predictor ballistic`).
+            let ballistic = showguard_shared::config::PipelineConfig {
+                predictor: "ballistic".into(),
+                ..cfg.pipeline.clone()
+            };
             bar.set_length(incidents as u64);
-            let report = bench::run_planner(&cfg.planner, drones, incidents, fallen, bar)?;
+            let report =
+                bench::run_planner(&cfg.planner, &ballistic, drones, incidents, fallen, movers, bar)?;
             Ok(planner_rows(&report))
         }
         Group::Recovery => {

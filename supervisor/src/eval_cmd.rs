@@ -115,9 +115,9 @@ pub enum EvalCmd {
     },
 }
 
-/// `N` or `LO-HI`.
-fn parse_range(s: &str) -> Result<(usize, usize)> {
-    let bad = || anyhow::anyhow!("--fallen {s:?}: expected a number or a range LO-HI");
+/// `N` or `LO-HI`, the value of the option `flag` (named in the error).
+pub(crate) fn parse_range(flag: &str, s: &str) -> Result<(usize, usize)> {
+    let bad = || anyhow::anyhow!("{flag} {s:?}: expected a number or a range LO-HI");
     match s.split_once('-') {
         Some((a, b)) => Ok((
             a.trim().parse().map_err(|_| bad())?,
@@ -183,7 +183,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
             let run = es::RunParams {
                 scenarios,
                 first,
-                fallen: parse_range(&fallen)?,
+                fallen: parse_range("--fallen", &fallen)?,
                 seed,
                 layouts: if cluster { Layouts::Clustered } else { layouts },
                 replan_interval,

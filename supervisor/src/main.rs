@@ -249,7 +249,7 @@ enum BenchCmd {
     },
     /// Fusion + planning in process: the RRT-DAG against the straight-line baseline on the
     /// same simulated incidents (JSON: `{"planner": [{"planner", "drones", "incidents",
-    /// "mean_movers", "mean_evacuees", "p50_ms", "p99_ms", "plan_p50_ms", "plan_p99_ms", "cpu_p50_ms",
+    /// "predictor", "movers_range", "simulated", "mean_movers", "mean_evacuees", "p50_ms", "p99_ms", "plan_p50_ms", "plan_p99_ms", "cpu_p50_ms",
     /// "cpu_p99_ms", "valid_rate",
     /// "collision_free_rate", "mean_psafe", "ratio_p99_vs_straight_line"}]}`).
     Planner {
@@ -262,6 +262,16 @@ enum BenchCmd {
         /// Failing drones per incident (a clustered failure of 12 makes about 50 movers).
         #[arg(long, default_value_t = 12)]
         fallen: usize,
+        /// Predictor whose rollouts the fusion takes: `ballistic` (the bench's workload
+        /// since it was made: about 66 movers an incident), `learned` (the product's: its
+        /// 20 s rollouts of LAND and RTL reach further, about twice the movers) or `cv`.
+        #[arg(long, default_value = "ballistic")]
+        predictor: String,
+        /// Only incidents with this many movers count (`N` or `LO-HI`; the issue's
+        /// workload is 50): incidents are simulated until `--incidents` of them qualify
+        /// (at most 20 times as many). `0-100000` counts every incident.
+        #[arg(long, default_value = "40-60")]
+        movers: String,
         /// Output format.
         #[arg(long, value_enum, default_value_t)]
         format: Format,
@@ -675,12 +685,23 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                     drones,
                     incidents,
                     fallen,
+                    predictor,
+                    movers,
                     format,
                 }),
             ..
         }) => {
+            let movers = eval_cmd::parse_range("--movers", &movers)?;
+            if !["learned", "ballistic", "cv"].contains(&predictor.as_str()) {
+                anyhow::bail!("unknown predictor {predictor:?} (learned, ballistic or cv)");
+            }
+            let pipeline = showguard_shared::config::PipelineConfig {
+                predictor,
+                ..cfg.pipeline.clone()
+            };
             let bar = indicatif::ProgressBar::new(incidents as u64);
-            let report = bench::run_planner(&cfg.planner, drones, incidents, fallen, &bar)?;
+            let report =
+                bench::run_planner(&cfg.planner, &pipeline, drones, incidents, fallen, movers, &bar)?;
             bar.finish_and_clear();
             emit(format, &report, &report.table())?;
         }

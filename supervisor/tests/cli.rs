@@ -540,6 +540,8 @@ fn bench_planner_reports_both_planners_with_cpu_time_and_the_p99_ratio() {
         "3",
         "--fallen",
         "8",
+        "--movers",
+        "0-100000",
         "--format",
         "json",
     ]);
@@ -550,6 +552,7 @@ fn bench_planner_reports_both_planners_with_cpu_time_and_the_p99_ratio() {
     let (rrt, line) = (row("rrt-dag"), row("straight-line"));
     for r in [rrt, line] {
         assert_eq!(r["drones"], 300);
+        assert_eq!(r["predictor"], "ballistic", "the bench's default workload: {v}");
         assert!(f(r, "incidents") >= 1.0, "{v}");
         assert!(f(r, "p50_ms") > 0.0 && f(r, "p99_ms") >= f(r, "p50_ms"), "{v}");
         assert!(
@@ -564,6 +567,48 @@ fn bench_planner_reports_both_planners_with_cpu_time_and_the_p99_ratio() {
     assert_eq!(f(rrt, "valid_rate"), 1.0, "{v}");
     let ratio = f(rrt, "p99_ms") / f(line, "p99_ms");
     assert!((f(rrt, "ratio_p99_vs_straight_line") - ratio).abs() < 1e-9, "{v}");
+}
+
+/// `bench planner --predictor` takes the rollouts of the predictor it names (the
+/// product's learned one included), names an unknown one in its error, and `--movers`
+/// measures only incidents with that many movers.
+#[test]
+fn bench_planner_takes_the_rollouts_of_the_predictor_it_is_given_and_the_movers_asked_for() {
+    let args = |p: &'static str| {
+        [
+            "bench",
+            "planner",
+            "--drones",
+            "300",
+            "--incidents",
+            "2",
+            "--fallen",
+            "8",
+            "--predictor",
+            p,
+            "--movers",
+            "10-40",
+            "--format",
+            "json",
+        ]
+    };
+    let o = showguard(&args("learned"));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    let rrt = row_of(&v, "planner", "planner", "rrt-dag");
+    assert_eq!(rrt["predictor"], "learned", "{v}");
+    assert_eq!(rrt["movers_range"], serde_json::json!([10, 40]), "{v}");
+    assert_eq!(rrt["incidents"], 2, "{v}");
+    assert!(rrt["simulated"].as_u64().unwrap_or(0) >= 2, "{v}");
+    let movers = rrt["mean_movers"].as_f64().unwrap_or(-1.0);
+    assert!((10.0..=40.0).contains(&movers), "{v}");
+    let o = showguard(&args("oracle"));
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("unknown predictor \"oracle\""),
+        "{}",
+        stderr(&o)
+    );
 }
 
 /// The real stage processes answer every incident, and the recovery hop is the

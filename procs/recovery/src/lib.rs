@@ -760,8 +760,9 @@ fn conflict_at(tables: &[&Reservations], me: DroneId, traj: &Trajectory, s: u32)
 /// Plans the recovery of `input` with `params`.
 ///
 /// With [`Assigner::Bottleneck`], when the merge had to delay arrivals past the
-/// assignment's bottleneck (transits re-timed around other drones), the greedy assignment's
-/// merge is the fallback and the better plan is kept (more vacancies filled, then the
+/// assignment's bottleneck (transits re-timed around other drones) or filled fewer
+/// vacancies than the assignment (pairs without a conflict-free transit), the greedy
+/// assignment's merge is the fallback and the better plan is kept (more vacancies filled, then the
 /// earlier full recovery); [`RecoveryMetrics::greedy_fallback`] tells which. The greedy
 /// merge runs on a second thread beside the bottleneck one and is cancelled when it is not
 /// needed, so the fallback costs no wall time on two cores.
@@ -781,8 +782,7 @@ pub fn plan_recovery(
     let (plan, greedy) = std::thread::scope(|s| {
         let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &cancel));
         let plan = merge_with(input, params, &prep, Assigner::Bottleneck, &never);
-        let needed =
-            matches!(&plan, Ok(Some(p)) if p.metrics.recovery_s > p.metrics.assigned_recovery_s + 1e-9);
+        let needed = matches!(&plan, Ok(Some(p)) if greedy_may_win(&p.metrics));
         if !needed {
             cancel.store(true, Ordering::Relaxed);
         }
@@ -790,7 +790,7 @@ pub fn plan_recovery(
     });
     let plan = plan?.ok_or(RecoveryError::Cancelled)?;
     let m = &plan.metrics;
-    if m.recovery_s <= m.assigned_recovery_s + 1e-9 {
+    if !greedy_may_win(m) {
         return Ok(plan);
     }
     let Some(greedy) = greedy.map_err(|_| RecoveryError::Worker)?? else {
@@ -813,6 +813,15 @@ pub fn plan_recovery(
     out.metrics.assigned_recovery_s = m.assigned_recovery_s;
     out.metrics.greedy_fallback = true;
     Ok(out)
+}
+
+/// Whether the greedy assignment's merge may end better than the bottleneck plan with
+/// metrics `m`. Not when the merge filled every vacancy the assignment did (the most any
+/// assignment fills) no later than the assignment's bottleneck: a greedy plan fills at
+/// most as many, from pairs of the same table, each arriving no earlier than its cost, so
+/// its last arrival is no earlier than the smallest bottleneck of so many pairs.
+fn greedy_may_win(m: &RecoveryMetrics) -> bool {
+    m.filled < m.assigned || m.recovery_s > m.assigned_recovery_s + 1e-9
 }
 
 /// What every assigner's merge starts from: the vacancies' slots, every (vacancy, hidden
