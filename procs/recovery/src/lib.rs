@@ -52,9 +52,9 @@ use showguard_shared::footprint::Body;
 use showguard_shared::grid::{Grid, Tile};
 use showguard_shared::plan::{DronePlan, FormationPlan, PlanConflict};
 use showguard_shared::show::{DroneId, Show};
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
 use std::collections::HashSet;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use transit::{Leg, PlanProbe, Transit};
 
 /// Errors of recovery planning.
@@ -1095,7 +1095,9 @@ fn merge_with(
                 .map(|&(_, c)| c)
                 .filter(|&c| accepted.iter().all(|a| a.col != c))
                 .collect();
-            let released = release_blocked(input, idles, &mut accepted, waiting, keep, window_end);
+            let released = fixed_table.as_mut().map_or(0, |(_, fixed)| {
+                release_blocked(input, idles, &mut accepted, waiting, fixed, window_end)
+            });
             if released > 0 {
                 fixed_table = None;
             }
@@ -1342,24 +1344,34 @@ fn merge_one(
         .saturating_add(DEPARTURE_WAITS.iter().copied().max().unwrap_or(0))
         .min(slot.end_step())
         .max(last);
-    let slot_conflicts: Vec<(u32, DroneId)> = (earliest..=window_end.max(latest_r + 1))
-        .filter_map(|s| conflict_at(slot_tables, me, slot, s).map(|o| (s, o)))
-        .collect();
+    // Found lazily, from `earliest` on and only as far as a query needs: the conflicts
+    // found so far, in step order, and the first step not asked yet.
+    let slot_end = window_end.max(latest_r + 1);
+    let slot_conflicts: RefCell<(Vec<(u32, DroneId)>, u32)> = RefCell::new((Vec::new(), earliest));
     let cached = |r: u32| r > start.saturating_add(INHERITED_STEPS);
     let slot_blocked = |r: u32| -> Option<(u32, DroneId)> {
         let end = window_end.max(r + 1);
-        slot_conflicts.iter().find(|&&(s, _)| s >= r && s <= end).copied()
+        let mut memo = slot_conflicts.borrow_mut();
+        let (found, next) = &mut *memo;
+        if let Some(&x) = found.iter().find(|&&(s, _)| s >= r && s <= end) {
+            return Some(x);
+        }
+        while *next <= end.min(slot_end) {
+            let s = *next;
+            *next += 1;
+            if let Some(o) = conflict_at(slot_tables, me, slot, s) {
+                found.push((s, o));
+                if s >= r {
+                    return Some((s, o));
+                }
+            }
+        }
+        None
     };
     // Where the last candidate met someone: the next one, flown a step later or through
     // another waypoint, usually meets the same drone there.
     let hint: Cell<Option<u32>> = Cell::new(None);
     let conflict = |probe: &PlanProbe<'_>, r: u32| {
-        // The transit's samples must stay in the stage: the Hermite pieces are checked at
-        // a few points only, and one that comes down onto a slot near the ground can dip a
-        // millimetre below it between them (reported as the drone meeting itself).
-        if let Some(i) = probe.head().iter().position(|p| !stage.contains(p)) {
-            return Some((start + i as u32, me));
-        }
         let at = |s: u32| probe.at(s);
         let found = new_conflict(
             tables,
@@ -1384,6 +1396,14 @@ fn merge_one(
                     &default_meets,
                 )
             }
+        })
+        .or_else(|| {
+            // The transit's samples must stay in the stage: the Hermite pieces are checked
+            // at a few points only, and one that comes down onto a slot near the ground can
+            // dip a millimetre below it between them (reported as the drone meeting
+            // itself). Asked last: a candidate that meets someone is rejected either way.
+            let i = probe.transit_samples().position(|p| !stage.contains(&p))?;
+            Some((start + i as u32, me))
         });
         if let Some((step, _)) = found {
             hint.set(Some(step));
@@ -1882,30 +1902,31 @@ fn filled<'p>(
 /// were busy, so not against their idle plans), and of the transits that meet a drone
 /// given back in turn. Their vacancies are assigned again in the next round, against the
 /// idle plans; without this the final check would drop them with nobody to take over.
-/// Returns how many were given back.
+/// `fixed` is the round's table of fixed transits (the earlier recoveries' and `accepted`,
+/// over the round's window): asked with the earlier recoveries' transits and the ones given
+/// back passed over, it holds the accepted transits still standing. Returns how many were
+/// given back.
 fn release_blocked(
     input: &RecoveryInput<'_>,
     idles: &[Trajectory],
     accepted: &mut Vec<Candidate>,
     mut waiting: Vec<usize>,
-    keep: &Reservations,
+    fixed: &mut Reservations,
     window_end: u32,
 ) -> usize {
     let start = input.start;
     let mut released = 0;
+    let mut given_back: Vec<DroneId> = Vec::new();
     while !waiting.is_empty() {
-        let mut transits = keep.empty_like();
-        for a in accepted.iter() {
-            reserve(
-                &mut transits,
-                input.hidden[a.col].id,
-                &a.trajectory,
-                start,
-                window_end,
-            );
-        }
-        transits.seal();
-        let tables = [&transits];
+        fixed.set_ignored(
+            input
+                .commanded_transits
+                .iter()
+                .map(|(d, _)| *d)
+                .chain(given_back.iter().copied()),
+        );
+        let transits = &*fixed;
+        let tables = [transits];
         let mut blocked = Vec::new();
         for c in waiting.drain(..) {
             let me = input.hidden[c].id;
@@ -1932,10 +1953,12 @@ fn release_blocked(
                 let a = accepted.remove(i);
                 tracing::debug!(slot = %input.vacancies[a.row], hidden = %d, "transit meets a drone left idle; slot given back");
                 waiting.push(a.col);
+                given_back.push(d);
                 released += 1;
             }
         }
     }
+    fixed.set_ignored(std::iter::empty());
     released
 }
 
@@ -2015,19 +2038,14 @@ fn verify(
     };
     // Conflicts at the start step between drones whose every plan is there then are
     // inherited; the check goes on from the next step.
-    let mut inherited = Vec::new();
     // From `show_from` on a trajectory is a show trajectory (a slot, or an idle spare's
     // own): it keeps apart from the other show trajectories of `keep` by construction, so
     // only `rest` (recovery and idle motion) is asked there.
     // Assigned drones are asked about the obstacles too, all the way.
     // A conflict is inherited only where the drone's motion without the plan (`default`)
     // meets someone too.
-    let mut check = |me: DroneId,
-                     traj: &Trajectory,
-                     default: &Trajectory,
-                     show_from: u32,
-                     assigned: bool|
-     -> Option<(u32, DroneId)> {
+    let check = |&(me, traj, default, show_from, assigned): &Item<'_>| -> Checked {
+        let mut inherited = Vec::new();
         let mut from = start;
         let mut rule = Inherited::new(start);
         let n = if assigned { 2 } else { 1 };
@@ -2055,27 +2073,88 @@ fn verify(
                     }
                     from = step + 1;
                 }
-                found => return found,
+                found => return (found, inherited),
             }
         }
     };
-    for a in accepted {
-        let me = input.hidden[a.col].id;
-        if let Some((step, other)) = check(me, &a.trajectory, &input.hidden[a.col].idle, a.rendezvous, true) {
-            return Err((collision(me, other, &a.trajectory, step), Some(me)));
+    // (drone, plan, its motion without the plan, show from, assigned): the assigned
+    // drones, then the idle hidden ones.
+    type Item<'t> = (DroneId, &'t Trajectory, &'t Trajectory, u32, bool);
+    type Checked = (Option<(u32, DroneId)>, Vec<PlanConflict>);
+    let items: Vec<Item<'_>> = accepted
+        .iter()
+        .map(|a| {
+            (
+                input.hidden[a.col].id,
+                &a.trajectory,
+                &input.hidden[a.col].idle,
+                a.rendezvous,
+                true,
+            )
+        })
+        .chain(
+            input
+                .hidden
+                .iter()
+                .enumerate()
+                .filter(|(c, _)| !assigned.contains(c))
+                .map(|(c, h)| {
+                    let flies_show = !h.parked && idles[c] == h.idle;
+                    let show_from = if flies_show { start } else { window_end + 1 };
+                    (h.id, &idles[c], &h.idle, show_from, false)
+                }),
+        )
+        .collect();
+    // The drones are checked independently, on both cores (each thread takes the next
+    // one, and none past the first conflict found); the answer is the one of checking
+    // them in order.
+    let next = AtomicUsize::new(0);
+    let first_bad = AtomicUsize::new(usize::MAX);
+    let work = || {
+        let mut out: Vec<(usize, Checked)> = Vec::new();
+        loop {
+            let i = next.fetch_add(1, Ordering::Relaxed);
+            let Some(item) = items.get(i).filter(|_| i < first_bad.load(Ordering::Relaxed)) else {
+                break;
+            };
+            let checked = check(item);
+            if checked.0.is_some() {
+                first_bad.fetch_min(i, Ordering::Relaxed);
+            }
+            out.push((i, checked));
         }
-    }
-    for (c, h) in input.hidden.iter().enumerate() {
-        if assigned.contains(&c) {
-            continue;
+        out
+    };
+    let mut results: Vec<(usize, Checked)> = std::thread::scope(|s| {
+        let other = s.spawn(work);
+        let mut mine = work();
+        // A panic on the other thread (a bug) loses nothing: its items are checked here.
+        match other.join() {
+            Ok(theirs) => mine.extend(theirs),
+            Err(_) => {
+                let done: HashSet<usize> = mine.iter().map(|(i, _)| *i).collect();
+                let rest: Vec<(usize, Checked)> = (0..items.len().min(first_bad.load(Ordering::Relaxed)))
+                    .filter(|i| !done.contains(i))
+                    .map(|i| (i, check(&items[i])))
+                    .collect();
+                mine.extend(rest);
+            }
         }
-        let flies_show = !h.parked && idles[c] == h.idle;
-        let show_from = if flies_show { start } else { window_end + 1 };
-        if let Some((step, other)) = check(h.id, &idles[c], &h.idle, show_from, false) {
-            return Err((
-                collision(h.id, other, &idles[c], step),
-                is_assigned(other).then_some(other),
-            ));
+        mine
+    });
+    results.sort_by_key(|(i, _)| *i);
+    let mut inherited = Vec::new();
+    // Every item before the first conflict was checked (they are taken in order).
+    for (i, (found, inh)) in results {
+        let (me, traj, _, _, assigned) = items[i];
+        inherited.extend(inh);
+        if let Some((step, other)) = found {
+            let culprit = if assigned {
+                Some(me)
+            } else {
+                is_assigned(other).then_some(other)
+            };
+            return Err((collision(me, other, traj, step), culprit));
         }
     }
     Ok(inherited)

@@ -318,44 +318,51 @@ pub const SCAN_STRIDE: u32 = 4;
 
 /// A hidden drone's candidate plan: the transit sampled at every step from `start` up
 /// to the step before `rendezvous`, then exactly the slot's samples from `rendezvous` to
-/// its end. The merge checks candidates through [`PlanProbe::at`] and builds the
-/// [`Trajectory`] (a copy of the slot up to the show's end) of the accepted one only.
+/// its end. The merge checks candidates through [`PlanProbe::at`], which samples the
+/// transit at the steps asked only (most candidates meet someone after a few queries),
+/// and builds the [`Trajectory`] (a copy of the slot up to the show's end) of the accepted
+/// one only, from the same samples.
 #[derive(Debug, Clone)]
 pub struct PlanProbe<'a> {
     start: u32,
-    head: Vec<Point3<f64>>,
+    rendezvous: u32,
+    transit: &'a Transit,
+    dt: f64,
     slot: &'a Trajectory,
 }
 
 impl<'a> PlanProbe<'a> {
     /// `transit` flown from `start`, joining `slot` at `rendezvous` (≥ `start`; the slot
     /// must be defined from there on).
-    pub fn new(transit: &Transit, start: u32, rendezvous: u32, slot: &'a Trajectory, dt: f64) -> Self {
-        let head = (start..rendezvous)
-            .map(|s| transit.at(f64::from(s - start) * dt))
-            .collect();
-        Self { start, head, slot }
+    pub fn new(transit: &'a Transit, start: u32, rendezvous: u32, slot: &'a Trajectory, dt: f64) -> Self {
+        Self {
+            start,
+            rendezvous: rendezvous.max(start),
+            transit,
+            dt,
+            slot,
+        }
     }
 
     /// Position at `step`: `None` before `start` and after the slot's end.
     pub fn at(&self, step: u32) -> Option<Point3<f64>> {
-        let i = step.checked_sub(self.start)? as usize;
-        match self.head.get(i) {
-            Some(p) => Some(*p),
-            None => self.slot.at(step),
+        let k = step.checked_sub(self.start)?;
+        if step < self.rendezvous {
+            Some(self.transit.at(f64::from(k) * self.dt))
+        } else {
+            self.slot.at(step)
         }
     }
 
     /// The transit's samples, from `start` up to the step before the rendezvous.
-    pub fn head(&self) -> &[Point3<f64>] {
-        &self.head
+    pub fn transit_samples(&self) -> impl Iterator<Item = Point3<f64>> + '_ {
+        (self.start..self.rendezvous).map(|s| self.transit.at(f64::from(s - self.start) * self.dt))
     }
 
-    /// The plan as a trajectory of `drone` (the transit's samples move into it).
+    /// The plan as a trajectory of `drone`.
     pub fn assemble(self, drone: DroneId) -> Result<Trajectory, RecoveryError> {
-        let rendezvous = self.start + self.head.len() as u32;
-        let mut pts = self.head;
-        pts.extend((rendezvous..=self.slot.end_step()).filter_map(|s| self.slot.at(s)));
+        let mut pts: Vec<Point3<f64>> = self.transit_samples().collect();
+        pts.extend((self.rendezvous..=self.slot.end_step()).filter_map(|s| self.slot.at(s)));
         Trajectory::new(self.start, pts).map_err(|source| RecoveryError::Trajectory { drone, source })
     }
 }
@@ -393,7 +400,7 @@ pub(crate) mod tests {
             }],
         };
         let probe = PlanProbe::new(&go, 10, 30, &slot, 0.1);
-        assert_eq!(probe.head().len(), 20);
+        assert_eq!(probe.transit_samples().count(), 20);
         let traj = probe.clone().assemble(DroneId(7)).unwrap();
         assert_eq!((traj.start_step(), traj.end_step()), (10, 59));
         for s in 0..70 {
