@@ -2128,16 +2128,20 @@ fn verify(
     let mut results: Vec<(usize, Checked)> = std::thread::scope(|s| {
         let other = s.spawn(work);
         let mut mine = work();
-        // A panic on the other thread (a bug) loses nothing: its items are checked here.
+        // A panic on the other thread (a bug) loses nothing: its items are checked here,
+        // in order, up to the first conflict (whatever it had found is lost with it).
         match other.join() {
             Ok(theirs) => mine.extend(theirs),
             Err(_) => {
                 let done: HashSet<usize> = mine.iter().map(|(i, _)| *i).collect();
-                let rest: Vec<(usize, Checked)> = (0..items.len().min(first_bad.load(Ordering::Relaxed)))
-                    .filter(|i| !done.contains(i))
-                    .map(|i| (i, check(&items[i])))
-                    .collect();
-                mine.extend(rest);
+                for i in (0..items.len()).filter(|i| !done.contains(i)) {
+                    let checked = check(&items[i]);
+                    let bad = checked.0.is_some();
+                    mine.push((i, checked));
+                    if bad {
+                        break;
+                    }
+                }
             }
         }
         mine
