@@ -638,9 +638,11 @@ fn cpu_ms() -> f64 {
 }
 
 /// Fusion + planning in process, on simulated incidents of the built-in show: the
-/// rollouts of `pipeline`'s predictor (its own time not counted), the real fusion, then the RRT-DAG and the straight-line baseline on the same
-/// fusion, each plan re-checked with the shared formation check. The RRT-DAG is the one
-/// of `planner` (the `[planner]` section of the configuration: budget, early stop, …).
+/// rollouts of `pipeline`'s predictor (its own time not counted), the real fusion, then
+/// the RRT-DAG and the straight-line baseline on the same fusion, each plan re-checked
+/// with the shared formation check. Only incidents whose movers (found outside the timed
+/// span) lie in `movers` are measured, until `incidents` of them are. The RRT-DAG is the
+/// one of `planner` (the `[planner]` section of the configuration: budget, early stop, …).
 pub fn run_planner(
     planner: &showguard_shared::config::PlannerConfig,
     pipeline: &showguard_shared::config::PipelineConfig,
@@ -772,6 +774,14 @@ pub fn run_planner(
                 fusion_cpu_ms + plan_cpu_ms,
             ]);
         }
+    }
+    if stats[0].len() < incidents {
+        tracing::warn!(
+            measured = stats[0].len(),
+            asked = incidents,
+            simulated,
+            "bench planner: fewer incidents in the movers range {movers_lo}-{movers_hi} than asked for"
+        );
     }
     let col = |v: &[[f64; 8]], c: usize| v.iter().map(|r| r[c]).collect::<Vec<f64>>();
     let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;

@@ -259,7 +259,8 @@ enum BenchCmd {
         /// Incidents.
         #[arg(long, default_value_t = 50)]
         incidents: usize,
-        /// Failing drones per incident (a clustered failure of 12 makes about 50 movers).
+        /// Failing drones per incident (with ballistic rollouts a clustered failure of 12
+        /// moves 66 drones on average, from none to about 190).
         #[arg(long, default_value_t = 12)]
         fallen: usize,
         /// Predictor whose rollouts the fusion takes: `ballistic` (the bench's workload
@@ -692,6 +693,13 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             ..
         }) => {
             let movers = eval_cmd::parse_range("--movers", &movers)?;
+            if movers.0 > movers.1 {
+                anyhow::bail!(
+                    "--movers {}-{}: the low end is above the high end",
+                    movers.0,
+                    movers.1
+                );
+            }
             if !["learned", "ballistic", "cv"].contains(&predictor.as_str()) {
                 anyhow::bail!("unknown predictor {predictor:?} (learned, ballistic or cv)");
             }

@@ -602,6 +602,9 @@ fn bench_planner_takes_the_rollouts_of_the_predictor_it_is_given_and_the_movers_
     assert!(rrt["simulated"].as_u64().unwrap_or(0) >= 2, "{v}");
     let movers = rrt["mean_movers"].as_f64().unwrap_or(-1.0);
     assert!((10.0..=40.0).contains(&movers), "{v}");
+    let o = showguard(&["bench", "planner", "--movers", "60-40"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--movers 60-40"), "{}", stderr(&o));
     let o = showguard(&args("oracle"));
     assert!(!o.status.success());
     assert!(
