@@ -765,7 +765,8 @@ fn conflict_at(tables: &[&Reservations], me: DroneId, traj: &Trajectory, s: u32)
 /// assignment's merge is the fallback and the better plan is kept (more vacancies filled, then the
 /// earlier full recovery); [`RecoveryMetrics::greedy_fallback`] tells which. The greedy
 /// merge runs on a second thread beside the bottleneck one and is cancelled when it is not
-/// needed, so the fallback costs no wall time on two cores.
+/// needed (`greedy_may_win`), so on two cores it costs wall time only when it is: then
+/// the plan waits for the slower of the two merges.
 pub fn plan_recovery(
     input: &RecoveryInput<'_>,
     params: &RecoveryParams,
@@ -1997,6 +1998,14 @@ fn verify(
         }
     };
     let assigned: HashSet<usize> = accepted.iter().map(|a| a.col).collect();
+    // The hidden drones left idle, with their columns.
+    let idle_hidden = || {
+        input
+            .hidden
+            .iter()
+            .enumerate()
+            .filter(|(c, _)| !assigned.contains(c))
+    };
     // Recovery and idle motion: earlier recoveries' transits, the idle hidden drones, the
     // assigned drones' plans.
     let rest = filled(
@@ -2005,14 +2014,7 @@ fn verify(
             .commanded_transits
             .iter()
             .map(|(d, t)| (*d, t))
-            .chain(
-                input
-                    .hidden
-                    .iter()
-                    .enumerate()
-                    .filter(|(c, _)| !assigned.contains(c))
-                    .map(|(c, h)| (h.id, &idles[c])),
-            )
+            .chain(idle_hidden().map(|(c, h)| (h.id, &idles[c])))
             .chain(accepted.iter().map(|a| (input.hidden[a.col].id, &a.trajectory))),
         start,
         window_end,
@@ -2092,18 +2094,11 @@ fn verify(
                 true,
             )
         })
-        .chain(
-            input
-                .hidden
-                .iter()
-                .enumerate()
-                .filter(|(c, _)| !assigned.contains(c))
-                .map(|(c, h)| {
-                    let flies_show = !h.parked && idles[c] == h.idle;
-                    let show_from = if flies_show { start } else { window_end + 1 };
-                    (h.id, &idles[c], &h.idle, show_from, false)
-                }),
-        )
+        .chain(idle_hidden().map(|(c, h)| {
+            let flies_show = !h.parked && idles[c] == h.idle;
+            let show_from = if flies_show { start } else { window_end + 1 };
+            (h.id, &idles[c], &h.idle, show_from, false)
+        }))
         .collect();
     // The drones are checked independently, on both cores (each thread takes the next
     // one, and none past the first conflict found); the answer is the one of checking
