@@ -63,6 +63,9 @@ impl Default for StageConfig {
     }
 }
 
+/// The predictors `pipeline.predictor` may name.
+pub const PREDICTORS: [&str; 3] = ["ballistic", "cv", "learned"];
+
 /// What the pipeline's stages run on: the show, the simulated incident, prediction sizes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -539,7 +542,7 @@ impl Config {
                 reason: "must be `builtin` or the path of a model manifest",
             });
         }
-        if !matches!(p.predictor.as_str(), "ballistic" | "cv" | "learned") {
+        if !PREDICTORS.contains(&p.predictor.as_str()) {
             return Err(ConfigError::Invalid {
                 origin: origin.into(),
                 key: "pipeline.predictor",

@@ -700,8 +700,11 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                     movers.1
                 );
             }
-            if !["learned", "ballistic", "cv"].contains(&predictor.as_str()) {
-                anyhow::bail!("unknown predictor {predictor:?} (learned, ballistic or cv)");
+            if !showguard_shared::config::PREDICTORS.contains(&predictor.as_str()) {
+                anyhow::bail!(
+                    "unknown predictor {predictor:?} (one of {})",
+                    showguard_shared::config::PREDICTORS.join(", ")
+                );
             }
             let pipeline = showguard_shared::config::PipelineConfig {
                 predictor,

@@ -1926,8 +1926,7 @@ fn release_blocked(
                 .map(|(d, _)| *d)
                 .chain(given_back.iter().copied()),
         );
-        let transits = &*fixed;
-        let tables = [transits];
+        let tables = [&*fixed];
         let mut blocked = Vec::new();
         for c in waiting.drain(..) {
             let me = input.hidden[c].id;
