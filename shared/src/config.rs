@@ -102,6 +102,9 @@ pub struct PipelineConfig {
     /// When the learned model cannot be loaded: fall back to the ballistic baseline with a
     /// warning (true) or fail the stage (false).
     pub model_fallback: bool,
+    /// Scale of the learned predictor's sampling noise: each rollout stride draws
+    /// `μ + sigma_scale · σ · ε` from the network's Gaussian (1 = as trained). In `(0, 10]`.
+    pub sigma_scale: f64,
     /// Rollouts per fallen drone.
     pub rollouts: usize,
     /// Prediction horizon, seconds.
@@ -139,6 +142,7 @@ impl Default for PipelineConfig {
             predictor: "learned".into(),
             model: "builtin".into(),
             model_fallback: false,
+            sigma_scale: 1.0,
             rollouts: 64,
             horizon_s: 20.0,
             window_steps: 20,
@@ -182,6 +186,11 @@ pub struct FusionConfig {
     /// may meet it; above 0 keeps more of the show flying at the price of more hits (the
     /// planners still weigh every tile's risk). In `[0, 1)`.
     pub hit_threshold: f64,
+    /// Metres added to the body radius of each rollout's footprint: a rollout then counts
+    /// for the tiles within `radius + rollout_margin` of it. The rollouts are samples; a
+    /// true path that runs between them lies in none of their footprints, and the planner
+    /// would take its tiles for safe. 0 = the body alone. In `[0, 3]`.
+    pub rollout_margin: f64,
 }
 
 /// The recovery stage: which assignment, and the transits' budget.
@@ -645,6 +654,24 @@ impl Config {
                 reason: "must be at least 0 and below 1 (a probability)",
             });
         }
+        let ss = self.pipeline.sigma_scale;
+        if !(ss.is_finite() && ss > 0.0 && ss <= 10.0) {
+            return Err(ConfigError::Invalid {
+                origin: origin.into(),
+                key: "pipeline.sigma_scale",
+                value: ss.to_string(),
+                reason: "must be above 0 and at most 10",
+            });
+        }
+        let m = self.fusion.rollout_margin;
+        if !(m.is_finite() && (0.0..=3.0).contains(&m)) {
+            return Err(ConfigError::Invalid {
+                origin: origin.into(),
+                key: "fusion.rollout_margin",
+                value: m.to_string(),
+                reason: "must be between 0 and 3 metres",
+            });
+        }
         let rc = &self.recovery;
         let recovery_bad = |key: &'static str, value: String, reason: &'static str| ConfigError::Invalid {
             origin: origin.into(),
@@ -918,6 +945,20 @@ mod tests {
         }
         let c = Config::from_toml("[fusion]\nhit_threshold = 0.02\n", "d.toml").unwrap();
         assert_eq!(c.fusion.hit_threshold, 0.02);
+        for bad in ["3.5", "-0.1", "nan"] {
+            let e = Config::from_toml(&format!("[fusion]\nrollout_margin = {bad}\n"), "d.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("fusion.rollout_margin") && e.contains("d.toml"), "{e}");
+        }
+        for bad in ["0", "-1", "11", "inf"] {
+            let e = Config::from_toml(&format!("[pipeline]\nsigma_scale = {bad}\n"), "e.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("pipeline.sigma_scale") && e.contains("e.toml"), "{e}");
+        }
+        let c = Config::from_toml("[fusion]\nrollout_margin = 0.5\n", "d.toml").unwrap();
+        assert_eq!(c.fusion.rollout_margin, 0.5);
         for bad in ["0", "257"] {
             let e = Config::from_toml(&format!("[planner]\nbatch = {bad}\n"), "f.toml")
                 .unwrap_err()

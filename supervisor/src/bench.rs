@@ -642,9 +642,12 @@ fn cpu_ms() -> f64 {
 /// the RRT-DAG and the straight-line baseline on the same fusion, each plan re-checked
 /// with the shared formation check. Only incidents whose movers (found outside the timed
 /// span) lie in `movers` are measured, until `incidents` of them are. The RRT-DAG is the
-/// one of `planner` (the `[planner]` section of the configuration: budget, early stop, …).
+/// one of `planner` (the `[planner]` section of the configuration: budget, early stop, …),
+/// the fusion the one of `fusion` (hit threshold, rollout margin).
+#[allow(clippy::too_many_arguments)]
 pub fn run_planner(
     planner: &showguard_shared::config::PlannerConfig,
+    fusion: &showguard_shared::config::FusionConfig,
     pipeline: &showguard_shared::config::PipelineConfig,
     drones: usize,
     incidents: usize,
@@ -652,7 +655,7 @@ pub fn run_planner(
     (movers_lo, movers_hi): (usize, usize),
     progress: &indicatif::ProgressBar,
 ) -> Result<PlannerReport> {
-    use showguard_fusion::{DroneRollouts, FusionParams, fuse};
+    use showguard_fusion::{DroneRollouts, fuse};
     use showguard_planner::prioritized::RrtDagPlanner;
     use showguard_planner::straight_line::StraightLine;
     use showguard_planner::{MotionLimits, PlanOutcome, formation_with_show};
@@ -660,6 +663,8 @@ pub fn run_planner(
     let mut cfg =
         showguard_shared::Config::from_toml(&format!("[pipeline]\ndrones = {drones}\n"), "bench planner")?;
     cfg.planner = planner.clone();
+    cfg.fusion = fusion.clone();
+    let fusion_params = showguard_fusion::stage::params_of(&cfg);
     cfg.pipeline.predictor.clone_from(&pipeline.predictor);
     cfg.pipeline.model.clone_from(&pipeline.model);
     cfg.pipeline.model_fallback = pipeline.model_fallback;
@@ -707,7 +712,7 @@ pub fn run_planner(
             .collect();
         let started = Instant::now();
         let cpu0 = cpu_ms();
-        let fusion = fuse(&grid, &cfg.drone, h.t0_step, &rollouts, &FusionParams::default())?;
+        let fusion = fuse(&grid, &cfg.drone, h.t0_step, &rollouts, &fusion_params)?;
         let fusion_ms = started.elapsed().as_secs_f64() * 1e3;
         let fusion_cpu_ms = cpu_ms() - cpu0;
         // The workload asked for: who moves, found once more outside the timed span.

@@ -469,8 +469,16 @@ fn run_group(g: Group, exe: &Path, cfg: &Config, sizes: &Sizes, bar: &ProgressBa
                 ..cfg.pipeline.clone()
             };
             bar.set_length(incidents as u64);
-            let report =
-                bench::run_planner(&cfg.planner, &ballistic, drones, incidents, fallen, movers, bar)?;
+            let report = bench::run_planner(
+                &cfg.planner,
+                &cfg.fusion,
+                &ballistic,
+                drones,
+                incidents,
+                fallen,
+                movers,
+                bar,
+            )?;
             Ok(planner_rows(&report))
         }
         Group::Recovery => {

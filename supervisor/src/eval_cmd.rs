@@ -242,7 +242,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
             if let Some(l) = limit {
                 ds.episodes.truncate(l);
             }
-            let learned = Learned::load(model.as_deref())?;
+            let learned = Learned::load(model.as_deref())?.with_sigma_scale(cfg.pipeline.sigma_scale);
             let origin = learned.origin().to_string();
             let mut models: Vec<Box<dyn Predictor>> = vec![
                 Box::new(learned),
@@ -257,6 +257,7 @@ pub fn run(cmd: EvalCmd, cfg: &Config) -> Result<()> {
                 seed,
                 grid: cfg.grid,
                 body: cfg.drone,
+                rollout_margin: cfg.fusion.rollout_margin,
                 ..EvalParams::default()
             };
             let bar = indicatif::ProgressBar::new(ds.episodes.len() as u64);

@@ -711,8 +711,16 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 ..cfg.pipeline.clone()
             };
             let bar = indicatif::ProgressBar::new(incidents as u64);
-            let report =
-                bench::run_planner(&cfg.planner, &pipeline, drones, incidents, fallen, movers, &bar)?;
+            let report = bench::run_planner(
+                &cfg.planner,
+                &cfg.fusion,
+                &pipeline,
+                drones,
+                incidents,
+                fallen,
+                movers,
+                &bar,
+            )?;
             bar.finish_and_clear();
             emit(format, &report, &report.table())?;
         }

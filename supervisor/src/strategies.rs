@@ -26,7 +26,7 @@
 //! earlier call stays put unless a newer failure threatens it.
 
 use nalgebra::Point3;
-use showguard_fusion::{DroneRollouts, Fusion, FusionParams, fall_occupancy, fuse_parts};
+use showguard_fusion::{DroneRollouts, Fusion, FusionParams, fall_occupancy_with_margin, fuse_parts};
 use showguard_planner::commanded::{By, Commanded};
 use showguard_planner::prioritized::RrtDagPlanner;
 use showguard_planner::risk::RiskField;
@@ -107,6 +107,8 @@ pub struct StrategyParams {
     pub transit_limits: MotionLimits,
     /// The learned predictor's model manifest (`pipeline.model`; `None`: the shipped one).
     pub model: Option<std::path::PathBuf>,
+    /// Scale of the learned predictor's sampling noise (`pipeline.sigma_scale`).
+    pub sigma_scale: f64,
 }
 
 impl StrategyParams {
@@ -127,6 +129,7 @@ impl StrategyParams {
             recovery: showguard_recovery::stage::params_of(cfg),
             transit_limits: showguard_recovery::stage::transit_limits(cfg),
             model: cfg.pipeline.model_path().map(Into::into),
+            sigma_scale: cfg.pipeline.sigma_scale,
         }
     }
 }
@@ -134,9 +137,9 @@ impl StrategyParams {
 /// The strategy called `name` (one of [`NAMES`]).
 pub fn build(name: &str, params: &StrategyParams) -> Result<Box<dyn Strategy>, StrategyBuildError> {
     let learned = || -> Result<Source, StrategyBuildError> {
-        Ok(Source::Predicted(Box::new(Learned::load(
-            params.model.as_deref(),
-        )?)))
+        Ok(Source::Predicted(Box::new(
+            Learned::load(params.model.as_deref())?.with_sigma_scale(params.sigma_scale),
+        )))
     };
     let (motion, source) = match name {
         "do-nothing" => return Ok(Box::new(DoNothing)),
@@ -409,7 +412,7 @@ impl Strategy for PipelineStrategy {
                     start_step: set.start_step,
                     paths: &set.paths,
                 };
-                fall_occupancy(grid, body, &r)?
+                fall_occupancy_with_margin(grid, body, self.params.fusion.rollout_margin, &r)?
             };
             self.occupancy.insert(set.drone, occ);
             self.rollouts.insert(set.drone, set);

@@ -45,6 +45,9 @@ pub struct FusionParams {
     pub hit_threshold: f64,
     /// Altitude band of the parking space, metres.
     pub parking_band: [f64; 2],
+    /// Added to the body radius of the rollouts' footprints, metres (the assigned path's
+    /// footprint keeps the body's): see [`fall_occupancy_with_margin`].
+    pub rollout_margin: f64,
 }
 
 impl Default for FusionParams {
@@ -52,6 +55,7 @@ impl Default for FusionParams {
         Self {
             hit_threshold: 0.0,
             parking_band: [20.0, 120.0],
+            rollout_margin: 0.0,
         }
     }
 }
@@ -414,6 +418,7 @@ fn segment(path: &[Point3<f64>], len: usize, k: usize) -> (Point3<f64>, Point3<f
 fn drone_counts(
     grid: &Grid,
     body: &Body,
+    margin: f64,
     r: &DroneRollouts<'_>,
     assigned: Option<&AssignedPath<'_>>,
     t0: u32,
@@ -499,7 +504,7 @@ fn drone_counts(
                 last[ri] = seg;
                 fresh.clear();
                 if let Some((a, b)) = seg {
-                    capsule_cells(grid, &a, &b, rad, &mut fresh);
+                    capsule_cells(grid, &a, &b, rad + margin, &mut fresh);
                 }
                 delta.extend(cached[ri].iter().map(|c| u64::from(c.0) << 1));
                 delta.extend(fresh.iter().map(|c| (u64::from(c.0) << 1) | 1));
@@ -594,7 +599,22 @@ fn drone_counts(
 /// Per step, the cells every rollout sweeps (a tile counts once per rollout: a rollout
 /// sweeps one segment per step) are sorted and counted; rollouts at rest are swept once.
 pub fn fall_occupancy(grid: &Grid, body: &Body, r: &DroneRollouts<'_>) -> Result<Occupancy, FusionError> {
-    Ok(drone_counts(grid, body, r, None, r.start_step)?.occupancy(grid))
+    fall_occupancy_with_margin(grid, body, 0.0, r)
+}
+
+/// [`fall_occupancy`] with each rollout's footprint `margin` metres wider than the body
+/// (`fusion.rollout_margin`). The rollouts are samples of where the drone may go: a true
+/// path that runs between two of them lies in neither footprint, and the planner takes its
+/// tiles for safe. A margin counts a rollout for the tiles within `radius + margin` of it
+/// (a uniform kernel around each sample), so `Pr_v` stays a share of the `N` rollouts.
+/// Where a rollout is down or off the stage is decided on the body itself.
+pub fn fall_occupancy_with_margin(
+    grid: &Grid,
+    body: &Body,
+    margin: f64,
+    r: &DroneRollouts<'_>,
+) -> Result<Occupancy, FusionError> {
+    Ok(drone_counts(grid, body, margin, r, None, r.start_step)?.occupancy(grid))
 }
 
 /// The combined occupancy of steps `steps`, in key order, and the cells of its tiles above
@@ -705,7 +725,7 @@ pub fn fuse_with(
         part.iter()
             .map(|r| {
                 let a = assigned.iter().find(|a| a.drone == r.drone);
-                drone_counts(grid, body, r, a, t0)
+                drone_counts(grid, body, params.rollout_margin, r, a, t0)
             })
             .collect()
     };
@@ -831,6 +851,45 @@ mod tests {
             55,
         );
         assert_eq!(occ.get(tile), 0.25);
+    }
+
+    #[test]
+    fn a_rollout_margin_counts_a_rollout_for_the_tiles_near_it_and_keeps_pr_a_share() {
+        let g = grid();
+        // Two rollouts 2 m apart: the tile half-way between them is in neither footprint
+        // (body radius 0.3 m), within a 1 m margin of both.
+        let paths = vec![column(-1.0, 40.0, 30), column(1.0, 40.0, 30)];
+        let r = DroneRollouts {
+            drone: 1,
+            start_step: 50,
+            paths: &paths,
+        };
+        let key = |x: f64| {
+            g.tile_key_of(
+                g.cell_key(g.cell_of(&Point3::new(x, 0.1, 35.2)).unwrap())
+                    .unwrap(),
+                55,
+            )
+        };
+        let body = Body::default();
+        let plain = fall_occupancy(&g, &body, &r).unwrap();
+        assert_eq!(plain.get(key(0.1)), 0.0);
+        assert_eq!(plain.get(key(-0.9)), 0.5);
+        assert_eq!(fall_occupancy_with_margin(&g, &body, 0.0, &r).unwrap(), plain);
+        let wide = fall_occupancy_with_margin(&g, &body, 1.0, &r).unwrap();
+        assert_eq!(wide.get(key(0.1)), 1.0);
+        assert_eq!(wide.get(key(-1.9)), 0.5);
+        assert_eq!(wide.get(key(-3.1)), 0.0);
+        // Every tile of the plain footprint is in the wide one, and no Pr exceeds 1.
+        assert!(plain.iter().all(|(t, _)| wide.get(t) > 0.0));
+        assert!(wide.iter().all(|(_, p)| p > 0.0 && p <= 1.0));
+        // The same margin through `fuse` (the parameters' `rollout_margin`).
+        let params = FusionParams {
+            rollout_margin: 1.0,
+            ..FusionParams::default()
+        };
+        let f = fuse(&g, &body, 50, &[r], &params).unwrap();
+        assert_eq!(f.combined.get(key(0.1)), 1.0);
     }
 
     #[test]

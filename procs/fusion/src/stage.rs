@@ -4,7 +4,7 @@
 //! `RolloutHeader::start_steps`) and kept for the later detections of the same show, its
 //! tiles before the newest `t0` dropped; the drones are then combined ([`fuse_parts`]).
 
-use crate::{DroneRollouts, FusionParams, fall_occupancy, fuse_parts};
+use crate::{DroneRollouts, FusionParams, fall_occupancy_with_margin, fuse_parts};
 use nalgebra::Point3;
 use showguard_shared::config::Config;
 use showguard_shared::ipc::{
@@ -16,12 +16,13 @@ use showguard_shared::showfile::pipeline_show;
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-/// The fusion parameters of the config: `fusion.hit_threshold`, and the show's altitude
+/// The fusion parameters of the config: `fusion.hit_threshold`, `fusion.rollout_margin`, and the show's altitude
 /// limits as the parking band.
 pub fn params_of(cfg: &Config) -> FusionParams {
     FusionParams {
         hit_threshold: cfg.fusion.hit_threshold,
         parking_band: [cfg.limits.min_altitude, cfg.limits.max_altitude],
+        rollout_margin: cfg.fusion.rollout_margin,
     }
 }
 
@@ -90,7 +91,13 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                                     paths: &paths,
                                 };
                                 e.insert(
-                                    fall_occupancy(&grid, &cfg.drone, &rollouts).map_err(|e| rt.fail(e))?,
+                                    fall_occupancy_with_margin(
+                                        &grid,
+                                        &cfg.drone,
+                                        params.rollout_margin,
+                                        &rollouts,
+                                    )
+                                    .map_err(|e| rt.fail(e))?,
                                 )
                             }
                         };

@@ -16,8 +16,9 @@
 //!   floor [`NLL_SIGMA_FLOOR`]) and the truth's negative log-density is averaged over the
 //!   steps (nats); the same sample-based density for every model, learned or not.
 //! * **coverage**: the fusion stage's fall zone of the drone (tiles with `Pr > 0`, from
-//!   [`showguard_fusion::fall_occupancy`] on the shared grid and body footprints) on a
-//!   stage enclosing the truth (5 m margin); the share of the truth's footprint tiles it
+//!   [`showguard_fusion::fall_occupancy_with_margin`] on the shared grid and body
+//!   footprints, with the configured rollout margin) on a stage enclosing the truth (5 m
+//!   margin); the share of the truth's footprint tiles it
 //!   contains; **mean_pr**: the mean `Pr` on the truth's tiles.
 //!
 //! Overall and per-mode values are means over episodes.
@@ -26,7 +27,7 @@ use crate::features::episode_input;
 use crate::{FallenInput, Predictor, RolloutSet, RolloutSpec};
 use nalgebra::Point3;
 use serde::Serialize;
-use showguard_fusion::{DroneRollouts, fall_occupancy};
+use showguard_fusion::{DroneRollouts, fall_occupancy_with_margin};
 use showguard_shared::footprint::{Body, Footprint};
 use showguard_shared::grid::{Grid, GridSpec, Stage};
 use showguard_shared::trajectory::Trajectory;
@@ -66,6 +67,8 @@ pub struct EvalParams {
     pub grid: GridSpec,
     /// Drone body.
     pub body: Body,
+    /// Margin of the rollouts' footprints in the fall zone (`fusion.rollout_margin`), m.
+    pub rollout_margin: f64,
     /// Episodes per mode kept as plot examples (with their rollouts).
     pub examples_per_mode: usize,
 }
@@ -79,6 +82,7 @@ impl Default for EvalParams {
             chunk: 40,
             grid: GridSpec::default(),
             body: Body::default(),
+            rollout_margin: 0.0,
             examples_per_mode: 1,
         }
     }
@@ -220,8 +224,15 @@ fn gaussian_nll(paths: &[Vec<Point3<f64>>], truth: &[Point3<f64>]) -> f64 {
     total / truth.len().max(1) as f64
 }
 
-/// Metrics of one episode's rollouts against its truth.
-pub fn episode_metrics(set: &RolloutSet, truth: &[Point3<f64>], grid: &GridSpec, body: &Body) -> Metrics {
+/// Metrics of one episode's rollouts against its truth; the fall zone of the coverage is
+/// drawn with the rollouts' footprints `margin` metres wider than `body`.
+pub fn episode_metrics(
+    set: &RolloutSet,
+    truth: &[Point3<f64>],
+    grid: &GridSpec,
+    body: &Body,
+    margin: f64,
+) -> Metrics {
     let k_max = truth
         .len()
         .min(set.paths.first().map_or(0, |p| p.len().saturating_sub(1)));
@@ -242,7 +253,7 @@ pub fn episode_metrics(set: &RolloutSet, truth: &[Point3<f64>], grid: &GridSpec,
         min_fde = min_fde.min(f);
     }
     let nll = gaussian_nll(&set.paths, truth);
-    let (coverage, mean_pr) = coverage(set, truth, grid, body);
+    let (coverage, mean_pr) = coverage(set, truth, grid, body, margin);
     Metrics {
         episodes: 1,
         ade: ade / n,
@@ -256,7 +267,13 @@ pub fn episode_metrics(set: &RolloutSet, truth: &[Point3<f64>], grid: &GridSpec,
 }
 
 /// Fall-zone coverage and mean Pr of the truth's tiles.
-fn coverage(set: &RolloutSet, truth: &[Point3<f64>], spec: &GridSpec, body: &Body) -> (f64, f64) {
+fn coverage(
+    set: &RolloutSet,
+    truth: &[Point3<f64>],
+    spec: &GridSpec,
+    body: &Body,
+    margin: f64,
+) -> (f64, f64) {
     let start = set.paths.first().and_then(|p| p.first()).copied();
     let pts: Vec<Point3<f64>> = truth.iter().copied().chain(start).collect();
     let Some(stage) = Stage::enclosing(&pts, 5.0) else {
@@ -276,7 +293,7 @@ fn coverage(set: &RolloutSet, truth: &[Point3<f64>], spec: &GridSpec, body: &Bod
         start_step: set.start_step,
         paths: &set.paths,
     };
-    let Ok(occ) = fall_occupancy(&grid, body, &r) else {
+    let Ok(occ) = fall_occupancy_with_margin(&grid, body, margin, &r) else {
         return (0.0, 0.0);
     };
     if fp.is_empty() {
@@ -334,7 +351,7 @@ pub fn evaluate(
             })?;
             sums[mi].2 += t0.elapsed().as_secs_f64();
             for ((set, truth), ep) in sets.iter().zip(&truths).zip(chunk) {
-                let em = episode_metrics(set, truth, &p.grid, &p.body);
+                let em = episode_metrics(set, truth, &p.grid, &p.body, p.rollout_margin);
                 sums[mi].0.add(&em);
                 sums[mi]
                     .1
@@ -447,7 +464,7 @@ mod tests {
             start_step: 100,
             paths: vec![path.clone(); 4],
         };
-        let m = episode_metrics(&set, &truth, &GridSpec::default(), &Body::default());
+        let m = episode_metrics(&set, &truth, &GridSpec::default(), &Body::default(), 0.0);
         assert!(m.ade < 1e-12 && m.fde < 1e-12 && m.min_ade < 1e-12);
         assert!((m.coverage - 1.0).abs() < 1e-12 && (m.mean_pr - 1.0).abs() < 1e-12);
         // Shifted 5 m: errors 5 m, no coverage.
@@ -459,7 +476,7 @@ mod tests {
             paths: vec![shifted],
             ..set
         };
-        let m = episode_metrics(&set, &truth, &GridSpec::default(), &Body::default());
+        let m = episode_metrics(&set, &truth, &GridSpec::default(), &Body::default(), 0.0);
         assert!((m.ade - 5.0).abs() < 1e-9 && (m.min_fde - 5.0).abs() < 1e-9);
         assert_eq!(m.coverage, 0.0);
     }

@@ -65,6 +65,8 @@ pub struct Learned {
     /// FNV-1a 64 hash of the weights file, as its manifest records it.
     weights: String,
     dev: Device,
+    /// Scale of the sampling noise ([`Learned::with_sigma_scale`]).
+    sigma_scale: f64,
 }
 
 /// Per-drone RNG of the rollout noise.
@@ -84,7 +86,21 @@ impl Learned {
             origin: files.origin.clone(),
             weights: files.manifest.weights.fnv1a64.clone(),
             dev: Device::Cpu,
+            sigma_scale: 1.0,
         })
+    }
+
+    /// Rollouts drawn with the network's Gaussian scales times `scale`
+    /// (`pipeline.sigma_scale`): each stride velocity is `μ + scale · σ · ε`. 1 samples the
+    /// trained Gaussian; above 1 widens the rollouts around the same means.
+    pub fn with_sigma_scale(mut self, scale: f64) -> Self {
+        self.sigma_scale = scale;
+        self
+    }
+
+    /// The scale of the sampling noise.
+    pub fn sigma_scale(&self) -> f64 {
+        self.sigma_scale
     }
 
     /// The shipped model.
@@ -189,6 +205,7 @@ impl Learned {
             // Means and scales (softplus + floor, as in `Net::head`) on the host.
             let raw = self.net.head_raw(&h)?.to_vec2::<f32>()?;
             let floor = cfg.sigma_floor;
+            let scale = self.sigma_scale;
             for r in 0..rows {
                 let rng = &mut rngs[r / n];
                 let mut e = [0f64; 3];
@@ -202,7 +219,7 @@ impl Learned {
                     Vector3::from_fn(|i, _| {
                         let x = f64::from(raw[r][i + 3]);
                         let sigma = x.max(0.0) + (-x.abs()).exp().ln_1p() + floor;
-                        (f64::from(raw[r][i]) + sigma * e[i]) * VEL_SCALE
+                        (f64::from(raw[r][i]) + scale * sigma * e[i]) * VEL_SCALE
                     })
                 };
                 let mut q = prev + vel * sdt;
@@ -345,6 +362,40 @@ mod tests {
                 assert!((u - v).norm() < 1e-3, "{u} vs {v}");
             }
         }
+    }
+
+    /// The sampling noise scale spreads the rollouts around the network's mean: at the
+    /// first stride (one Gaussian draw from the same network state) the spread grows with
+    /// the scale, and scale 1 samples as the trained model does.
+    #[test]
+    fn the_sigma_scale_widens_the_rollouts_around_the_same_mean() {
+        let inputs = [falling(4, 60.0, 2.0, -3.0)];
+        let spec = spec(64, 5, 7);
+        let first = |scale: f64| {
+            let mut p = Learned::builtin().unwrap().with_sigma_scale(scale);
+            assert_eq!(p.sigma_scale(), scale);
+            let sets = p.predict(&inputs, &spec).unwrap();
+            let pts: Vec<Point3<f64>> = sets[0].paths.iter().map(|path| path[5]).collect();
+            let mean = pts.iter().fold(Vector3::zeros(), |acc, q| acc + q.coords) / pts.len() as f64;
+            let spread = pts.iter().map(|q| (q.coords - mean).norm()).sum::<f64>() / pts.len() as f64;
+            (sets, mean, spread)
+        };
+        let (one, mean1, s1) = first(1.0);
+        let (def, _, _) = {
+            let mut p = Learned::builtin().unwrap();
+            (p.predict(&inputs, &spec).unwrap(), (), ())
+        };
+        assert_eq!(one, def, "scale 1 is the trained model's sampling");
+        let (_, mean2, s2) = first(2.0);
+        let (_, mean_half, s_half) = first(0.5);
+        // Same noise draws, scaled: the spread scales with them, and the points move
+        // linearly in the scale about the network's mean.
+        assert!(s1 > 0.0);
+        assert!(
+            (s2 / s1 - 2.0).abs() < 1e-6 && (s_half / s1 - 0.5).abs() < 1e-6,
+            "{s_half} {s1} {s2}"
+        );
+        assert!(((mean2 - mean1) - (mean1 - mean_half) * 2.0).norm() < 1e-6);
     }
 
     #[test]

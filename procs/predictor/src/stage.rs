@@ -68,6 +68,7 @@ pub fn select(p: &PipelineConfig) -> Result<Box<dyn Predictor>, ModelError> {
         "cv" => Ok(Box::new(ConstantVelocity::default())),
         "learned" => match Learned::load(p.model_path()) {
             Ok(m) => {
+                let m = m.with_sigma_scale(p.sigma_scale);
                 tracing::info!(model = m.origin(), "learned predictor loaded");
                 Ok(Box::new(m))
             }

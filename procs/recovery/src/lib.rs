@@ -684,8 +684,9 @@ fn reserve(table: &mut Reservations, owner: DroneId, traj: &Trajectory, from: u3
 /// only where `default_meets` says the drone's motion without this plan meets someone
 /// too: a plan that steers into a drone its own motion would have missed is not
 /// forgiven, however close the two were at the start). Not
-/// necessarily the first: up to `start + INHERITED_STEPS` the steps are visited in order
-/// (the forgiving needs it), after that the steps around `hint` (where an earlier
+/// necessarily the first: up to `start` the steps are visited in order, and through the
+/// [`INHERITED_STEPS`] after it when a conflict at `start` was forgiven (the forgiving
+/// needs the order; with none at `start`, none later can be), after that the steps around `hint` (where an earlier
 /// candidate met someone) first, then every [`PROBE_STRIDE`]-th step, then the ones in
 /// between. A contact lasts several steps, so a plan in conflict is usually rejected
 /// after a few queries; a plan without one costs the same full scan either way.
@@ -699,15 +700,25 @@ fn new_conflict(
     default_meets: &impl Fn(u32) -> bool,
 ) -> Option<(u32, DroneId)> {
     let query = |s: u32| conflict_with(tables, me, at, s).map(|o| (s, o));
-    let forgiving_end = start.saturating_add(INHERITED_STEPS);
+    // Only a pair in conflict at `start` can be forgiven after it, so the steps are
+    // visited in order only from `from` up to `start` and, when such a pair was found
+    // there, through the window after it.
     let mut inherited = Inherited::new(start);
-    for s in from..=to.min(forgiving_end) {
+    let mut ordered_end = start.min(to);
+    let mut s = from;
+    while s <= ordered_end {
         match query(s) {
             Some((step, other)) if inherited.forgives(step, other, || default_meets(step)) => {}
             found @ Some(_) => return found,
             None => {}
         }
+        if s == start && !inherited.at_start.is_empty() {
+            ordered_end = start.saturating_add(INHERITED_STEPS).min(to);
+        }
+        let Some(next) = s.checked_add(1) else { break };
+        s = next;
     }
+    let forgiving_end = ordered_end.max(from.saturating_sub(1));
     let lo = from.max(forgiving_end.saturating_add(1));
     if lo > to {
         return None;
@@ -958,6 +969,7 @@ fn merge_with(
     let hazards_end = input.hazards_end().map_or(start, |e| e.saturating_add(1));
     while rounds < params.max_rounds.max(1) {
         rounds += 1;
+        let round_clock = std::time::Instant::now();
         // The vacancies and drones still free.
         let mut t = table.clone();
         for a in &accepted {
@@ -1046,6 +1058,7 @@ fn merge_with(
             }
         }
         pending.seal();
+        let tables_ms = round_clock.elapsed().as_secs_f64() * 1e3;
         // Latest rendezvous first: the bottleneck keeps its slot time.
         let mut order: Vec<(usize, usize, u32)> = pairs
             .iter()
@@ -1090,6 +1103,16 @@ fn merge_with(
                 }
             }
         }
+        tracing::debug!(
+            assigner = assigner.name(),
+            round = rounds,
+            pairs = pairs.len(),
+            failed,
+            window = window_end - start,
+            tables_ms,
+            ms = round_clock.elapsed().as_secs_f64() * 1e3,
+            "merge round"
+        );
         if failed > 0 {
             let waiting: Vec<usize> = pairs
                 .iter()
