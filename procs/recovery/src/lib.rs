@@ -785,15 +785,18 @@ pub fn plan_recovery(
     let prep = prepare(input, params)?;
     if params.assigner != Assigner::Bottleneck {
         let never = AtomicBool::new(false);
-        return merge_with(input, params, &prep, params.assigner, &never)?.ok_or(RecoveryError::Cancelled);
+        return merge_with(input, params, &prep, params.assigner, &never, None)?
+            .ok_or(RecoveryError::Cancelled);
     }
     // The greedy merge runs on the other core while the bottleneck one does, and is
-    // cancelled as soon as the bottleneck plan turns out not to need it.
+    // cancelled as soon as the bottleneck plan turns out not to need it. Its first tables
+    // (the longer window of the two) are made first, on both cores.
+    let first = greedy_first_tables(input, params, &prep, 2);
     let cancel = AtomicBool::new(false);
     let never = AtomicBool::new(false);
     let (plan, greedy) = std::thread::scope(|s| {
-        let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &cancel));
-        let plan = merge_with(input, params, &prep, Assigner::Bottleneck, &never);
+        let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &cancel, first));
+        let plan = merge_with(input, params, &prep, Assigner::Bottleneck, &never, None);
         let needed = matches!(&plan, Ok(Some(p)) if greedy_may_win(&p.metrics));
         if !needed {
             cancel.store(true, Ordering::Relaxed);
@@ -929,6 +932,89 @@ fn prepare<'a>(input: &RecoveryInput<'a>, params: &RecoveryParams) -> Result<Pre
     })
 }
 
+/// The greedy-nearest assignment's measure: how far a hidden drone is from a slot at the
+/// start.
+fn distance_of<'a>(
+    input: &'a RecoveryInput<'_>,
+    slots: &'a [&Trajectory],
+) -> impl Fn(usize, usize) -> f64 + 'a {
+    move |r, c| (input.hidden[c].p - slots[r].at_clamped(input.start)).norm()
+}
+
+/// The last step of a merge round's transit window: the latest rendezvous accepted so far
+/// or of the round's pairs (plus the re-timing budget), at least to the end of the hazards.
+fn window_end_of(
+    t: &CostTable,
+    pairs: &[(usize, usize)],
+    accepted_latest: Option<u32>,
+    start: u32,
+    retime: u32,
+    hazards_end: u32,
+) -> u32 {
+    let latest = pairs
+        .iter()
+        .filter_map(|&(r, c)| t.get(r, c))
+        .map(|x| x.step)
+        .max()
+        .unwrap_or(start);
+    accepted_latest
+        .unwrap_or(start)
+        .max(latest.saturating_add(retime))
+        .saturating_add(1)
+        .max(hazards_end)
+}
+
+/// The tables a merge's first round builds (drones that keep flying, idle hidden drones),
+/// made ahead.
+struct FirstTables {
+    keep: (u32, Reservations),
+    idle: (u32, Reservations),
+}
+
+/// The greedy merge's first-round tables, made on `threads` threads before the merges
+/// start: the same tables the merge would build (the same window, the same segments in
+/// the same order), where the merge itself would build them on its one thread while the
+/// bottleneck merge runs on the other core.
+fn greedy_first_tables(
+    input: &RecoveryInput<'_>,
+    params: &RecoveryParams,
+    prep: &Prepared<'_>,
+    threads: usize,
+) -> Option<FirstTables> {
+    let start = input.start;
+    let retime = (params.retime_s.max(0.0) / input.show.dt()).round() as u32;
+    let t = &prep.table;
+    let mut pairs = assign::greedy(t, distance_of(input, &prep.slots));
+    give_stuck_a_slot(t, &mut pairs, |c| prep.idle_conflict[c].is_some());
+    if pairs.is_empty() {
+        return None;
+    }
+    let hazards_end = input.hazards_end().map_or(start, |e| e.saturating_add(1));
+    let end = window_end_of(t, &pairs, None, start, retime, hazards_end);
+    let build = |plans: Vec<(DroneId, &Trajectory)>| {
+        let mut table = Reservations::for_plans(input.grid, &input.body);
+        table.reserve_many(&plans, start, end, threads);
+        table.seal_on(threads);
+        (end, table)
+    };
+    let keep = build(
+        input
+            .keep_flying
+            .iter()
+            .map(|p| (p.drone, &p.trajectory))
+            .collect(),
+    );
+    let idle = build(
+        input
+            .hidden
+            .iter()
+            .zip(&prep.idles)
+            .map(|(h, t)| (h.id, t))
+            .collect(),
+    );
+    Some(FirstTables { keep, idle })
+}
+
 /// Assigns with `assigner` and merges the transits; `None` when `cancel` was set.
 fn merge_with(
     input: &RecoveryInput<'_>,
@@ -936,6 +1022,7 @@ fn merge_with(
     prep: &Prepared<'_>,
     assigner: Assigner,
     cancel: &AtomicBool,
+    first: Option<FirstTables>,
 ) -> Result<Option<RecoveryPlan>, RecoveryError> {
     let start = input.start;
     let retime = (params.retime_s.max(0.0) / input.show.dt()).round() as u32;
@@ -951,18 +1038,20 @@ fn merge_with(
     let mut table = table.clone();
     let clock = std::time::Instant::now();
     let (rows, cols) = (table.rows, table.cols);
-    let distance = |r: usize, c: usize| (input.hidden[c].p - slots[r].at_clamped(start)).norm();
+    let distance = distance_of(input, slots);
     let assign = |t: &CostTable| match assigner {
         Assigner::Bottleneck => assign::bottleneck(t),
-        Assigner::Greedy => assign::greedy(t, distance),
+        Assigner::Greedy => assign::greedy(t, &distance),
         Assigner::Off => Vec::new(),
     };
     // Every drone that keeps flying, over the transit window (rebuilt if it grows).
     let mut accepted: Vec<Candidate> = Vec::new();
     let mut first_assignment: Option<(usize, Option<u32>)> = None;
     let mut rounds = 0u32;
-    let mut keep_table: Option<(u32, Reservations)> = None;
-    let mut idle_table: Option<(u32, Reservations)> = None;
+    let (mut keep_table, mut idle_table) = match first {
+        Some(FirstTables { keep, idle }) => (Some(keep), Some(idle)),
+        None => (None, None),
+    };
     let mut fixed_table: Option<(u32, Reservations)> = None;
     // An assigned drone is checked against the obstacles until the last one is down, and
     // against the transits earlier recoveries sent until they are on their slots.
@@ -996,20 +1085,22 @@ fn merge_with(
             .chain(pairs.iter().map(|p| p.1))
             .collect();
         // The window in which transits fly.
-        let latest = pairs
-            .iter()
-            .filter_map(|&(r, c)| t.get(r, c))
-            .map(|x| x.step)
-            .max()
-            .unwrap_or(start);
-        let window_end = accepted
-            .iter()
-            .map(|a| a.rendezvous)
-            .max()
-            .unwrap_or(start)
-            .max(latest.saturating_add(retime))
-            .saturating_add(1)
-            .max(hazards_end);
+        let window_end = window_end_of(
+            &t,
+            &pairs,
+            accepted.iter().map(|a| a.rendezvous).max(),
+            start,
+            retime,
+            hazards_end,
+        );
+        if rounds == 1
+            && let Some((end, _)) = &keep_table
+            && *end > window_end
+        {
+            // Tables made ahead for another window: made here instead.
+            keep_table = None;
+            idle_table = None;
+        }
         grow(
             &mut keep_table,
             || Reservations::for_plans(input.grid, &input.body),
@@ -2306,6 +2397,54 @@ mod tests {
         )
         .unwrap();
         (start, input)
+    }
+
+    /// The greedy merge's first tables made ahead on two threads ([`greedy_first_tables`])
+    /// give the plan the merge gives when it builds them itself, on the bench's incidents
+    /// (`showguard bench recovery`: 50 vacancies, 150 hidden drones; seed 3 has rounds of
+    /// failed transits and slots given back).
+    #[test]
+    fn the_greedy_tables_made_ahead_give_the_same_plan() {
+        let bp = crate::bench::BenchParams::default();
+        let params = RecoveryParams::default();
+        let never = AtomicBool::new(false);
+        for seed in [2, 3] {
+            let show = generate(&GenerateParams {
+                drones: bp.drones,
+                spares: Some(bp.spares),
+                seed,
+                ..GenerateParams::default()
+            })
+            .unwrap();
+            let grid = Grid::new(*show.stage(), GridSpec::default()).unwrap();
+            let start = (show.n_steps() / 2) as u32;
+            let (fallen, parked) = crate::bench::synthetic_incident(&show, start, bp.fallen, bp.parked, seed);
+            let input = RecoveryInput::from_incident(
+                &show,
+                &grid,
+                Body::default(),
+                bp.limits,
+                start,
+                start,
+                &fallen,
+                &parked,
+            )
+            .unwrap();
+            let prep = prepare(&input, &params).unwrap();
+            let first = greedy_first_tables(&input, &params, &prep, 2);
+            assert!(first.is_some(), "seed {seed}: a greedy assignment");
+            let own = merge_with(&input, &params, &prep, Assigner::Greedy, &never, None)
+                .unwrap()
+                .unwrap();
+            let ahead = merge_with(&input, &params, &prep, Assigner::Greedy, &never, first)
+                .unwrap()
+                .unwrap();
+            assert!(own.metrics.filled > 0, "seed {seed}");
+            assert_eq!(own.assignments, ahead.assignments, "seed {seed}");
+            assert_eq!(own.idle_moves, ahead.idle_moves, "seed {seed}");
+            assert_eq!(own.unfilled, ahead.unfilled, "seed {seed}");
+            assert_eq!(own.collision, ahead.collision, "seed {seed}");
+        }
     }
 
     #[test]
