@@ -505,6 +505,12 @@ impl Config {
     }
 
     fn check(&self, origin: &str) -> Result<(), ConfigError> {
+        let bad = |key: &'static str, value: String, reason: &'static str| ConfigError::Invalid {
+            origin: origin.into(),
+            key,
+            value,
+            reason,
+        };
         let positive: [(&'static str, f64); 9] = [
             ("grid.cell", self.grid.cell),
             ("grid.dt", self.grid.dt),
@@ -518,119 +524,96 @@ impl Config {
         ];
         for (key, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return Err(ConfigError::Invalid {
-                    origin: origin.into(),
-                    key,
-                    value: v.to_string(),
-                    reason: "must be a positive finite number",
-                });
+                return Err(bad(key, v.to_string(), "must be a positive finite number"));
             }
         }
         if !(self.limits.min_altitude >= 0.0 && self.limits.min_altitude < self.limits.max_altitude) {
-            return Err(ConfigError::Invalid {
-                origin: origin.into(),
-                key: "limits.min_altitude",
-                value: self.limits.min_altitude.to_string(),
-                reason: "must be ≥ 0 and below limits.max_altitude",
-            });
+            return Err(bad(
+                "limits.min_altitude",
+                self.limits.min_altitude.to_string(),
+                "must be ≥ 0 and below limits.max_altitude",
+            ));
         }
         let p = &self.pipeline;
         if !(p.speed.is_finite() && p.speed > 0.0) {
-            return Err(ConfigError::Invalid {
-                origin: origin.into(),
-                key: "pipeline.speed",
-                value: p.speed.to_string(),
-                reason: "must be a positive finite number",
-            });
+            return Err(bad(
+                "pipeline.speed",
+                p.speed.to_string(),
+                "must be a positive finite number",
+            ));
         }
         if p.model.trim().is_empty() {
-            return Err(ConfigError::Invalid {
-                origin: origin.into(),
-                key: "pipeline.model",
-                value: format!("{:?}", p.model),
-                reason: "must be `builtin` or the path of a model manifest",
-            });
+            return Err(bad(
+                "pipeline.model",
+                format!("{:?}", p.model),
+                "must be `builtin` or the path of a model manifest",
+            ));
         }
         if !PREDICTORS.contains(&p.predictor.as_str()) {
-            return Err(ConfigError::Invalid {
-                origin: origin.into(),
-                key: "pipeline.predictor",
-                value: p.predictor.clone(),
-                reason: "must be `ballistic`, `cv` or `learned`",
-            });
+            return Err(bad(
+                "pipeline.predictor",
+                p.predictor.clone(),
+                "must be `ballistic`, `cv` or `learned`",
+            ));
         }
         let pl = &self.planner;
-        let planner_bad = |key: &'static str, value: String, reason: &'static str| ConfigError::Invalid {
-            origin: origin.into(),
-            key,
-            value,
-            reason,
-        };
         if !matches!(pl.planner.as_str(), "rrt-dag" | "straight-line") {
-            return Err(planner_bad(
+            return Err(bad(
                 "planner.planner",
                 pl.planner.clone(),
                 "must be `rrt-dag` or `straight-line`",
             ));
         }
         if pl.vertex_budget < 10 || pl.vertex_budget > 100_000 {
-            return Err(planner_bad(
+            return Err(bad(
                 "planner.vertex_budget",
                 pl.vertex_budget.to_string(),
                 "must be 10..=100000",
             ));
         }
         if !(pl.stop_at_psafe > 0.0 && pl.stop_at_psafe.is_finite()) {
-            return Err(planner_bad(
+            return Err(bad(
                 "planner.stop_at_psafe",
                 pl.stop_at_psafe.to_string(),
                 "must be a number above 0 (1: stop only at a risk-free path; above 1: never stop early)",
             ));
         }
         if pl.action_steps == 0 || pl.action_steps > 50 {
-            return Err(planner_bad(
+            return Err(bad(
                 "planner.action_steps",
                 pl.action_steps.to_string(),
                 "must be 1..=50",
             ));
         }
         if pl.max_attempts == 0 || pl.max_attempts > 8 {
-            return Err(planner_bad(
+            return Err(bad(
                 "planner.max_attempts",
                 pl.max_attempts.to_string(),
                 "must be 1..=8",
             ));
         }
         if pl.threads == 0 || pl.threads > 64 {
-            return Err(planner_bad(
-                "planner.threads",
-                pl.threads.to_string(),
-                "must be 1..=64",
-            ));
+            return Err(bad("planner.threads", pl.threads.to_string(), "must be 1..=64"));
         }
         if pl.batch == 0 || pl.batch > 256 {
-            return Err(planner_bad(
-                "planner.batch",
-                pl.batch.to_string(),
-                "must be 1..=256",
-            ));
+            return Err(bad("planner.batch", pl.batch.to_string(), "must be 1..=256"));
         }
         if !(pl.alpha.is_finite() && pl.alpha > 0.0) {
-            return Err(planner_bad(
+            return Err(bad(
                 "planner.alpha",
                 pl.alpha.to_string(),
                 "must be a positive number",
             ));
         }
         if !(pl.hold_margin_s.is_finite() && (0.0..=600.0).contains(&pl.hold_margin_s)) {
-            return Err(planner_bad(
+            return Err(bad(
                 "planner.hold_margin_s",
                 pl.hold_margin_s.to_string(),
                 "must be between 0 and 600 seconds",
             ));
         }
         if !(pl.lead_s.is_finite() && (0.0..=60.0).contains(&pl.lead_s)) {
-            return Err(planner_bad(
+            return Err(bad(
                 "planner.lead_s",
                 pl.lead_s.to_string(),
                 "must be between 0 and 60 seconds",
@@ -638,49 +621,39 @@ impl Config {
         }
         let c = self.drone.clearance;
         if !(c.is_finite() && (0.0..=1.0).contains(&c)) {
-            return Err(ConfigError::Invalid {
-                origin: origin.into(),
-                key: "drone.clearance",
-                value: c.to_string(),
-                reason: "must be between 0 and 1 metre",
-            });
+            return Err(bad(
+                "drone.clearance",
+                c.to_string(),
+                "must be between 0 and 1 metre",
+            ));
         }
         let th = self.fusion.hit_threshold;
         if !(th.is_finite() && (0.0..1.0).contains(&th)) {
-            return Err(ConfigError::Invalid {
-                origin: origin.into(),
-                key: "fusion.hit_threshold",
-                value: th.to_string(),
-                reason: "must be at least 0 and below 1 (a probability)",
-            });
+            return Err(bad(
+                "fusion.hit_threshold",
+                th.to_string(),
+                "must be at least 0 and below 1 (a probability)",
+            ));
         }
         let ss = self.pipeline.sigma_scale;
         if !(ss.is_finite() && ss > 0.0 && ss <= 10.0) {
-            return Err(ConfigError::Invalid {
-                origin: origin.into(),
-                key: "pipeline.sigma_scale",
-                value: ss.to_string(),
-                reason: "must be above 0 and at most 10",
-            });
+            return Err(bad(
+                "pipeline.sigma_scale",
+                ss.to_string(),
+                "must be above 0 and at most 10",
+            ));
         }
         let m = self.fusion.rollout_margin;
         if !(m.is_finite() && (0.0..=3.0).contains(&m)) {
-            return Err(ConfigError::Invalid {
-                origin: origin.into(),
-                key: "fusion.rollout_margin",
-                value: m.to_string(),
-                reason: "must be between 0 and 3 metres",
-            });
+            return Err(bad(
+                "fusion.rollout_margin",
+                m.to_string(),
+                "must be between 0 and 3 metres",
+            ));
         }
         let rc = &self.recovery;
-        let recovery_bad = |key: &'static str, value: String, reason: &'static str| ConfigError::Invalid {
-            origin: origin.into(),
-            key,
-            value,
-            reason,
-        };
         if !matches!(rc.assigner.as_str(), "bottleneck" | "greedy" | "off") {
-            return Err(recovery_bad(
+            return Err(bad(
                 "recovery.assigner",
                 rc.assigner.clone(),
                 "must be `bottleneck`, `greedy` or `off`",
@@ -692,44 +665,37 @@ impl Config {
             ("recovery.lead_s", rc.lead_s),
         ] {
             if !(v.is_finite() && (0.0..=3600.0).contains(&v)) {
-                return Err(recovery_bad(
-                    key,
-                    v.to_string(),
-                    "must be between 0 and 3600 seconds",
-                ));
+                return Err(bad(key, v.to_string(), "must be between 0 and 3600 seconds"));
             }
         }
         if !(rc.transit_speed_xy.is_finite() && rc.transit_speed_xy > 0.0) {
-            return Err(recovery_bad(
+            return Err(bad(
                 "recovery.transit_speed_xy",
                 rc.transit_speed_xy.to_string(),
                 "must be a speed above 0 m/s",
             ));
         }
         if !matches!(p.source.as_str(), "sim" | "mavlink") {
-            return Err(ConfigError::Invalid {
-                origin: origin.into(),
-                key: "pipeline.source",
-                value: p.source.clone(),
-                reason: "must be `sim` or `mavlink`",
-            });
+            return Err(bad(
+                "pipeline.source",
+                p.source.clone(),
+                "must be `sim` or `mavlink`",
+            ));
         }
         self.check_telemetry(origin)?;
         if p.fallen == 0 || p.fallen > crate::ipc::MAX_FALLEN || p.fallen > p.capacity.max_fallen {
-            return Err(ConfigError::Invalid {
-                origin: origin.into(),
-                key: "pipeline.fallen",
-                value: p.fallen.to_string(),
-                reason: "must be between 1 and the fallen capacity (≤ 128)",
-            });
+            return Err(bad(
+                "pipeline.fallen",
+                p.fallen.to_string(),
+                "must be between 1 and the fallen capacity (≤ 128)",
+            ));
         }
         if p.rollouts == 0 || p.rollouts > p.capacity.max_rollouts || p.window_steps == 0 {
-            return Err(ConfigError::Invalid {
-                origin: origin.into(),
-                key: "pipeline.rollouts",
-                value: p.rollouts.to_string(),
-                reason: "must be between 1 and pipeline.capacity.max_rollouts",
-            });
+            return Err(bad(
+                "pipeline.rollouts",
+                p.rollouts.to_string(),
+                "must be between 1 and pipeline.capacity.max_rollouts",
+            ));
         }
         self.stage().map_err(|e| match e {
             ConfigError::Invalid {
