@@ -655,9 +655,12 @@ mod tests {
         cfg.limits.min_altitude = 35.0;
         cfg.limits.max_altitude = 80.0;
         cfg.fusion.hit_threshold = 0.02;
+        cfg.fusion.rollout_margin = 0.5;
+        cfg.pipeline.sigma_scale = 0.7;
         let p = StrategyParams::from_config(&cfg);
         assert_eq!(p.fusion.parking_band, [35.0, 80.0]);
         assert_eq!(p.fusion.hit_threshold, 0.02);
+        assert_eq!((p.fusion.rollout_margin, p.sigma_scale), (0.5, 0.7));
     }
 
     #[test]

@@ -16,8 +16,8 @@ use showguard_shared::showfile::pipeline_show;
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-/// The fusion parameters of the config: `fusion.hit_threshold`, `fusion.rollout_margin`, and the show's altitude
-/// limits as the parking band.
+/// The fusion parameters of the config: `fusion.hit_threshold`, `fusion.rollout_margin`,
+/// and the show's altitude limits as the parking band.
 pub fn params_of(cfg: &Config) -> FusionParams {
     FusionParams {
         hit_threshold: cfg.fusion.hit_threshold,

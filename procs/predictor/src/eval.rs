@@ -18,8 +18,8 @@
 //! * **coverage**: the fusion stage's fall zone of the drone (tiles with `Pr > 0`, from
 //!   [`showguard_fusion::fall_occupancy_with_margin`] on the shared grid and body
 //!   footprints, with the configured rollout margin) on a stage enclosing the truth (5 m
-//!   margin); the share of the truth's footprint tiles it
-//!   contains; **mean_pr**: the mean `Pr` on the truth's tiles.
+//!   margin); the share of the truth's footprint tiles it contains; **mean_pr**: the mean
+//!   `Pr` on the truth's tiles.
 //!
 //! Overall and per-mode values are means over episodes.
 
