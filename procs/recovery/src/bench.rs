@@ -167,30 +167,64 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
+/// The bench's workload: the generated show, its grid, the incident's `t_end` (mid-show),
+/// and the synthetic incident's fallen and parked drones.
+pub struct Workload {
+    /// The generated show.
+    pub show: Show,
+    /// Its grid (default cell and step).
+    pub grid: Grid,
+    /// The incident's end and the recovery's start.
+    pub t_end: u32,
+    /// The fallen drones.
+    pub fallen: Vec<DroneId>,
+    /// The parked drones and where they hover.
+    pub parked: Vec<(DroneId, Point3<f64>)>,
+}
+
+impl Workload {
+    /// The workload of `params`.
+    pub fn new(params: &BenchParams) -> Result<Self, RecoveryError> {
+        let show = generate(&GenerateParams {
+            drones: params.drones,
+            spares: Some(params.spares),
+            seed: params.seed,
+            ..GenerateParams::default()
+        })
+        .map_err(|e| RecoveryError::Setup(e.to_string()))?;
+        let grid =
+            Grid::new(*show.stage(), GridSpec::default()).map_err(|e| RecoveryError::Setup(e.to_string()))?;
+        let t_end = (show.n_steps() / 2) as u32;
+        let (fallen, parked) = synthetic_incident(&show, t_end, params.fallen, params.parked, params.seed);
+        Ok(Self {
+            show,
+            grid,
+            t_end,
+            fallen,
+            parked,
+        })
+    }
+
+    /// The recovery input of the workload (default body, `params`' limits).
+    pub fn input(&self, params: &BenchParams) -> Result<RecoveryInput<'_>, RecoveryError> {
+        RecoveryInput::from_incident(
+            &self.show,
+            &self.grid,
+            Body::default(),
+            params.limits,
+            self.t_end,
+            self.t_end,
+            &self.fallen,
+            &self.parked,
+        )
+    }
+}
+
 /// Runs the bench: the generated show, the synthetic incident, each method `repeats`
 /// times.
 pub fn bench(params: &BenchParams) -> Result<BenchReport, RecoveryError> {
-    let show = generate(&GenerateParams {
-        drones: params.drones,
-        spares: Some(params.spares),
-        seed: params.seed,
-        ..GenerateParams::default()
-    })
-    .map_err(|e| RecoveryError::Setup(e.to_string()))?;
-    let grid =
-        Grid::new(*show.stage(), GridSpec::default()).map_err(|e| RecoveryError::Setup(e.to_string()))?;
-    let t_end = (show.n_steps() / 2) as u32;
-    let (fallen, parked) = synthetic_incident(&show, t_end, params.fallen, params.parked, params.seed);
-    let input = RecoveryInput::from_incident(
-        &show,
-        &grid,
-        Body::default(),
-        params.limits,
-        t_end,
-        t_end,
-        &fallen,
-        &parked,
-    )?;
+    let work = Workload::new(params)?;
+    let input = work.input(params)?;
     let mut rows = Vec::new();
     for assigner in [Assigner::Bottleneck, Assigner::Greedy] {
         let rp = RecoveryParams {
@@ -236,7 +270,7 @@ pub fn bench(params: &BenchParams) -> Result<BenchReport, RecoveryError> {
     }
     Ok(BenchReport {
         params: *params,
-        t_end_s: f64::from(t_end) * show.dt(),
+        t_end_s: f64::from(work.t_end) * work.show.dt(),
         rows,
     })
 }

@@ -229,6 +229,12 @@ impl<'a> RecoveryInput<'a> {
             .max()
     }
 
+    /// The step the transit window reaches at least: just after the hazards end, or the
+    /// start without any.
+    fn hazards_window_end(&self) -> u32 {
+        self.hazards_end().map_or(self.start, |e| e.saturating_add(1))
+    }
+
     /// The input of an incident flown as planned: vacancies from `fallen` and `parked`,
     /// spares where the show has them at `start`, parked drones hovering at their parking
     /// point, every other visible drone that did not fall flying its show.
@@ -373,6 +379,13 @@ pub struct RecoveryParams {
     pub retime_s: f64,
     /// Assignment rounds (each re-assigns the vacancies whose transits found no room).
     pub max_rounds: u32,
+}
+
+impl RecoveryParams {
+    /// The re-timing budget in steps of `dt`.
+    fn retime_steps(&self, dt: f64) -> u32 {
+        (self.retime_s.max(0.0) / dt).round() as u32
+    }
 }
 
 impl Default for RecoveryParams {
@@ -686,7 +699,8 @@ fn reserve(table: &mut Reservations, owner: DroneId, traj: &Trajectory, from: u3
 /// forgiven, however close the two were at the start). Not
 /// necessarily the first: up to `start` the steps are visited in order, and through the
 /// [`INHERITED_STEPS`] after it when a conflict at `start` was forgiven (the forgiving
-/// needs the order; with none at `start`, none later can be), after that the steps around `hint` (where an earlier
+/// needs the order; with none at `start`, none later can be), after that the steps
+/// around `hint` (where an earlier
 /// candidate met someone) first, then every [`PROBE_STRIDE`]-th step, then the ones in
 /// between. A contact lasts several steps, so a plan in conflict is usually rejected
 /// after a few queries; a plan without one costs the same full scan either way.
@@ -718,8 +732,7 @@ fn new_conflict(
         let Some(next) = s.checked_add(1) else { break };
         s = next;
     }
-    let forgiving_end = ordered_end.max(from.saturating_sub(1));
-    let lo = from.max(forgiving_end.saturating_add(1));
+    let lo = from.max(ordered_end.saturating_add(1));
     if lo > to {
         return None;
     }
@@ -790,7 +803,8 @@ pub fn plan_recovery(
     }
     // The greedy merge runs on the other core while the bottleneck one does, and is
     // cancelled as soon as the bottleneck plan turns out not to need it. Its first tables
-    // (the longer window of the two) are made first, on both cores.
+    // (nearest drones arrive later: usually the longer window of the two) are made
+    // first, on both cores.
     let first = greedy_first_tables(input, params, &prep, 2);
     let cancel = AtomicBool::new(false);
     let never = AtomicBool::new(false);
@@ -941,27 +955,21 @@ fn distance_of<'a>(
     move |r, c| (input.hidden[c].p - slots[r].at_clamped(input.start)).norm()
 }
 
-/// The last step of a merge round's transit window: the latest rendezvous accepted so far
-/// or of the round's pairs (plus the re-timing budget), at least to the end of the hazards.
+/// The last step of a transit window: the latest rendezvous accepted so far or of the
+/// pairs still to merge (`pairs_latest`, plus the re-timing budget `retime`), at least to
+/// the end of the hazards.
 fn window_end_of(
-    t: &CostTable,
-    pairs: &[(usize, usize)],
+    input: &RecoveryInput<'_>,
+    pairs_latest: Option<u32>,
     accepted_latest: Option<u32>,
-    start: u32,
     retime: u32,
-    hazards_end: u32,
 ) -> u32 {
-    let latest = pairs
-        .iter()
-        .filter_map(|&(r, c)| t.get(r, c))
-        .map(|x| x.step)
-        .max()
-        .unwrap_or(start);
+    let start = input.start;
     accepted_latest
         .unwrap_or(start)
-        .max(latest.saturating_add(retime))
+        .max(pairs_latest.unwrap_or(start).saturating_add(retime))
         .saturating_add(1)
-        .max(hazards_end)
+        .max(input.hazards_window_end())
 }
 
 /// The tables a merge's first round builds (drones that keep flying, idle hidden drones),
@@ -982,15 +990,14 @@ fn greedy_first_tables(
     threads: usize,
 ) -> Option<FirstTables> {
     let start = input.start;
-    let retime = (params.retime_s.max(0.0) / input.show.dt()).round() as u32;
     let t = &prep.table;
     let mut pairs = assign::greedy(t, distance_of(input, &prep.slots));
     give_stuck_a_slot(t, &mut pairs, |c| prep.idle_conflict[c].is_some());
     if pairs.is_empty() {
         return None;
     }
-    let hazards_end = input.hazards_end().map_or(start, |e| e.saturating_add(1));
-    let end = window_end_of(t, &pairs, None, start, retime, hazards_end);
+    let retime = params.retime_steps(input.show.dt());
+    let end = window_end_of(input, assign::latest(t, &pairs), None, retime);
     let build = |plans: Vec<(DroneId, &Trajectory)>| {
         let mut table = Reservations::for_plans(input.grid, &input.body);
         table.reserve_many(&plans, start, end, threads);
@@ -1025,7 +1032,7 @@ fn merge_with(
     first: Option<FirstTables>,
 ) -> Result<Option<RecoveryPlan>, RecoveryError> {
     let start = input.start;
-    let retime = (params.retime_s.max(0.0) / input.show.dt()).round() as u32;
+    let retime = params.retime_steps(input.show.dt());
     let Prepared {
         slots,
         legs,
@@ -1054,8 +1061,8 @@ fn merge_with(
     };
     let mut fixed_table: Option<(u32, Reservations)> = None;
     // An assigned drone is checked against the obstacles until the last one is down, and
-    // against the transits earlier recoveries sent until they are on their slots.
-    let hazards_end = input.hazards_end().map_or(start, |e| e.saturating_add(1));
+    // against the transits earlier recoveries sent until they are on their slots (the
+    // window reaches `RecoveryInput::hazards_window_end`).
     while rounds < params.max_rounds.max(1) {
         rounds += 1;
         let round_clock = std::time::Instant::now();
@@ -1086,12 +1093,10 @@ fn merge_with(
             .collect();
         // The window in which transits fly.
         let window_end = window_end_of(
-            &t,
-            &pairs,
+            input,
+            assign::latest(&t, &pairs),
             accepted.iter().map(|a| a.rendezvous).max(),
-            start,
             retime,
-            hazards_end,
         );
         if rounds == 1
             && let Some((end, _)) = &keep_table
@@ -2090,13 +2095,7 @@ fn verify(
     obstacles: &Reservations,
 ) -> Result<Vec<PlanConflict>, (PlanConflict, Option<DroneId>)> {
     let start = input.start;
-    let window_end = accepted
-        .iter()
-        .map(|a| a.rendezvous)
-        .max()
-        .unwrap_or(start)
-        .saturating_add(1)
-        .max(input.hazards_end().map_or(start, |e| e.saturating_add(1)));
+    let window_end = window_end_of(input, None, accepted.iter().map(|a| a.rendezvous).max(), 0);
     let built;
     let keep = match keep {
         Some((end, k)) if *end >= window_end => k,
@@ -2405,31 +2404,15 @@ mod tests {
     /// failed transits and slots given back).
     #[test]
     fn the_greedy_tables_made_ahead_give_the_same_plan() {
-        let bp = crate::bench::BenchParams::default();
         let params = RecoveryParams::default();
         let never = AtomicBool::new(false);
         for seed in [2, 3] {
-            let show = generate(&GenerateParams {
-                drones: bp.drones,
-                spares: Some(bp.spares),
+            let bp = crate::bench::BenchParams {
                 seed,
-                ..GenerateParams::default()
-            })
-            .unwrap();
-            let grid = Grid::new(*show.stage(), GridSpec::default()).unwrap();
-            let start = (show.n_steps() / 2) as u32;
-            let (fallen, parked) = crate::bench::synthetic_incident(&show, start, bp.fallen, bp.parked, seed);
-            let input = RecoveryInput::from_incident(
-                &show,
-                &grid,
-                Body::default(),
-                bp.limits,
-                start,
-                start,
-                &fallen,
-                &parked,
-            )
-            .unwrap();
+                ..Default::default()
+            };
+            let work = crate::bench::Workload::new(&bp).unwrap();
+            let input = work.input(&bp).unwrap();
             let prep = prepare(&input, &params).unwrap();
             let first = greedy_first_tables(&input, &params, &prep, 2);
             assert!(first.is_some(), "seed {seed}: a greedy assignment");
