@@ -376,6 +376,10 @@ pub struct TelemetryConfig {
     pub signing_key: Option<String>,
     /// The failure detectors.
     pub detect: DetectConfig,
+    /// The mean wind at the show (east, north), m/s, as the operator reads it (anemometer,
+    /// weather service): handed to the predictor with every incident (the learned model
+    /// reads it; a falling or GPS-less drone drifts with the wind).
+    pub wind: [f64; 2],
 }
 
 impl Default for TelemetryConfig {
@@ -389,6 +393,7 @@ impl Default for TelemetryConfig {
             recv_buffer_bytes: 8 << 20,
             signing_key: None,
             detect: DetectConfig::default(),
+            wind: [0.0, 0.0],
         }
     }
 }
@@ -415,6 +420,10 @@ impl TelemetryConfig {
         Ok(Some(key))
     }
 }
+
+/// The strongest mean wind `telemetry.wind` may give, m/s (no show flies in it; a larger
+/// figure is a typo).
+pub const MAX_WIND_SPEED: f64 = 60.0;
 
 /// Parses `udp:host:port` (or `host:port`) into a socket address.
 pub fn parse_udp(s: &str) -> Result<std::net::SocketAddr, String> {
@@ -771,6 +780,14 @@ impl Config {
                 "latitude ±90°, longitude ±180°",
             ));
         }
+        let [we, wn] = t.wind;
+        if !(we.is_finite() && wn.is_finite() && we.hypot(wn) <= MAX_WIND_SPEED) {
+            return Err(bad(
+                "telemetry.wind",
+                format!("{:?}", t.wind),
+                "must be [east, north] in m/s, at most 60 m/s",
+            ));
+        }
         let d = &t.detect;
         let non_negative: [(&'static str, f64); 5] = [
             ("telemetry.detect.airborne_m", d.airborne_m),
@@ -830,6 +847,8 @@ mod tests {
                 "telemetry.map",
             ),
             ("[telemetry.detect]\nfreefal = 1.0\n", "freefal"),
+            ("[telemetry]\nwind = [100.0, 0.0]\n", "telemetry.wind"),
+            ("[telemetry]\nwind = [3.0]\n", "wind"),
         ] {
             let e = Config::from_toml(text, "t.toml").unwrap_err().to_string();
             assert!(e.contains(key), "{text}: {e}");

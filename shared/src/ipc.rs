@@ -156,6 +156,9 @@ pub struct IncidentHeader {
     /// return-to-launch flies, from the show. The predictor stage passes it on as
     /// `FallenInput::home`.
     pub homes: [[f32; 3]; MAX_FALLEN],
+    /// The mean wind at the show (east, north), m/s, as the base station reads it
+    /// (`[site] wind`): the predictor stage passes it on as `FallenInput::wind`.
+    pub wind: [f32; 2],
 }
 
 /// Detection reasons of the fallen drones of an incident ([`IncidentHeader::reasons`]).
@@ -207,6 +210,7 @@ impl Default for IncidentHeader {
             detected_ns: 0,
             reasons: [reason::UNKNOWN; MAX_FALLEN],
             homes: [[0.0; 3]; MAX_FALLEN],
+            wind: [0.0; 2],
         }
     }
 }

@@ -49,7 +49,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 pub const MAGIC: [u8; 8] = *b"SGDATA\0\0";
 
 /// The format version this build writes and reads (also stored in [`Dataset::version`]).
-pub const FORMAT_VERSION: u32 = 2;
+pub const FORMAT_VERSION: u32 = 3;
 
 /// Highest mean wind speed drawn for an episode, m/s (the lowest is 0).
 pub const WIND_SPEED_MAX: f64 = 8.0;
@@ -255,6 +255,9 @@ pub struct Episode {
     pub future: Vec<[f32; 3]>,
     /// How the future ends.
     pub ending: EndingKind,
+    /// The mean wind (east, north) as the base station reads it, m/s: the episode's mean
+    /// wind plus a reading error (`TelemetryParams::wind_sigma`); the gusts are not in it.
+    pub wind: [f32; 2],
     /// The failure: evaluation only.
     pub label: Label,
 }
@@ -661,6 +664,10 @@ fn try_episode(
         neighbours,
         future,
         ending,
+        wind: {
+            let e = crate::telemetry::wind_error(episode_seed(p.seed, id), sim.telemetry.wind_sigma);
+            [(sim.wind.mean[0] + e[0]) as f32, (sim.wind.mean[1] + e[1]) as f32]
+        },
         label: Label::from_mode(mode),
     }))
 }

@@ -59,6 +59,11 @@ impl Wind {
         }
     }
 
+    /// The mean wind (east, north), m/s: the wind without its gusts.
+    pub fn mean(&self) -> [f64; 2] {
+        self.params.mean
+    }
+
     /// Current wind velocity, m/s.
     pub fn velocity(&self) -> Vector3<f64> {
         Vector3::new(self.params.mean[0], self.params.mean[1], 0.0) + self.gust

@@ -239,6 +239,11 @@ impl Fleet {
         &self.status
     }
 
+    /// The mean wind (east, north), m/s, without its gusts.
+    pub fn mean_wind(&self) -> [f64; 2] {
+        self.wind.mean()
+    }
+
     /// Current wind, m/s.
     pub fn wind(&self) -> Vector3<f64> {
         self.wind.velocity()

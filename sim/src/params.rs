@@ -164,6 +164,10 @@ pub struct TelemetryParams {
     pub delay: f64,
     /// Detection latency after a failure's onset: uniform in `[min, max]`, s.
     pub detection_delay: [f64; 2],
+    /// Error of the base station's reading of the mean wind (an anemometer, a weather
+    /// service, the autopilots' WIND reports), standard deviation per horizontal axis, m/s:
+    /// one draw per flight.
+    pub wind_sigma: f64,
 }
 
 impl Default for TelemetryParams {
@@ -174,6 +178,7 @@ impl Default for TelemetryParams {
             sigma_v: 0.1,
             delay: 0.2,
             detection_delay: [0.2, 0.5],
+            wind_sigma: 0.5,
         }
     }
 }

@@ -35,12 +35,26 @@ pub struct TelemetryFrame {
     pub poses: Vec<ReportedPose>,
     /// Whether each drone is known to have failed.
     pub failed: Vec<bool>,
+    /// The base station's reading of the mean wind (east, north), m/s.
+    pub wind: [f64; 2],
+}
+
+/// The error of a flight's wind reading: `sigma` per axis, from a stream of its own (the
+/// noise of the poses does not depend on it).
+pub fn wind_error(seed: u64, sigma: f64) -> [f64; 2] {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5749_4e44_5245_4144);
+    [(); 2].map(|()| {
+        let g: f64 = StandardNormal.sample(&mut rng);
+        g * sigma
+    })
 }
 
 /// Turns the fleet's true state into telemetry frames.
 pub struct Telemetry {
     params: TelemetryParams,
     delay_steps: usize,
+    /// The error of this flight's wind reading, m/s.
+    wind_error: [f64; 2],
     history: VecDeque<Vec<BodyState>>,
     detect_at: Vec<Option<f64>>,
     detected: Vec<bool>,
@@ -62,6 +76,7 @@ impl Telemetry {
             detect_at: vec![None; n],
             detected: vec![false; n],
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x7e1e_3e7f),
+            wind_error: wind_error(seed, params.wind_sigma),
             seed: seed ^ 0x0de1_a7ed,
             dt,
         }
@@ -122,6 +137,10 @@ impl Telemetry {
                 measured_t,
                 poses,
                 failed: self.detected.clone(),
+                wind: {
+                    let m = fleet.mean_wind();
+                    [m[0] + self.wind_error[0], m[1] + self.wind_error[1]]
+                },
             },
             newly,
         )

@@ -253,6 +253,37 @@ fn every_class_appears_and_statistics_are_plausible() {
 }
 
 #[test]
+fn the_wind_reading_is_the_wind_a_gpsless_land_drifts_with() {
+    let ds = ds300();
+    let (mut with, mut n) = (0, 0);
+    for ep in ds
+        .episodes
+        .iter()
+        .filter(|e| e.label.class == FailureClass::Land && !e.label.gps)
+    {
+        let w = ep.wind;
+        let speed = (w[0] * w[0] + w[1] * w[1]).sqrt();
+        assert!(
+            speed.is_finite() && speed < 8.0 + 4.0 * 0.5 * 2f32.sqrt(),
+            "{w:?}"
+        );
+        let (Some(a), Some(b)) = (ep.window.last(), ep.future.last()) else {
+            continue;
+        };
+        let drift = [b[0] - a.p[0], b[1] - a.p[1]];
+        if speed < 3.0 || (drift[0] * drift[0] + drift[1] * drift[1]).sqrt() < 2.0 {
+            continue;
+        }
+        n += 1;
+        if drift[0] * w[0] + drift[1] * w[1] > 0.0 {
+            with += 1;
+        }
+    }
+    assert!(n >= 10, "{n} windy GPS-less LANDs");
+    assert!(with * 10 >= n * 9, "{with} of {n} drift with the reading");
+}
+
+#[test]
 fn info_counts_add_up() {
     let ds = ds300();
     let info = dataset_info(ds);

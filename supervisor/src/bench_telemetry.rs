@@ -126,7 +126,7 @@ pub fn sim_fleet(cfg: &Config, p: &FleetParams, drones: Option<usize>) -> Result
 pub fn fleet_table(r: &EmulatorReport) -> String {
     let k = r.sent_by_kind;
     format!(
-        "drones {}  steps {} (late {})  datagrams sent {} (heartbeat {}, global {}, local {}, sys_status {}, statustext {})  send errors {}  failures {}\n",
+        "drones {}  steps {} (late {})  datagrams sent {} (heartbeat {}, global {}, local {}, sys_status {}, statustext {}, wind {})  send errors {}  failures {}\n",
         r.drones,
         r.steps,
         r.late_steps,
@@ -136,6 +136,7 @@ pub fn fleet_table(r: &EmulatorReport) -> String {
         k[2],
         k[3],
         k[4],
+        k[5],
         r.send_errors,
         r.onsets.len()
     )

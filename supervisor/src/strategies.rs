@@ -282,6 +282,10 @@ impl PipelineStrategy {
                     let mut h = IncidentHeader {
                         n_fallen: chunk.len() as u32,
                         t0_step: incident.step,
+                        wind: incident
+                            .telemetry
+                            .back()
+                            .map_or([0.0; 2], |f| f.wind.map(|w| w as f32)),
                         ..IncidentHeader::default()
                     };
                     for (i, &d) in chunk.iter().enumerate() {

@@ -62,6 +62,7 @@ fn incident(drones: usize, fallen: usize, seed: u64) -> Incident {
             FallenInput {
                 drone: id.0,
                 home: tr.points()[0],
+                wind: nalgebra::Vector2::zeros(),
                 window: (t0 - 19..=t0)
                     .map(|s| WindowPose {
                         step: s,

@@ -76,6 +76,7 @@ fn incident_at(drones: usize, fallen: usize, seed: u64, later: u32) -> Incident 
             FallenInput {
                 drone: id.0,
                 home: tr.points()[0],
+                wind: nalgebra::Vector2::zeros(),
                 window,
                 neighbours: vec![],
             }

@@ -17,7 +17,7 @@
 //! there. The stride points are interpolated linearly back to the telemetry step.
 
 use crate::features::{Encoded, dec_features, encode_input};
-use crate::model::{EncoderBatch, F_DEC, F_EDGE, F_OBS, ModelConfig, Net, VEL_SCALE};
+use crate::model::{EncoderBatch, F_EDGE, ModelConfig, Net, VEL_SCALE};
 use crate::weights::{ModelError, ModelFiles};
 use crate::{FallenInput, PredictError, Predictor, RolloutSet, RolloutSpec};
 use candle_core::{Device, Tensor};
@@ -161,7 +161,7 @@ impl Learned {
                 enc.iter()
                     .flat_map(|e| e.obs.iter().copied())
                     .collect::<Vec<f32>>(),
-                (d, t, F_OBS),
+                (d, t, cfg.f_obs()),
                 &self.dev,
             )?,
             edges: Tensor::from_vec(
@@ -200,7 +200,8 @@ impl Learned {
             })
             .collect();
         let mut landed: Vec<bool> = (0..rows).map(|r| enc[r / n].p0.z <= 0.0).collect();
-        let mut x = vec![0f32; rows * F_DEC];
+        let fd = cfg.f_dec();
+        let mut x = vec![0f32; rows * fd];
         for k in 1..=k_max {
             // Means and scales (softplus + floor, as in `Net::head`) on the host.
             let raw = self.net.head_raw(&h)?.to_vec2::<f32>()?;
@@ -234,10 +235,10 @@ impl Learned {
                     landed[r] = true;
                 }
                 pts[r].push(q);
-                x[r * F_DEC..(r + 1) * F_DEC].copy_from_slice(&dec_features(&vel, &q));
+                dec_features(&cfg, &vel, &q, &enc[r / n].wind, &mut x[r * fd..(r + 1) * fd]);
             }
             if k < k_max {
-                let xt = Tensor::from_slice(&x, (rows, F_DEC), &self.dev)?;
+                let xt = Tensor::from_slice(&x, (rows, fd), &self.dev)?;
                 let (h2, c2) = self.net.decode_fast(&xt, &h, &c, &prep)?;
                 h = h2;
                 c = c2;
@@ -322,6 +323,7 @@ mod tests {
         FallenInput {
             drone,
             home: Point3::origin(),
+            wind: nalgebra::Vector2::zeros(),
             window,
             neighbours: nb,
         }
@@ -431,6 +433,7 @@ mod tests {
         let e = FallenInput {
             drone: 7,
             home: Point3::origin(),
+            wind: nalgebra::Vector2::zeros(),
             window: vec![],
             neighbours: vec![],
         };

@@ -41,7 +41,7 @@ pub mod stage;
 pub mod train;
 pub mod weights;
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Point3, Vector2, Vector3};
 
 /// One reported pose of a window.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -62,6 +62,8 @@ pub struct FallenInput {
     /// Its launch point in the show (where a return-to-launch flies). The shipped
     /// network does not read it yet (see `procs/predictor/model/README.md`).
     pub home: Point3<f64>,
+    /// The mean wind (east, north) the base station reads, m/s.
+    pub wind: Vector2<f64>,
     /// Its reported poses, oldest first.
     pub window: Vec<WindowPose>,
     /// Its neighbours' windows (same steps), for models that use them.
@@ -253,6 +255,7 @@ mod tests {
         FallenInput {
             drone,
             home: Point3::origin(),
+            wind: nalgebra::Vector2::zeros(),
             window,
             neighbours: vec![],
         }
@@ -309,6 +312,7 @@ mod tests {
         let input = FallenInput {
             drone: 9,
             home: Point3::origin(),
+            wind: nalgebra::Vector2::zeros(),
             window: vec![],
             neighbours: vec![],
         };

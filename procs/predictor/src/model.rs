@@ -45,10 +45,14 @@ pub const POS_SCALE: f64 = 100.0;
 pub const REL_SCALE: f64 = 10.0;
 
 /// Encoder features per step: reported velocity (3), finite-difference velocity (3),
-/// altitude, x, y.
+/// altitude, x, y; then the wind reading (2) when the model reads it
+/// ([`ModelConfig::wind`], [`ModelConfig::f_obs`]).
 pub const F_OBS: usize = 9;
-/// Decoder features per step: stride velocity (3), altitude, x, y.
+/// Decoder features per step: stride velocity (3), altitude, x, y; then the wind reading
+/// (2) when the model reads it ([`ModelConfig::f_dec`]).
 pub const F_DEC: usize = 6;
+/// Features of the wind reading (east, north).
+pub const F_WIND: usize = 2;
 /// Spatial-edge features per step: relative position (3), relative velocity (3).
 pub const F_EDGE: usize = 6;
 
@@ -73,6 +77,12 @@ pub struct ModelConfig {
     pub max_neighbours: usize,
     /// Floor of the Gaussian scale, normalised units.
     pub sigma_floor: f64,
+    /// Whether the encoder and decoder read the base station's wind reading
+    /// (`FallenInput::wind`; a falling or GPS-less drone drifts with the wind). New
+    /// trainings do; a manifest without the key is a model of an earlier build that does
+    /// not.
+    #[serde(default)]
+    pub wind: bool,
 }
 
 impl Default for ModelConfig {
@@ -86,18 +96,29 @@ impl Default for ModelConfig {
             edge_hidden: 16,
             max_neighbours: 8,
             sigma_floor: 0.01,
+            wind: true,
         }
     }
 }
 
 impl ModelConfig {
+    /// Encoder features per step.
+    pub fn f_obs(&self) -> usize {
+        F_OBS + if self.wind { F_WIND } else { 0 }
+    }
+
+    /// Decoder features per step.
+    pub fn f_dec(&self) -> usize {
+        F_DEC + if self.wind { F_WIND } else { 0 }
+    }
+
     /// Every parameter tensor: name and shape, sorted by name.
     pub fn param_shapes(&self) -> Vec<(String, Vec<usize>)> {
         let (e, h, a) = (self.embed, self.hidden, self.edge_hidden);
         let mut v: Vec<(String, Vec<usize>)> = [
-            ("obs_embed.w", vec![F_OBS, e]),
+            ("obs_embed.w", vec![self.f_obs(), e]),
             ("obs_embed.b", vec![e]),
-            ("dec_embed.w", vec![F_DEC, e]),
+            ("dec_embed.w", vec![self.f_dec(), e]),
             ("dec_embed.b", vec![e]),
             ("edge_embed.w", vec![F_EDGE, a]),
             ("edge_embed.b", vec![a]),
@@ -213,7 +234,7 @@ pub struct Net {
 /// One batch of encoder inputs.
 #[derive(Debug, Clone)]
 pub struct EncoderBatch {
-    /// `(B, obs_steps, F_OBS)`.
+    /// `(B, obs_steps, f_obs)` ([`ModelConfig::f_obs`]).
     pub obs: Tensor,
     /// `(B, obs_steps, M, F_EDGE)`.
     pub edges: Tensor,
@@ -389,7 +410,7 @@ impl Net {
         Ok((mu, sigma))
     }
 
-    /// One decoder step: feeds `x` `(B·N, F_DEC)` to rows `h`, `c` `(B·N, H)` whose edges
+    /// One decoder step: feeds `x` `(B·N, f_dec)` to rows `h`, `c` `(B·N, H)` whose edges
     /// are `state`'s (`B` drones).
     pub fn decode_step(
         &self,
@@ -466,7 +487,7 @@ impl Net {
         linear(&z, &self.head_w2, &self.head_b2)
     }
 
-    /// Teacher-forced pass: `dec_in` `(B, K−1, F_DEC)` are the true strides fed back;
+    /// Teacher-forced pass: `dec_in` `(B, K−1, f_dec)` are the true strides fed back;
     /// returns means and scales `(B, K, 3)` of the `K` strides.
     pub fn forward_train(
         &self,
@@ -540,11 +561,11 @@ mod tests {
         let b = 3;
         let m = cfg.max_neighbours;
         let batch = EncoderBatch {
-            obs: Tensor::ones((b, 4, F_OBS), DType::F32, &dev).unwrap(),
+            obs: Tensor::ones((b, 4, cfg.f_obs()), DType::F32, &dev).unwrap(),
             edges: Tensor::ones((b, 4, m, F_EDGE), DType::F32, &dev).unwrap(),
             mask_bias: Tensor::zeros((b, m), DType::F32, &dev).unwrap(),
         };
-        let dec = Tensor::ones((b, 5, F_DEC), DType::F32, &dev).unwrap();
+        let dec = Tensor::ones((b, 5, cfg.f_dec()), DType::F32, &dev).unwrap();
         let (mu, sigma) = net.forward_train(&batch, &dec).unwrap();
         assert_eq!(mu.dims(), &[b, 6, 3]);
         assert_eq!(sigma.dims(), &[b, 6, 3]);
@@ -561,7 +582,7 @@ mod tests {
         assert_eq!(state.keys.dims(), &[b, m, cfg.edge_hidden]);
         // Four rollouts per drone share the drone's edges.
         let h = state.h.repeat((4, 1)).unwrap();
-        let x = Tensor::zeros((b * 4, F_DEC), DType::F32, &dev).unwrap();
+        let x = Tensor::zeros((b * 4, cfg.f_dec()), DType::F32, &dev).unwrap();
         let (h2, c2) = net.decode_step(&x, &h, &h, &state, false).unwrap();
         assert_eq!(h2.dims(), &[b * 4, cfg.hidden]);
         assert_eq!(c2.dims(), &[b * 4, cfg.hidden]);
@@ -580,7 +601,7 @@ mod tests {
             .map(|i| if i % 3 == 0 { 0.0 } else { -1.0e4 })
             .collect();
         let batch = EncoderBatch {
-            obs: Tensor::randn(0f32, 1.0, (b, 3, F_OBS), &dev).unwrap(),
+            obs: Tensor::randn(0f32, 1.0, (b, 3, cfg.f_obs()), &dev).unwrap(),
             edges: Tensor::randn(0f32, 1.0, (b, 3, m, F_EDGE), &dev).unwrap(),
             mask_bias: Tensor::from_vec(mask, (b, m), &dev).unwrap(),
         };
@@ -592,7 +613,7 @@ mod tests {
                 .unwrap()
                 .reshape((b * 3, cfg.hidden))
                 .unwrap();
-        let x = Tensor::randn(0f32, 1.0, (b * 3, F_DEC), &dev).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (b * 3, cfg.f_dec()), &dev).unwrap();
         let (h1, c1) = net.decode_step(&x, &h, &h, &st, true).unwrap();
         let (h2, c2) = net.decode_fast(&x, &h, &h, &net.prepare(&st).unwrap()).unwrap();
         let d = |a: &Tensor, b: &Tensor| {

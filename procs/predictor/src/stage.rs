@@ -11,7 +11,7 @@ use crate::baseline::{Ballistic, ConstantVelocity};
 use crate::learned::Learned;
 use crate::weights::ModelError;
 use crate::{FallenInput, Predictor, RolloutSet, RolloutSpec, Staleness, WindowPose};
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Point3, Vector2, Vector3};
 use showguard_shared::config::{Config, PipelineConfig};
 use showguard_shared::ipc::{
     IncidentHeader, MAX_FALLEN, RolloutHeader, RolloutPoint, WindowSample, monotonic_ns, topic,
@@ -52,6 +52,7 @@ pub fn inputs_of(header: &IncidentHeader, items: &[WindowSample]) -> Vec<FallenI
             FallenInput {
                 drone,
                 home: Point3::from(home.map(f64::from)),
+                wind: Vector2::new(f64::from(header.wind[0]), f64::from(header.wind[1])),
                 window,
                 neighbours,
             }

@@ -14,7 +14,7 @@
 //! deterministic on one machine.
 
 use crate::features::{encode_input, episode_input, episode_targets};
-use crate::model::{EncoderBatch, F_DEC, F_EDGE, F_OBS, ModelConfig, Net, masked_nll};
+use crate::model::{EncoderBatch, F_EDGE, ModelConfig, Net, masked_nll};
 use crate::weights::{Manifest, ModelError, ModelFiles, TrainingInfo, encode_weights};
 use candle_core::{Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
@@ -203,11 +203,15 @@ fn batch(s: &Samples, cfg: &ModelConfig, idx: &[usize], dev: &Device) -> candle_
     let (b, t, m, k) = (idx.len(), cfg.obs_steps, cfg.max_neighbours, cfg.horizon_strides);
     Ok(Batch {
         enc: EncoderBatch {
-            obs: Tensor::from_vec(gather(&s.obs, t * F_OBS, idx), (b, t, F_OBS), dev)?,
+            obs: Tensor::from_vec(gather(&s.obs, t * cfg.f_obs(), idx), (b, t, cfg.f_obs()), dev)?,
             edges: Tensor::from_vec(gather(&s.edges, t * m * F_EDGE, idx), (b, t, m, F_EDGE), dev)?,
             mask_bias: Tensor::from_vec(gather(&s.mask, m, idx), (b, m), dev)?,
         },
-        dec: Tensor::from_vec(gather(&s.dec, (k - 1) * F_DEC, idx), (b, k - 1, F_DEC), dev)?,
+        dec: Tensor::from_vec(
+            gather(&s.dec, (k - 1) * cfg.f_dec(), idx),
+            (b, k - 1, cfg.f_dec()),
+            dev,
+        )?,
         target: Tensor::from_vec(gather(&s.target, 3 * k, idx), (b, k, 3), dev)?,
         valid: Tensor::from_vec(gather(&s.valid, k, idx), (b, k), dev)?,
     })

@@ -13,7 +13,7 @@
 //! A drone is detected once; the first detector that fires gives its reason. Within one
 //! HEARTBEAT the order is disarm, mode, status.
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Point3, Vector2, Vector3};
 use showguard_shared::config::DetectConfig;
 use showguard_shared::ipc::reason;
 
@@ -48,6 +48,9 @@ pub struct Track {
     pub planned: bool,
     /// The detection, once failed: reason and monotonic time, ns.
     pub failed: Option<(u8, u64)>,
+    /// The last WIND report: the wind it estimates (east, north), m/s, and its monotonic
+    /// arrival time, ns.
+    pub wind: Option<(Vector2<f64>, u64)>,
     accel_ref: Option<(u32, f64)>,
     freefall_run: u32,
     deviation_ms: Option<u32>,

@@ -20,7 +20,7 @@ use crate::mapping::Mapping;
 use crate::wire::{Signer, encode};
 use mavlink::dialects::ardupilotmega::{
     GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MavAutopilot, MavMessage, MavModeFlag,
-    MavSeverity, MavState, MavType, STATUSTEXT_DATA, SYS_STATUS_DATA,
+    MavSeverity, MavState, MavType, STATUSTEXT_DATA, SYS_STATUS_DATA, WIND_DATA,
 };
 use showguard_shared::config::Config;
 use showguard_shared::ipc::monotonic_ns;
@@ -119,8 +119,8 @@ pub struct EmulatorReport {
     pub drones: usize,
     /// Datagrams sent.
     pub sent: u64,
-    /// Datagrams per message kind: heartbeat, global, local, sys_status, statustext.
-    pub sent_by_kind: [u64; 5],
+    /// Datagrams per message kind: heartbeat, global, local, sys_status, statustext, wind.
+    pub sent_by_kind: [u64; 6],
     /// Failed sends (e.g. ECONNREFUSED with nobody listening).
     pub send_errors: u64,
     /// Steps flown.
@@ -165,6 +165,8 @@ struct Emitted {
     signer: Option<Signer>,
     failure: Option<FailureMode>,
     told: bool,
+    /// The error of this drone's wind estimate, m/s.
+    wind_error: nalgebra::Vector3<f64>,
 }
 
 /// What the caller of [`run`] sees of the emulated fleet. A closure `FnMut(&Onset)` is
@@ -241,12 +243,17 @@ pub fn run(
         let s = UdpSocket::bind(bind).map_err(|source| EmulatorError::Socket { target, source })?;
         socks.push(s);
     }
+    let wind_sigma = SimParams::default().telemetry.wind_sigma;
     let mut em: Vec<Emitted> = (0..n)
-        .map(|_| Emitted {
-            seq: 0,
-            signer: key.map(|k| Signer::new(k, 0)),
-            failure: None,
-            told: false,
+        .map(|i| {
+            let e = showguard_sim::telemetry::wind_error(scenario.seed ^ i as u64, wind_sigma);
+            Emitted {
+                seq: 0,
+                signer: key.map(|k| Signer::new(k, 0)),
+                failure: None,
+                told: false,
+                wind_error: nalgebra::Vector3::new(e[0], e[1], 0.0),
+            }
         })
         .collect();
     let mut report = EmulatorReport {
@@ -396,6 +403,21 @@ pub fn run(
                         voltage_battery: 15_800,
                         battery_remaining: 70,
                         ..SYS_STATUS_DATA::default()
+                    }),
+                ));
+            }
+            if (k as usize + i).is_multiple_of(10) {
+                // ArduPilot's WIND: its EKF's estimate (the wind here, plus this drone's
+                // own estimation error), as the direction it comes from and its speed.
+                let w = fleet.wind() + em[i].wind_error;
+                let speed = w.xy().norm();
+                let from = (-w.x).atan2(-w.y).to_degrees().rem_euclid(360.0);
+                msgs.push((
+                    5,
+                    MavMessage::WIND(WIND_DATA {
+                        direction: from as f32,
+                        speed: speed as f32,
+                        speed_z: w.z as f32,
                     }),
                 ));
             }

@@ -20,8 +20,8 @@ use crate::wire::{self, FrameError};
 use mavlink::MavlinkVersion;
 use mavlink::Message;
 use mavlink::dialects::ardupilotmega::MavMessage;
-use nalgebra::{Point3, Vector3};
-use showguard_shared::config::{DetectConfig, TelemetryConfig};
+use nalgebra::{Point3, Vector2, Vector3};
+use showguard_shared::config::{DetectConfig, MAX_WIND_SPEED, TelemetryConfig};
 use showguard_shared::show::Show;
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -225,6 +225,26 @@ impl Intake {
         &self.mapping
     }
 
+    /// The wind the fleet reports (WIND messages): the mean of the estimates of the drones
+    /// not failed that reported within `max_age_ns` of `now_ns`, with their number; `None`
+    /// when none did.
+    pub fn wind(&self, now_ns: u64, max_age_ns: u64) -> Option<(Vector2<f64>, usize)> {
+        let fresh: Vec<Vector2<f64>> = self
+            .tracks
+            .iter()
+            .filter(|t| t.failed.is_none())
+            .filter_map(|t| t.wind)
+            .filter(|(_, at)| now_ns.saturating_sub(*at) <= max_age_ns)
+            .map(|(w, _)| w)
+            .collect();
+        (!fresh.is_empty()).then(|| {
+            (
+                fresh.iter().sum::<Vector2<f64>>() / fresh.len() as f64,
+                fresh.len(),
+            )
+        })
+    }
+
     /// Drones detected as failed since the last call, in detection order.
     pub fn take_newly(&mut self) -> Vec<u32> {
         std::mem::take(&mut self.newly)
@@ -388,6 +408,17 @@ impl Intake {
                 if !self.fix(drone, 1, l.time_boot_ms, p, v, now_ns) {
                     return;
                 }
+            }
+            MavMessage::WIND(w) => {
+                // ArduPilot's estimate: the direction the wind comes from (degrees from
+                // north, clockwise) and its horizontal speed; faster than any configurable
+                // wind is absurd.
+                let (dir, speed) = (f64::from(w.direction), f64::from(w.speed));
+                if !(dir.is_finite() && speed.is_finite() && (0.0..=MAX_WIND_SPEED).contains(&speed)) {
+                    return self.count(Kind::BadPayload, now_ns);
+                }
+                let (s, c) = dir.to_radians().sin_cos();
+                self.tracks[d].wind = Some((Vector2::new(-speed * s, -speed * c), now_ns));
             }
             MavMessage::SYS_STATUS(s) => {
                 self.tracks[d].battery = (s.battery_remaining >= 0).then_some(s.battery_remaining);

@@ -54,8 +54,19 @@ pub fn resolve_origin(cfg: &Config, show: &Show) -> Origin {
     Origin::new(geo)
 }
 
+/// WIND reports older than this are not used, ns.
+const WIND_MAX_AGE_NS: u64 = 10_000_000_000;
+
+/// The wind handed to the predictor at `now_ns`: the mean of the fleet's fresh WIND
+/// reports, else the configured `telemetry.wind` (east, north), m/s.
+fn wind_reading(intake: &Intake, cfg: &Config, now_ns: u64) -> [f64; 2] {
+    intake
+        .wind(now_ns, WIND_MAX_AGE_NS)
+        .map_or(cfg.telemetry.wind, |(w, _)| [w.x, w.y])
+}
+
 /// The frame of every drone's current pose at show step `step`.
-fn frame(intake: &Intake, show: &Show, t: f64, step: u32) -> TelemetryFrame {
+fn frame(intake: &Intake, show: &Show, t: f64, step: u32, wind: [f64; 2]) -> TelemetryFrame {
     let poses = intake
         .tracks()
         .iter()
@@ -76,6 +87,7 @@ fn frame(intake: &Intake, show: &Show, t: f64, step: u32) -> TelemetryFrame {
         measured_t: t,
         poses,
         failed,
+        wind,
     }
 }
 
@@ -175,7 +187,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
         }
         let now = monotonic_ns();
         let (t, step) = clock(intake, now);
-        let f = frame(intake, &show, t, step);
+        let wind = wind_reading(intake, cfg, now);
+        let f = frame(intake, &show, t, step, wind);
         if frames.back().is_some_and(|b| b.step == step) {
             frames.pop_back();
         }
@@ -211,6 +224,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
             n_fallen: fallen.len() as u32,
             window: p.window_steps as u32,
             detected_ns,
+            wind: wind.map(|w| w as f32),
             ..IncidentHeader::default()
         };
         for (i, f) in fallen.iter().enumerate() {
@@ -259,7 +273,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     intake.tick(now);
                     publish_incident(rt, &mut intake, &mut frames, fleet_seq)?;
                     let (t, step) = clock(&intake, now);
-                    let f = frame(&intake, &show, t, step);
+                    let f = frame(&intake, &show, t, step, wind_reading(&intake, cfg, now));
                     let dcfg = &cfg.telemetry.detect;
                     let items: Vec<DroneSample> = intake
                         .tracks()

@@ -228,6 +228,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                             window: p.window_steps as u32,
                             episode: seed as u32,
                             detected_ns,
+                            wind: last.wind.map(|w| w as f32),
                             ..IncidentHeader::default()
                         };
                         for (i, &f) in fallen.iter().enumerate() {

@@ -6,7 +6,7 @@
 
 use mavlink::dialects::ardupilotmega::{
     GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MavMessage, MavModeFlag, MavState,
-    STATUSTEXT_DATA, SYS_STATUS_DATA,
+    STATUSTEXT_DATA, SYS_STATUS_DATA, WIND_DATA,
 };
 use showguard_telemetry::fuzzing::{self, KEY};
 use showguard_telemetry::geo::{DEFAULT_ORIGIN, Origin};
@@ -192,6 +192,33 @@ fn every_hostile_kind_is_counted_and_good_packets_pass() {
             }
         }
     }
+}
+
+fn wind(from_deg: f32, speed: f32) -> MavMessage {
+    MavMessage::WIND(WIND_DATA {
+        direction: from_deg,
+        speed,
+        speed_z: 0.0,
+    })
+}
+
+#[test]
+fn wind_reports_are_averaged_and_absurd_ones_dropped() {
+    let mut it = intakes()[0].clone();
+    let t0 = 1_000_000_000;
+    assert_eq!(it.wind(t0, 10_000_000_000), None);
+    // From the west at 3 m/s blows east; from the south at 2 m/s blows north.
+    it.datagram(0, &frame(&wind(270.0, 3.0), 1, 0, None), t0);
+    it.datagram(0, &frame(&wind(180.0, 2.0), 2, 0, None), t0);
+    let bad = it.counters().get(Kind::BadPayload);
+    it.datagram(0, &frame(&wind(90.0, 1.0e9), 3, 0, None), t0);
+    it.datagram(0, &frame(&wind(f32::NAN, 2.0), 4, 0, None), t0);
+    assert_eq!(it.counters().get(Kind::BadPayload), bad + 2);
+    let (w, n) = it.wind(t0 + 1, 10_000_000_000).unwrap();
+    assert_eq!(n, 2);
+    assert!((w.x - 1.5).abs() < 1e-5 && (w.y - 1.0).abs() < 1e-5, "{w}");
+    // Reports older than the age limit are not used.
+    assert_eq!(it.wind(t0 + 20_000_000_000, 10_000_000_000), None);
 }
 
 #[test]
