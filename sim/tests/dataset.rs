@@ -114,12 +114,13 @@ fn round_trip_and_corrupt_files() {
     }
 
     // Another format version.
+    let other = FORMAT_VERSION + 1;
     let mut v = bytes.clone();
-    v[8..12].copy_from_slice(&3u32.to_le_bytes());
+    v[8..12].copy_from_slice(&other.to_le_bytes());
     let e = decode_dataset(&v, Path::new("x.sgds")).unwrap_err();
     assert_eq!(
         e.to_string(),
-        format!("x.sgds: format version 3, this build reads version {FORMAT_VERSION}")
+        format!("x.sgds: format version {other}, this build reads version {FORMAT_VERSION}")
     );
 
     // Bad magic.

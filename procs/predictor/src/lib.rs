@@ -11,7 +11,8 @@
 //!   drones: per fallen drone a temporal-edge (node) LSTM over its motion, spatial-edge
 //!   LSTMs over the relative position and velocity of up to 8 neighbours, scaled
 //!   dot-product attention of the node state over the edge states, and a diagonal 3-D
-//!   Gaussian of the next displacement. Defaults ([`model::ModelConfig`]): motion embedding
+//!   Gaussian of the next displacement; every step also reads the base station's wind
+//!   reading ([`FallenInput::wind`], `ModelConfig::wind`). Defaults ([`model::ModelConfig`]): motion embedding
 //!   32 (the paper uses 64; 64/64/32 was trained too and is no better on coverage, see
 //!   `procs/predictor/model/README.md`, while it costs twice the decoder arithmetic), node
 //!   LSTM 48, edge LSTM / attention 16, 10 observed poses, a decoder step of 5 telemetry
