@@ -156,8 +156,9 @@ pub struct IncidentHeader {
     /// return-to-launch flies, from the show. The predictor stage passes it on as
     /// `FallenInput::home`.
     pub homes: [[f32; 3]; MAX_FALLEN],
-    /// The mean wind at the show (east, north), m/s, as the base station reads it
-    /// (`[site] wind`): the predictor stage passes it on as `FallenInput::wind`.
+    /// The mean wind at the show (east, north), m/s, as the base station reads it (the
+    /// fleet's fresh WIND reports, else `telemetry.wind`; the simulator's reading with
+    /// `pipeline.source = "sim"`): the predictor stage passes it on as `FallenInput::wind`.
     pub wind: [f32; 2],
 }
 
