@@ -229,20 +229,14 @@ impl Intake {
     /// not failed that reported within `max_age_ns` of `now_ns`, with their number; `None`
     /// when none did.
     pub fn wind(&self, now_ns: u64, max_age_ns: u64) -> Option<(Vector2<f64>, usize)> {
-        let fresh: Vec<Vector2<f64>> = self
+        let (sum, n) = self
             .tracks
             .iter()
             .filter(|t| t.failed.is_none())
             .filter_map(|t| t.wind)
             .filter(|(_, at)| now_ns.saturating_sub(*at) <= max_age_ns)
-            .map(|(w, _)| w)
-            .collect();
-        (!fresh.is_empty()).then(|| {
-            (
-                fresh.iter().sum::<Vector2<f64>>() / fresh.len() as f64,
-                fresh.len(),
-            )
-        })
+            .fold((Vector2::zeros(), 0usize), |(s, n), (w, _)| (s + w, n + 1));
+        (n > 0).then(|| (sum / n as f64, n))
     }
 
     /// Drones detected as failed since the last call, in detection order.
