@@ -142,6 +142,11 @@ fn pose(s: &PoseSample, step: u32) -> WindowPose {
     }
 }
 
+/// An episode's wind reading.
+fn episode_wind(ep: &Episode) -> Vector2<f64> {
+    Vector2::from(ep.wind.map(f64::from))
+}
+
 /// The predictor's view of an episode: its window and neighbours at their true steps (the
 /// window ends at the detection step). The label is not used.
 pub fn episode_input(ep: &Episode) -> FallenInput {
@@ -157,7 +162,7 @@ pub fn episode_input(ep: &Episode) -> FallenInput {
     FallenInput {
         drone: ep.drone,
         home: Point3::from(ep.home.map(f64::from)),
-        wind: Vector2::new(f64::from(ep.wind[0]), f64::from(ep.wind[1])),
+        wind: episode_wind(ep),
         window: steps(&ep.window),
         neighbours: ep.neighbours.iter().map(|nw| steps(&nw.poses)).collect(),
     }
@@ -189,7 +194,7 @@ pub fn episode_targets(
     let fd = cfg.f_dec();
     let mut dec = vec![0f32; (k_max - 1) * fd];
     let mut prev = *p0;
-    let wind = Vector2::new(f64::from(ep.wind[0]), f64::from(ep.wind[1]));
+    let wind = episode_wind(ep);
     for k in 1..=k_max {
         let q = at(k * s - 1);
         let vel = (q - prev) / (s as f64 * dt);
