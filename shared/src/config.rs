@@ -174,6 +174,55 @@ pub struct Config {
     pub planner: PlannerConfig,
     /// The recovery stage's assignment and transits.
     pub recovery: RecoveryConfig,
+    /// How the drones keep up with their show in the wind (the lag transits keep clear of).
+    pub tracking: TrackingConfig,
+}
+
+/// The airframe numbers of the tracking model ([`crate::tracking`]): where the show asks
+/// for more than the drones' tilt gives against drag and wind, they fall behind it, and
+/// the recovery transits keep clear of where they may be. The defaults are the simulated
+/// airframe's (`sim/CALIBRATION.md`); set those of your drones (ArduPilot `ANGLE_MAX`, the
+/// top level speed in still air).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackingConfig {
+    /// Whether transits keep clear of the modelled lag (off: of the show's nominal
+    /// positions only).
+    pub enabled: bool,
+    /// Largest tilt, degrees (ArduPilot `ANGLE_MAX` / 100).
+    pub max_tilt_deg: f64,
+    /// Top level-flight airspeed, m/s.
+    pub max_airspeed: f64,
+    /// Natural frequency of the position loop, rad/s.
+    pub bandwidth: f64,
+    /// Headwind gust assumed on top of the wind reading, m/s.
+    pub gust: f64,
+}
+
+impl Default for TrackingConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            max_tilt_deg: 35.0,
+            max_airspeed: 10.0,
+            bandwidth: 2.0,
+            gust: 2.0,
+        }
+    }
+}
+
+impl TrackingConfig {
+    /// The model in the mean wind `wind` (east, north), m/s; `None` when switched off.
+    pub fn model(&self, wind: [f64; 2]) -> Option<crate::tracking::TrackingModel> {
+        self.enabled.then(|| crate::tracking::TrackingModel {
+            wind: nalgebra::Vector2::new(wind[0], wind[1]),
+            max_tilt: self.max_tilt_deg.to_radians(),
+            max_airspeed: self.max_airspeed,
+            bandwidth: self.bandwidth,
+            thrust_to_weight: 2.0,
+            gust: self.gust,
+        })
+    }
 }
 
 /// The fusion stage: which tiles make the hit zone (and so who moves).
@@ -520,7 +569,9 @@ impl Config {
             value,
             reason,
         };
-        let positive: [(&'static str, f64); 9] = [
+        let positive: [(&'static str, f64); 11] = [
+            ("tracking.max_airspeed", self.tracking.max_airspeed),
+            ("tracking.bandwidth", self.tracking.bandwidth),
             ("grid.cell", self.grid.cell),
             ("grid.dt", self.grid.dt),
             ("drone.radius", self.drone.radius),
@@ -535,6 +586,21 @@ impl Config {
             if !(v.is_finite() && v > 0.0) {
                 return Err(bad(key, v.to_string(), "must be a positive finite number"));
             }
+        }
+        let tr = &self.tracking;
+        if !(tr.max_tilt_deg > 0.0 && tr.max_tilt_deg < 90.0) {
+            return Err(bad(
+                "tracking.max_tilt_deg",
+                tr.max_tilt_deg.to_string(),
+                "must be between 0 and 90 degrees",
+            ));
+        }
+        if !(tr.gust.is_finite() && (0.0..=MAX_WIND_SPEED).contains(&tr.gust)) {
+            return Err(bad(
+                "tracking.gust",
+                tr.gust.to_string(),
+                "must be between 0 and 60 m/s",
+            ));
         }
         if !(self.limits.min_altitude >= 0.0 && self.limits.min_altitude < self.limits.max_altitude) {
             return Err(bad(
@@ -849,6 +915,9 @@ mod tests {
             ("[telemetry.detect]\nfreefal = 1.0\n", "freefal"),
             ("[telemetry]\nwind = [100.0, 0.0]\n", "telemetry.wind"),
             ("[telemetry]\nwind = [3.0]\n", "wind"),
+            ("[tracking]\nmax_tilt_deg = 90.0\n", "tracking.max_tilt_deg"),
+            ("[tracking]\nmax_airspeed = 0.0\n", "tracking.max_airspeed"),
+            ("[tracking]\ngust = -1.0\n", "tracking.gust"),
         ] {
             let e = Config::from_toml(text, "t.toml").unwrap_err().to_string();
             assert!(e.contains(key), "{text}: {e}");

@@ -105,6 +105,8 @@ pub struct FleetHeader {
     pub drones: u32,
     /// Monotonic publication time, ns (CLOCK_MONOTONIC).
     pub stamp_ns: u64,
+    /// The wind reading (east, north), m/s: as in [`IncidentHeader::wind`].
+    pub wind: [f32; 2],
 }
 
 /// One drone in a fleet snapshot (as reported: noisy, delayed).

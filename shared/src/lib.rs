@@ -9,6 +9,7 @@
 //! * [`grid`]: stage, grid spec, cells, tiles and their dense keys.
 //! * [`runtime`]: the runtime every pipeline process shares (event loop, heartbeats).
 //! * [`trajectory`]: positions sampled at the grid's time step.
+//! * [`tracking`]: where a drone flying a trajectory really is (behind it in a headwind).
 //! * [`footprint`]: the cells and tiles a body covers, swept segments included.
 //! * [`ipc`]: the `#[repr(C)]` messages the stage processes exchange over iceoryx2.
 //! * [`notify`]: readiness and heartbeat messages from a stage to its supervisor.
@@ -33,6 +34,7 @@ pub mod showfile;
 pub mod showgen;
 pub mod skyc;
 
+pub mod tracking;
 pub mod trajectory;
 
 pub use config::{Config, ShowLimits};

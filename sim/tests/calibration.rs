@@ -202,3 +202,127 @@ fn acceleration_to_cruise_follows_wpnav_accel() {
     );
     assert!(t5 > 1.0);
 }
+
+/// Seven drones 3 m apart at 40 m: hover 2 s, fly west at 6 m/s (4 m/s² up and down) for
+/// 8 s, hover 2 s, fly back east the same way, hover 4 s.
+fn dash_show() -> Arc<Show> {
+    let mut speeds = vec![0.0; 20];
+    for dir in [-1.0, 1.0] {
+        let mut v = 0.0f64;
+        while v < 6.0 {
+            v = (v + 0.4).min(6.0);
+            speeds.push(dir * v);
+        }
+        speeds.extend(std::iter::repeat_n(dir * 6.0, 80));
+        while v > 0.0 {
+            v = (v - 0.4).max(0.0);
+            speeds.push(dir * v);
+        }
+        speeds.extend(std::iter::repeat_n(0.0, 20));
+    }
+    speeds.extend(std::iter::repeat_n(0.0, 20));
+    let drones = (0..7u32)
+        .map(|i| {
+            let mut x = 60.0;
+            let pts = speeds
+                .iter()
+                .map(|v| {
+                    x += v * DT;
+                    Point3::new(x, 3.0 * f64::from(i), 40.0)
+                })
+                .collect();
+            Drone {
+                id: DroneId(i),
+                name: format!("d{i}"),
+                hidden: false,
+                trajectory: Trajectory::new(0, pts).unwrap(),
+                leds: vec![],
+            }
+        })
+        .collect();
+    let stage = Stage::new([-300.0, -300.0, 0.0], [300.0, 300.0, 150.0]).unwrap();
+    Arc::new(Show::new("dash", DT, stage, drones).unwrap())
+}
+
+/// Distance from `p` to the segment `a b`.
+fn to_segment(p: &Point3<f64>, a: &Point3<f64>, b: &Point3<f64>) -> f64 {
+    let ab = b - a;
+    let t = if ab.norm_squared() > 0.0 {
+        ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (p - (a + ab * t)).norm()
+}
+
+#[test]
+fn drones_that_fall_behind_the_show_in_a_headwind_stay_near_its_lag_traces() {
+    use showguard_shared::config::TrackingConfig;
+    use showguard_shared::tracking::ShowLag;
+    let show = dash_show();
+    // A 4 m/s wind from the west with 1 m/s gusts: 6 m/s westwards asks for the
+    // airframe's top airspeed (10.6 m/s) and more in a gust.
+    let wind = WindParams {
+        mean: [4.0, 0.0],
+        gust_sigma: 1.0,
+        gust_tau: 5.0,
+    };
+    // The product's defaults, with the wind reading as the base station has it, and the
+    // body radius the stages use as the spacing.
+    let model = TrackingConfig::default().model(wind.mean).unwrap();
+    let lag = ShowLag::new(&show, &model, 0.3, 1);
+    let traces: Vec<Vec<Trajectory>> = show
+        .drones()
+        .iter()
+        .map(|d| {
+            lag.traces(d.id, &d.trajectory, 0, d.trajectory.end_step())
+                .collect()
+        })
+        .collect();
+    let planning_radius = showguard_shared::Body::default().planning_radius();
+    let (mut lagging, mut outside, mut worst_lag, mut worst_off) = (0usize, 0usize, 0.0f64, 0.0f64);
+    for seed in 1..=3 {
+        let params = SimParams {
+            wind,
+            ..SimParams::default()
+        };
+        let mut fleet = Fleet::new(show.clone(), params, 0.3, vec![], 0.0, seed);
+        while fleet.step_index() + 1 < show.n_steps() as u32 {
+            fleet.advance();
+            let s = fleet.step_index();
+            for (i, d) in show.drones().iter().enumerate() {
+                let p = fleet.states()[i].p;
+                let nominal = d.trajectory.at_clamped(s);
+                let lag = (p - nominal).norm();
+                worst_lag = worst_lag.max(lag);
+                if lag <= planning_radius {
+                    continue;
+                }
+                lagging += 1;
+                // How far the drone is from the nearest body the tables hold for it.
+                let off = traces[i]
+                    .iter()
+                    .filter_map(|t| t.at(s))
+                    .map(|q| (q - p).norm())
+                    .fold(lag, f64::min);
+                worst_off = worst_off.max(off);
+                outside += usize::from(off > planning_radius);
+            }
+        }
+    }
+    assert!(
+        worst_lag > 2.0,
+        "the drones do fall behind: at most {worst_lag:.2} m"
+    );
+    assert!(
+        lagging > 100,
+        "{lagging} samples behind by more than a planning radius"
+    );
+    // Within a planning radius of a reserved body, so that a transit kept a planning
+    // radius from it does not touch the drone (contact: two body radii).
+    let contact = 2.0 * showguard_shared::Body::default().radius;
+    assert!(
+        (outside as f64) <= 0.01 * lagging as f64 && worst_off < contact,
+        "{outside} of {lagging} lagging samples more than {planning_radius} m off every lag trace (worst {worst_off:.2} m)"
+    );
+}

@@ -919,6 +919,7 @@ pub fn run_pipeline(
                     step,
                     drones: samples.len() as u32,
                     stamp_ns: stamp,
+                    wind: [0.0; 2],
                 },
                 &samples,
             )?;

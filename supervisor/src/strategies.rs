@@ -41,7 +41,8 @@ use showguard_shared::footprint::Body;
 use showguard_shared::ipc::{IncidentHeader, MAX_FALLEN};
 use showguard_shared::occupancy::Occupancy;
 use showguard_shared::plan::{DronePlan, FormationPlan};
-use showguard_shared::show::DroneId;
+use showguard_shared::show::{DroneId, Show};
+use showguard_shared::tracking::ShowLag;
 use showguard_sim::evaluate::{DoNothing, Incident, Recovery, Response, Strategy, StrategyError};
 use std::collections::BTreeMap;
 
@@ -109,6 +110,8 @@ pub struct StrategyParams {
     pub model: Option<std::path::PathBuf>,
     /// Scale of the learned predictor's sampling noise (`pipeline.sigma_scale`).
     pub sigma_scale: f64,
+    /// The tracking model of the recovery transits (`[tracking]`).
+    pub tracking: showguard_shared::config::TrackingConfig,
 }
 
 impl StrategyParams {
@@ -130,6 +133,7 @@ impl StrategyParams {
             transit_limits: showguard_recovery::stage::transit_limits(cfg),
             model: cfg.pipeline.model_path().map(Into::into),
             sigma_scale: cfg.pipeline.sigma_scale,
+            tracking: cfg.tracking,
         }
     }
 }
@@ -166,6 +170,7 @@ pub fn build(name: &str, params: &StrategyParams) -> Result<Box<dyn Strategy>, S
         commanded: Commanded::new(),
         took_over: BTreeMap::new(),
         last: None,
+        lag: None,
     }))
 }
 
@@ -197,6 +202,9 @@ pub struct PipelineStrategy {
     /// Slots taken over by the recoveries so far: hidden drone → slot.
     took_over: BTreeMap<DroneId, DroneId>,
     last: Option<Decision>,
+    /// The show's lag traces in the newest wind reading (made at the first recovery of a
+    /// flight, again when the reading moves).
+    lag: Option<ShowLag>,
 }
 
 /// FNV-style mix of the scenario seed and the step.
@@ -209,6 +217,20 @@ impl PipelineStrategy {
     /// The newest decision (for reports).
     pub fn last(&self) -> Option<&Decision> {
         self.last.as_ref()
+    }
+
+    /// The show's lag traces in the wind reading `wind` (made again when the reading has
+    /// moved); `None` with `[tracking]` switched off.
+    fn lag_in(&mut self, show: &Show, wind: [f64; 2]) -> Option<&ShowLag> {
+        let p = &self.params;
+        ShowLag::cached(
+            &mut self.lag,
+            show,
+            &p.tracking,
+            wind,
+            p.body.radius,
+            p.rrt.threads,
+        )
     }
 
     /// The fallen drones whose rollouts no longer describe them, judged on the newest
@@ -340,6 +362,7 @@ impl Strategy for PipelineStrategy {
         self.commanded.clear();
         self.took_over.clear();
         self.last = None;
+        self.lag = None;
     }
 
     fn stale(&mut self, incident: &Incident<'_>) -> bool {
@@ -608,7 +631,10 @@ impl Strategy for PipelineStrategy {
         for (d, t) in &on_the_way {
             input = input.with_parked_on_the_way(*d, t);
         }
-        let input = input.with_obstacles(self.airborne_rollouts(incident));
+        let mut input = input.with_obstacles(self.airborne_rollouts(incident));
+        if let Some(lag) = self.lag_in(show, frame.wind) {
+            input = input.with_lag(lag);
+        }
         let plan = showguard_recovery::plan_recovery(&input, &self.params.recovery)?;
         if let Err(c) = &plan.collision {
             tracing::warn!(

@@ -337,6 +337,8 @@ impl RrtDagPlanner {
         // Drones of the show moved because a mover was boxed in by them (`base` passes
         // over their show paths).
         let mut promoted_from_show: Vec<DroneId> = Vec::new();
+        // Drones that braked in place over plans accepted before (those were made again).
+        let mut braked_over: Vec<DroneId> = Vec::new();
         // Time in the parallel DAG rounds, and their number (for the debug log).
         let (mut t_round, mut rounds) = (std::time::Duration::ZERO, 0usize);
         while !pending.is_empty() {
@@ -441,6 +443,49 @@ impl RrtDagPlanner {
                                 )
                             });
                         if let Some(p) = brake {
+                            accept(p, &mut fixed, &mut accepted, fusion.t0, park_by);
+                            continue;
+                        }
+                        // Braking refused only by plans accepted before: it brakes anyway,
+                        // and those plans are made again around it (once per drone, so this
+                        // ends). Movers have the whole stage to go around one drone at rest;
+                        // the drone itself, boxed in, has only its spot.
+                        let forced = (!parked && self.rest_fallback && !braked_over.contains(&id))
+                            .then(|| show.drone(id))
+                            .flatten()
+                            .and_then(|d| {
+                                let tables = [&base, &starts];
+                                let scene = Scene {
+                                    reserved: &tables,
+                                    ..template
+                                };
+                                scene.brake_in_place(
+                                    id,
+                                    d.trajectory.at_clamped(fusion.t0),
+                                    d.trajectory.velocity(fusion.t0, dt),
+                                )
+                            });
+                        if let Some(p) = forced {
+                            braked_over.push(id);
+                            let mut mine = base.empty_like();
+                            mine.reserve(id, &p.trajectory, fusion.t0, hold_until);
+                            mine.park(p.goal);
+                            mine.seal();
+                            let (keep, back): (Vec<DronePath>, Vec<DronePath>) =
+                                accepted.drain(..).partition(|q| {
+                                    mine.trajectory_conflicts(q.drone, &q.trajectory, fusion.t0)
+                                        .is_none()
+                                        && mine.spacing_ok(&q.goal, self.limits.parking_spacing)
+                                });
+                            tracing::debug!(
+                                drone = %id,
+                                taken_back = back.len(),
+                                "boxed in by accepted plans: it brakes in place and they are made again around it"
+                            );
+                            accepted = keep;
+                            again.extend(back.iter().map(|q| (q.drone, 0)));
+                            fixed =
+                                refixed(&base, &accepted, &unplaced, show, fusion.t0, park_by, hold_until);
                             accept(p, &mut fixed, &mut accepted, fusion.t0, park_by);
                             continue;
                         }

@@ -52,6 +52,7 @@ use showguard_shared::footprint::Body;
 use showguard_shared::grid::{Grid, Tile};
 use showguard_shared::plan::{DronePlan, FormationPlan, PlanConflict};
 use showguard_shared::show::{DroneId, Show};
+use showguard_shared::tracking::ShowLag;
 use std::cell::{Cell, RefCell};
 use std::collections::HashSet;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -153,6 +154,11 @@ pub struct RecoveryInput<'a> {
     /// transit and on its slot alike (show trajectories keep apart by construction; these
     /// do not).
     pub commanded_transits: Vec<(DroneId, Trajectory)>,
+    /// Where drones of [`keep_flying`](Self::keep_flying) flying their show may really be
+    /// when they fall behind it ([`showguard_shared::tracking`]), from `start` on: transits
+    /// keep clear of these as of the show itself (a drone on its slot lags as its
+    /// neighbours do, so slots are not asked).
+    pub lag_traces: Vec<(DroneId, Trajectory)>,
 }
 
 impl<'a> RecoveryInput<'a> {
@@ -306,7 +312,32 @@ impl<'a> RecoveryInput<'a> {
             keep_flying,
             obstacles: Vec::new(),
             commanded_transits: Vec::new(),
+            lag_traces: Vec::new(),
         })
+    }
+
+    /// The lag traces of the drones of [`keep_flying`](Self::keep_flying) where they fly
+    /// the show trajectory `lag` was made for, from `start` on.
+    pub fn with_lag(mut self, lag: &ShowLag) -> Self {
+        let start = self.start;
+        self.lag_traces = self
+            .keep_flying
+            .iter()
+            .flat_map(|p| {
+                lag.traces(p.drone, &p.trajectory, start, p.trajectory.end_step())
+                    .map(|t| (p.drone, t))
+            })
+            .collect();
+        self
+    }
+
+    /// What transits keep clear of besides the hazards: the drones that keep flying and
+    /// their lag traces.
+    fn keep_reserved(&self) -> impl Iterator<Item = (DroneId, &Trajectory)> + '_ {
+        self.keep_flying
+            .iter()
+            .map(|p| (p.drone, &p.trajectory))
+            .chain(self.lag_traces.iter().map(|(d, t)| (*d, t)))
     }
 
     /// The fallen drones still in the air, as their predicted paths (see
@@ -669,6 +700,11 @@ impl Inherited {
     }
 }
 
+/// How long after its rendezvous a drone's slot is asked against the drones that keep
+/// flying and their lag traces (see [`RecoveryInput::lag_traces`]), s: about the time a
+/// drone takes to fall behind as far as its neighbours.
+const LAG_SETTLE_S: f64 = 3.0;
+
 /// The merge's tables are `[idle, fixed, obstacles, pending, keep]`; the first three
 /// hold non-show motion (asked along the slot after the rendezvous too).
 const SLOT_TABLES: usize = 3;
@@ -1004,13 +1040,7 @@ fn greedy_first_tables(
         table.seal_on(threads);
         (end, table)
     };
-    let keep = build(
-        input
-            .keep_flying
-            .iter()
-            .map(|p| (p.drone, &p.trajectory))
-            .collect(),
-    );
+    let keep = build(input.keep_reserved().collect());
     let idle = build(
         input
             .hidden
@@ -1109,7 +1139,7 @@ fn merge_with(
         grow(
             &mut keep_table,
             || Reservations::for_plans(input.grid, &input.body),
-            input.keep_flying.iter().map(|p| (p.drone, &p.trajectory)),
+            input.keep_reserved(),
             start,
             window_end,
         );
@@ -1491,13 +1521,22 @@ fn merge_one(
     // Where the last candidate met someone: the next one, flown a step later or through
     // another waypoint, usually meets the same drone there.
     let hint: Cell<Option<u32>> = Cell::new(None);
+    // With lag traces, the slot's first steps are asked against every table too: a drone
+    // that joins its slot on the show's nominal position while its neighbours lag behind
+    // theirs (a fast stretch into the wind) meets them where they really are, until it
+    // lags as they do.
+    let settle = if input.lag_traces.is_empty() {
+        0
+    } else {
+        (LAG_SETTLE_S / dt).round() as u32
+    };
     let conflict = |probe: &PlanProbe<'_>, r: u32| {
         let at = |s: u32| probe.at(s);
         let found = new_conflict(
             tables,
             me,
             &at,
-            (start, r.saturating_sub(1)),
+            (start, (r + settle).min(window_end.max(r)).saturating_sub(1)),
             start,
             hint.get(),
             &default_meets,
@@ -1672,9 +1711,7 @@ fn choose_idles(input: &RecoveryInput<'_>, slots: &[&Trajectory]) -> Result<Idle
         .max()
         .unwrap_or(start);
     let shows = input
-        .keep_flying
-        .iter()
-        .map(|p| (p.drone, &p.trajectory))
+        .keep_reserved()
         .chain(input.hidden.iter().filter(|h| !h.parked).map(|h| (h.id, &h.idle)))
         .chain(
             (0..input.vacancies.len())
@@ -2102,7 +2139,7 @@ fn verify(
         _ => {
             built = filled(
                 Reservations::for_plans(input.grid, &input.body),
-                input.keep_flying.iter().map(|p| (p.drone, &p.trajectory)),
+                input.keep_reserved(),
                 start,
                 window_end,
             );
@@ -2663,6 +2700,44 @@ mod tests {
             "slot 3 joined at {:?} while the earlier transit still flies there",
             slot3_joined(&plan)
         );
+    }
+
+    #[test]
+    fn transits_and_fresh_joins_keep_clear_of_where_lagging_drones_may_be() {
+        let (show, grid) = sixty();
+        let (start, input) = two_fallen(&show, &grid);
+        let free = plan_recovery(&input, &RecoveryParams::default()).unwrap();
+        let joined = slot3_joined(&free).unwrap();
+        let a = free.assignments.iter().find(|a| a.slot == DroneId(3)).unwrap();
+        // A drone that keeps flying may lag to the middle of that transit while it is
+        // flown, and to where slot 3 is just after it is joined.
+        let owner = input
+            .keep_flying
+            .iter()
+            .find(|p| p.drone != a.hidden)
+            .unwrap()
+            .drone;
+        let mid = a.trajectory.at_clamped((start + joined) / 2);
+        let in_transit = Trajectory::hover(start, mid, (joined - start) as usize).unwrap();
+        let slot3 = &show.drone(DroneId(3)).unwrap().trajectory;
+        let after_join = Trajectory::new(
+            joined,
+            (joined..joined + 10).map(|s| slot3.at_clamped(s)).collect(),
+        )
+        .unwrap();
+        let mut lagging = input.clone();
+        lagging.lag_traces = vec![(owner, in_transit.clone()), (owner, after_join.clone())];
+        let plan = plan_recovery(&lagging, &RecoveryParams::default()).unwrap();
+        assert!(plan.collision.is_ok(), "{:?}", plan.collision);
+        assert!(slot3_joined(&plan).is_some(), "slot 3 is still filled");
+        keeps_clear_of(&plan, &in_transit, "a lag trace across the transit");
+        keeps_clear_of(&plan, &after_join, "a lag trace on the slot just after the join");
+        // The lag traces are not plans: the merged formation has one plan per drone.
+        let f = plan.merged_formation(&lagging);
+        let mut ids: Vec<DroneId> = f.plans.iter().map(|p| p.drone).collect();
+        ids.sort();
+        ids.dedup();
+        assert_eq!(ids.len(), f.plans.len(), "a drone twice in the formation");
     }
 
     /// A visible drone of `show` and a point `ok` accepts that its own slot passes `k`

@@ -34,6 +34,7 @@ use showguard_shared::ipc::{
 use showguard_shared::runtime::{Runtime, StageError, Wake};
 use showguard_shared::show::{DroneId, Show};
 use showguard_shared::showfile::pipeline_show;
+use showguard_shared::tracking::ShowLag;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
@@ -66,6 +67,8 @@ struct FleetView {
     step: Option<u32>,
     status: Vec<u8>,
     seen: Option<Instant>,
+    /// The newest wind reading (east, north), m/s.
+    wind: [f64; 2],
 }
 
 /// What the stage has sent drones to fly: parked drones (from the formation plans) and
@@ -176,6 +179,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
     let mut fleet = FleetView::default();
     let mut flying = Flying::default();
     let mut rollouts: BTreeMap<DroneId, Rollouts> = BTreeMap::new();
+    // The show's lag traces in the newest wind reading (see `tracking`).
+    let mut lag: Option<ShowLag> = None;
     let (mut plan_episode, mut rollout_episode): (Option<u32>, Option<u32>) = (None, None);
     rt.run(
         &[plans_in.listener(), fleet_in.listener(), rollouts_in.listener()],
@@ -197,6 +202,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     fleet.status.clear();
                     fleet.status.extend(last.iter().map(|d| d.status));
                     fleet.seen = Some(Instant::now());
+                    fleet.wind = fh.wind.map(f64::from);
                 }
             }
             if matches!(wake, Wake::Input(2) | Wake::Tick) {
@@ -323,9 +329,19 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     crate::rollout_obstacles(&grid, cfg.drone.radius, *d, *first_step, paths, start)
                 })
                 .collect();
-            let input = input_of(&show, &grid, cfg, t_end, start, &fallen, &fleet, &flying)
+            let mut input = input_of(&show, &grid, cfg, t_end, start, &fallen, &fleet, &flying)
                 .map_err(|e| rt.fail(e))?
                 .with_obstacles(obstacles);
+            if let Some(lag) = ShowLag::cached(
+                &mut lag,
+                &show,
+                &cfg.tracking,
+                fleet.wind,
+                cfg.drone.radius,
+                planner.threads,
+            ) {
+                input = input.with_lag(lag);
+            }
             let clock = Instant::now();
             let plan = plan_recovery(&input, &params).map_err(|e| rt.fail(e))?;
             let plan_ms = clock.elapsed().as_secs_f64() * 1e3;

@@ -273,7 +273,8 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                     intake.tick(now);
                     publish_incident(rt, &mut intake, &mut frames, fleet_seq)?;
                     let (t, step) = clock(&intake, now);
-                    let f = frame(&intake, &show, t, step, wind_reading(&intake, cfg, now));
+                    let reading = wind_reading(&intake, cfg, now);
+                    let f = frame(&intake, &show, t, step, reading);
                     let dcfg = &cfg.telemetry.detect;
                     let items: Vec<DroneSample> = intake
                         .tracks()
@@ -313,6 +314,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         step,
                         drones: items.len() as u32,
                         stamp_ns: monotonic_ns(),
+                        wind: reading.map(|w| w as f32),
                     };
                     fleet_out.send(&header, &items)?;
                     let s = &rx.stats;

@@ -197,6 +197,7 @@ pub fn run(cfg: &Config) -> Result<(), StageError> {
                         step: last.step,
                         drones: items.len() as u32,
                         stamp_ns: monotonic_ns(),
+                        wind: last.wind.map(|w| w as f32),
                     };
                     fleet_out.send(&header, &items)?;
                     if !newly.is_empty() {
