@@ -448,13 +448,16 @@ impl RrtDagPlanner {
                         }
                         // Braking refused only by plans accepted before: it brakes anyway,
                         // and those plans are made again around it (once per drone, so this
-                        // ends). Movers have the whole stage to go around one drone at rest;
+                        // ends). The show paths of the drones left unplaced still refuse it. Movers have the whole stage to go around one drone at rest;
                         // the drone itself, boxed in, has only its spot.
                         let forced = (!parked && self.rest_fallback && !braked_over.contains(&id))
                             .then(|| show.drone(id))
                             .flatten()
                             .and_then(|d| {
-                                let tables = [&base, &starts];
+                                // The drones left unplaced fly their show: never over them.
+                                let flying_on =
+                                    refixed(&base, &[], &unplaced, show, fusion.t0, park_by, hold_until);
+                                let tables = [&base, &starts, &flying_on];
                                 let scene = Scene {
                                     reserved: &tables,
                                     ..template

@@ -487,8 +487,9 @@ fn a_parked_drone_that_finds_no_new_plan_stays_parked() {
 fn a_mover_without_a_parking_vertex_rests_outside_the_parking_space_where_that_is_free() {
     // A DAG too small to reach any parking cell: a mover whose rest spot (its start, when
     // at rest, or where it brakes to rest) and the way there are free of everyone and of
-    // certain tiles parks there at that spot's risk; without the fallback the same drone
-    // flies its show, unplaced.
+    // certain tiles parks there at that spot's risk (and brakes over plans accepted before,
+    // made again around it, when only those refuse it); without the fallback the same
+    // drone flies its show, unplaced.
     let mut tiny = planner();
     tiny.dag.vertex_budget = 1;
     tiny.max_attempts = 1;
@@ -509,9 +510,11 @@ fn a_mover_without_a_parking_vertex_rests_outside_the_parking_space_where_that_i
         assert!(out.collision.is_ok(), "{:?}", out.collision);
         let risk = RiskField::new(&inc.grid, &inc.body, &inc.fusion.combined);
         for d in &out.outside_parking {
+            // Placed by the fallback: the DAG could not, or its plan was taken back for a
+            // drone that braked over it and the DAG could not make it again.
             assert!(
-                without.unplaced.contains(d),
-                "seed {seed}: {d} needed no fallback"
+                without.unplaced.contains(d) || without.plan.plans.iter().any(|p| p.drone == *d),
+                "seed {seed}: {d} is no mover"
             );
             assert!(!out.unplaced.contains(d));
             let plan = out
@@ -548,10 +551,11 @@ fn a_mover_without_a_parking_vertex_rests_outside_the_parking_space_where_that_i
                 (-c).exp()
             );
         }
-        assert_eq!(
-            out.unplaced.len() + out.outside_parking.len(),
-            without.unplaced.len() + without.outside_parking.len(),
-            "seed {seed}: the fallback only places drones the DAG could not"
+        assert!(
+            out.unplaced.len() < without.unplaced.len() || without.unplaced.is_empty(),
+            "seed {seed}: the fallback places drones the DAG could not ({} unplaced, {} without it)",
+            out.unplaced.len(),
+            without.unplaced.len()
         );
         braked += out.outside_parking.len();
     }

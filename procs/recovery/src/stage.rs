@@ -432,6 +432,7 @@ mod tests {
             step: Some(start),
             status: vec![status::ACTIVE; show.drones().len()],
             seen: None,
+            wind: [0.0; 2],
         };
         let slot = &show.drone(DroneId(3)).unwrap().trajectory;
         let mut flying = Flying::default();
