@@ -77,7 +77,7 @@ impl TrackingModel {
     pub fn follow(&self, traj: &Trajectory, dt: f64, from: u32, to: u32) -> Vec<Point3<f64>> {
         let from = from.max(traj.start_step());
         let to = to.min(traj.end_step());
-        if from > to || !(dt > 0.0) {
+        if from > to || dt.is_nan() || dt <= 0.0 {
             return Vec::new();
         }
         let k = self.drag_k();

@@ -244,17 +244,6 @@ fn dash_show() -> Arc<Show> {
     Arc::new(Show::new("dash", DT, stage, drones).unwrap())
 }
 
-/// Distance from `p` to the segment `a b`.
-fn to_segment(p: &Point3<f64>, a: &Point3<f64>, b: &Point3<f64>) -> f64 {
-    let ab = b - a;
-    let t = if ab.norm_squared() > 0.0 {
-        ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    (p - (a + ab * t)).norm()
-}
-
 #[test]
 fn drones_that_fall_behind_the_show_in_a_headwind_stay_near_its_lag_traces() {
     use showguard_shared::config::TrackingConfig;
