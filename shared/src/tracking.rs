@@ -431,7 +431,14 @@ mod tests {
         let lag = ShowLag::new(&show, &model(-5.0), 0.5, 2);
         assert!(lag.holds_for(Vector2::new(-5.1, 0.1)) && !lag.holds_for(Vector2::new(-4.0, 0.0)));
         let end = dashing.end_step();
-        assert_eq!(lag.traces(DroneId(0), &dashing, 0, end).count(), MAX_TRACES);
+        let made: usize = model(-5.0)
+            .lag_traces(&dashing, 0.1, 0, end, 0, 0.5)
+            .iter()
+            .map(|r| r.traces.len())
+            .sum();
+        assert!(made > 0);
+        assert_eq!(lag.traces(DroneId(0), &dashing, 0, end).count(), made);
+        assert_eq!(lag.len(), made);
         assert_eq!(
             lag.traces(DroneId(1), &hover, 0, end).count(),
             0,
@@ -457,11 +464,13 @@ mod tests {
         let runs = m.lag_traces(&t, 0.1, 40, t.end_step(), 40, 0.5);
         assert_eq!(runs.len(), 1, "one dash, one run");
         let traces = &runs[0].traces;
-        assert_eq!(
-            traces.len(),
-            MAX_TRACES,
-            "a lag of metres needs every trace of its run"
+        // A lag of metres: a lane of traces on the line and one on either side of it.
+        assert!(
+            traces.len() >= 3 * 8 && traces.len() % 3 == 0,
+            "{} traces",
+            traces.len()
         );
+        let n = traces.len() / 3;
         assert_eq!(
             runs[0].reference,
             t.window(runs[0].reference.start_step(), runs[0].reference.end_step())
@@ -474,16 +483,21 @@ mod tests {
             let gap = (far - nominal).norm();
             for i in 0..=10 {
                 let p = nominal + (far - nominal) * (f64::from(i) / 10.0);
-                let near = traces
+                let near = traces[..n]
                     .iter()
                     .filter_map(|tr| tr.at(s))
                     .chain([nominal])
                     .map(|q| (q - p).norm())
                     .fold(f64::INFINITY, f64::min);
                 assert!(
-                    near <= (gap / MAX_TRACES as f64).max(MIN_LAG * LAG_MARGIN) + 1e-9,
+                    near <= (gap / n as f64).max(MIN_LAG * LAG_MARGIN) + 1e-9,
                     "step {s}: {near} m from a trace"
                 );
+            }
+            // The side lanes: beside the line by up to SIDE_SHARE of the lag.
+            let side = (gap * SIDE_SHARE).min(MAX_SIDE);
+            if let (Some(a), Some(b)) = (traces[2 * n - 1].at(s), traces[3 * n - 1].at(s)) {
+                assert!(((a - b).norm() - 2.0 * side).abs() < 1e-6, "step {s}");
             }
         }
         // Still air at a walking pace: no traces.
