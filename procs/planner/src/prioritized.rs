@@ -426,66 +426,56 @@ impl RrtDagPlanner {
                             .and_then(|d| hovers(&d.trajectory, park_by, hold_until))
                             .is_some_and(|at| grid.stage().contains(&at));
                         let reason = movers.iter().find(|(m, _)| *m == id).map(|(_, r)| *r);
+                        // Where it brakes to rest from where it is, if that is free of
+                        // `tables`.
+                        let brake_against = |tables: &[&Reservations]| {
+                            let d = show.drone(id)?;
+                            Scene {
+                                reserved: tables,
+                                ..template
+                            }
+                            .brake_in_place(
+                                id,
+                                d.trajectory.at_clamped(fusion.t0),
+                                d.trajectory.velocity(fusion.t0, dt),
+                            )
+                        };
                         // Not parked yet: it brakes to rest where it is, if that is free.
                         let brake = (!parked && self.rest_fallback)
-                            .then(|| show.drone(id))
-                            .flatten()
-                            .and_then(|d| {
-                                let tables = [&base, &fixed, &starts];
-                                let scene = Scene {
-                                    reserved: &tables,
-                                    ..template
-                                };
-                                scene.brake_in_place(
-                                    id,
-                                    d.trajectory.at_clamped(fusion.t0),
-                                    d.trajectory.velocity(fusion.t0, dt),
-                                )
-                            });
+                            .then(|| brake_against(&[&base, &fixed, &starts]))
+                            .flatten();
                         if let Some(p) = brake {
                             accept(p, &mut fixed, &mut accepted, fusion.t0, park_by);
                             continue;
                         }
                         // Braking refused only by plans accepted before: it brakes anyway,
                         // and those plans are made again around it (once per drone, so this
-                        // ends). The show paths of the drones left unplaced still refuse it. Movers have the whole stage to go around one drone at rest;
-                        // the drone itself, boxed in, has only its spot.
+                        // ends): movers have the whole stage to go around one drone at
+                        // rest, the drone itself, boxed in, only its spot. The show paths
+                        // of the drones left unplaced still refuse it (they fly them).
                         let forced = (!parked && self.rest_fallback && !braked_over.contains(&id))
-                            .then(|| show.drone(id))
-                            .flatten()
-                            .and_then(|d| {
-                                // The drones left unplaced fly their show: never over them.
+                            .then(|| {
                                 let flying_on =
                                     refixed(&base, &[], &unplaced, show, fusion.t0, park_by, hold_until);
-                                let tables = [&base, &starts, &flying_on];
-                                let scene = Scene {
-                                    reserved: &tables,
-                                    ..template
-                                };
-                                scene.brake_in_place(
-                                    id,
-                                    d.trajectory.at_clamped(fusion.t0),
-                                    d.trajectory.velocity(fusion.t0, dt),
-                                )
-                            });
+                                brake_against(&[&base, &starts, &flying_on])
+                            })
+                            .flatten();
                         if let Some(p) = forced {
                             braked_over.push(id);
                             let mut mine = base.empty_like();
                             mine.reserve(id, &p.trajectory, fusion.t0, hold_until);
                             mine.park(p.goal);
                             mine.seal();
-                            let (keep, back): (Vec<DronePath>, Vec<DronePath>) =
-                                accepted.drain(..).partition(|q| {
-                                    mine.trajectory_conflicts(q.drone, &q.trajectory, fusion.t0)
-                                        .is_none()
-                                        && mine.spacing_ok(&q.goal, self.limits.parking_spacing)
-                                });
+                            let back = take_back(&mut accepted, |q| {
+                                mine.trajectory_conflicts(q.drone, &q.trajectory, fusion.t0)
+                                    .is_some()
+                                    || !mine.spacing_ok(&q.goal, self.limits.parking_spacing)
+                            });
                             tracing::debug!(
                                 drone = %id,
                                 taken_back = back.len(),
                                 "boxed in by accepted plans: it brakes in place and they are made again around it"
                             );
-                            accepted = keep;
                             again.extend(back.iter().map(|q| (q.drone, 0)));
                             fixed =
                                 refixed(&base, &accepted, &unplaced, show, fusion.t0, park_by, hold_until);
@@ -544,13 +534,11 @@ impl RrtDagPlanner {
                             let mut stays = base.empty_like();
                             stays.reserve(id, &d.trajectory, fusion.t0, park_by);
                             stays.seal();
-                            let (keep, back): (Vec<DronePath>, Vec<DronePath>) =
-                                accepted.drain(..).partition(|p| {
-                                    stays
-                                        .trajectory_conflicts(p.drone, &p.trajectory, fusion.t0)
-                                        .is_none()
-                                });
-                            accepted = keep;
+                            let back = take_back(&mut accepted, |p| {
+                                stays
+                                    .trajectory_conflicts(p.drone, &p.trajectory, fusion.t0)
+                                    .is_some()
+                            });
                             again.extend(back.iter().map(|p| (p.drone, 0)));
                             fixed =
                                 refixed(&base, &accepted, &unplaced, show, fusion.t0, park_by, hold_until);
@@ -712,6 +700,14 @@ fn accept(p: DronePath, fixed: &mut Reservations, accepted: &mut Vec<DronePath>,
         );
     }
     accepted.push(p);
+}
+
+/// Removes the plans of `accepted` that `meets` and returns them (the others keep their
+/// order).
+fn take_back(accepted: &mut Vec<DronePath>, meets: impl Fn(&DronePath) -> bool) -> Vec<DronePath> {
+    let (back, keep): (Vec<DronePath>, Vec<DronePath>) = accepted.drain(..).partition(|p| meets(p));
+    *accepted = keep;
+    back
 }
 
 /// Where `traj` hovers over `from..=to` (the same point at every step), if it does.
