@@ -466,7 +466,7 @@ mod tests {
         let traces = &runs[0].traces;
         // A lag of metres: a lane of traces on the line and one on either side of it.
         assert!(
-            traces.len() >= 3 * 8 && traces.len() % 3 == 0,
+            traces.len() >= 3 * 8 && traces.len().is_multiple_of(3),
             "{} traces",
             traces.len()
         );
