@@ -12,6 +12,7 @@ use showguard_shared::grid::{Grid, TileKey};
 use showguard_shared::occupancy::Occupancy;
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
+use strength_reduce::StrengthReducedU32;
 
 /// A multiplicative hasher for integer keys (tile keys are dense integers; SipHash's
 /// resistance to adversarial keys buys nothing here and costs most of a lookup).
@@ -70,23 +71,38 @@ pub struct TileBlocks {
     index: Vec<u32>,
 }
 
-/// The (i, j, k) of each cell of one step's sorted keys, without a division per key.
-fn step_cells<T>(
-    items: &[T],
-    key: &impl Fn(&T) -> u64,
-    base: u64,
+/// Division by the grid's row length and plane height, strength-reduced to multiplies
+/// ([`strength_reduce`]): a step's sorted keys change row every few cells, and a hardware
+/// division per row change was most of the time spent putting tiles in blocks.
+#[derive(Clone, Copy)]
+struct CellDiv {
     nx: u32,
-    ny: u32,
-    mut f: impl FnMut(&T, u32, u32, u32),
-) {
+    by_nx: StrengthReducedU32,
+    by_ny: StrengthReducedU32,
+}
+
+impl CellDiv {
+    fn of(grid: &Grid) -> Self {
+        let [nx, ny, _] = grid.dims();
+        Self {
+            nx,
+            by_nx: StrengthReducedU32::new(nx),
+            by_ny: StrengthReducedU32::new(ny),
+        }
+    }
+}
+
+/// The (i, j, k) of each cell of one step's sorted keys, without a division per key.
+fn step_cells<T>(items: &[T], key: &impl Fn(&T) -> u64, base: u64, div: CellDiv, mut f: impl FnMut(&T, u32, u32, u32)) {
+    let nx = div.nx;
     let mut row = u32::MAX;
     let (mut rj, mut rk) = (0u32, 0u32);
     for it in items {
         let c = (key(it) - base) as u32;
         if row == u32::MAX || c < row || c - row >= nx {
-            rj = (c / nx) % ny;
-            rk = c / (nx * ny);
-            row = c - c % nx;
+            let (jk, i) = StrengthReducedU32::div_rem(c, div.by_nx);
+            (rk, rj) = StrengthReducedU32::div_rem(jk, div.by_ny);
+            row = c - i;
         }
         f(it, c - row, rj, rk);
     }
@@ -162,7 +178,7 @@ impl<T, K: Fn(&T) -> u64, V: Fn(&T) -> f64> Tiles<'_, T, K, V> {
         index_at: &mut [Layout],
     ) -> Part {
         let (items, key, val) = (self.items, &self.key, &self.val);
-        let [nx, ny, _] = self.grid.dims();
+        let div = CellDiv::of(self.grid);
         let n_cells = self.grid.n_cells();
         let mut part = Part::default();
         let mut prev: Option<(u32, usize, usize)> = None;
@@ -181,7 +197,7 @@ impl<T, K: Fn(&T) -> u64, V: Fn(&T) -> f64> Tiles<'_, T, K, V> {
             let run = &items[a..b];
             // First pass: the box of the step's stored cells.
             let mut bbox: Option<Bounds> = None;
-            step_cells(run, key, base, nx, ny, |it, i, j, k| {
+            step_cells(run, key, base, div, |it, i, j, k| {
                 if val(it) == 0.0 {
                     return;
                 }
@@ -204,7 +220,7 @@ impl<T, K: Fn(&T) -> u64, V: Fn(&T) -> f64> Tiles<'_, T, K, V> {
             part.rows
                 .resize(first_row + ext[0] as usize * ext[1] as usize, (u32::MAX, 0, 0));
             let rows = &mut part.rows[first_row..];
-            step_cells(run, key, base, nx, ny, |it, i, j, k| {
+            step_cells(run, key, base, div, |it, i, j, k| {
                 if val(it) == 0.0 {
                     return;
                 }
@@ -226,7 +242,7 @@ impl<T, K: Fn(&T) -> u64, V: Fn(&T) -> f64> Tiles<'_, T, K, V> {
             }
             index_at[si] = (first_row, b_lo, ext);
             let (index, blocks) = (&mut part.index, &mut part.blocks);
-            step_cells(run, key, base, nx, ny, |it, i, j, k| {
+            step_cells(run, key, base, div, |it, i, j, k| {
                 if val(it) == 0.0 {
                     return;
                 }
@@ -253,7 +269,7 @@ impl<T, K: Fn(&T) -> u64, V: Fn(&T) -> f64> Tiles<'_, T, K, V> {
         values: &mut [f64],
     ) {
         let (items, key, val) = (self.items, &self.key, &self.val);
-        let [nx, ny, _] = self.grid.dims();
+        let div = CellDiv::of(self.grid);
         let n_cells = self.grid.n_cells();
         for &(step, a, b) in runs {
             let si = (step - first) as usize;
@@ -266,8 +282,7 @@ impl<T, K: Fn(&T) -> u64, V: Fn(&T) -> f64> Tiles<'_, T, K, V> {
                 &items[a..b],
                 key,
                 n_cells * u64::from(step),
-                nx,
-                ny,
+                div,
                 |it, i, j, k| {
                     let v = val(it);
                     if v == 0.0 {
