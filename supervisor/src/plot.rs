@@ -445,7 +445,8 @@ pub fn maps_png(
                             Mark::Line(_) => {
                                 PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(3)).into_dyn()
                             }
-                            _ => Circle::new((x + 7, y), 4, c.filled()).into_dyn(),
+                            Mark::Cross(_) => Cross::new((x + 7, y), 4, c.stroke_width(2)).into_dyn(),
+                            Mark::Dot(_) => Circle::new((x + 7, y), 4, c.filled()).into_dyn(),
                         }
                     },
                 );
@@ -488,8 +489,20 @@ pub fn timeline_png(
 ) -> Result<(), PlotError> {
     let err = draw_error(path);
     let root = titled_canvas(path, title, 22, size)?;
-    let t1 = spans.iter().map(|s| s.end.max(s.start)).fold(1.0f64, f64::max) * 1.25;
     let t0 = spans.iter().map(|s| s.start).fold(0.0f64, f64::min);
+    // The time axis runs far enough for every note to fit right of its bar: a note of
+    // `c` characters (about 7 px each at this font size) after a gap of 1 % of the axis
+    // takes the share `f` of the plot's width, so the axis must reach
+    // `t0 + (end − t0) / (1 − f)`.
+    let plot_px = f64::from(size.0.saturating_sub(190).max(100));
+    let t1 = spans
+        .iter()
+        .map(|s| {
+            let f = (0.01 + 7.0 * s.note.chars().count() as f64 / plot_px).min(0.8);
+            t0 + (s.end.max(s.start) - t0) / (1.0 - f)
+        })
+        .fold(1.0f64, f64::max)
+        .max(spans.iter().map(|s| s.end.max(s.start)).fold(1.0f64, f64::max) * 1.1);
     let n = spans.len().max(1) as f64;
     let names: Vec<String> = spans.iter().map(|s| s.name.clone()).collect();
     let mut chart = ChartBuilder::on(&root)

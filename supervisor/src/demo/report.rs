@@ -959,8 +959,9 @@ fn timeline(run: &Run, lat: &Latency, t_end_step: Option<u32>, series: &[Formati
                     start: at(r0.recv_ns),
                     end: end.max(at(r0.recv_ns)),
                     note: format!(
-                        "{} recovery plans, the first at show time {:.1} s; {missing} slots still missing",
+                        "{} recovery plan{}, the first at show time {:.1} s; {missing} slots still missing",
                         rec.recoveries.len(),
+                        if rec.recoveries.len() == 1 { "" } else { "s" },
                         f64::from(r0.header.t0_step) * run.show.dt()
                     ),
                 });
