@@ -118,10 +118,13 @@ fn main() -> ExitCode {
         }
         if !ready && !args.never_ready && elapsed >= args.ready_after {
             ready = true;
+            // Stamped before the notification: the supervisor may start the next stage
+            // as soon as READY arrives, and that stage's `start` stamp must not come
+            // before this one (the ordering test read a stamp taken after READY).
+            say("ready");
             if let Some(n) = notifier.as_mut() {
                 n.ready();
             }
-            say("ready");
             next_beat = now + args.heartbeat;
         }
         if ready && now >= next_beat {
