@@ -265,8 +265,14 @@ impl ShowLag {
     ) -> Option<&'c ShowLag> {
         let model = config.model(wind)?;
         if !cache.as_ref().is_some_and(|l| l.holds_for(model.wind)) {
+            let clock = std::time::Instant::now();
             let lag = ShowLag::new(show, &model, spacing, threads);
-            tracing::debug!(traces = lag.len(), ?wind, "lag traces made");
+            tracing::debug!(
+                traces = lag.len(),
+                ?wind,
+                ms = clock.elapsed().as_secs_f64() * 1e3,
+                "lag traces made"
+            );
             *cache = Some(lag);
         }
         cache.as_ref()

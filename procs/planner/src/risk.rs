@@ -93,7 +93,13 @@ impl CellDiv {
 }
 
 /// The (i, j, k) of each cell of one step's sorted keys, without a division per key.
-fn step_cells<T>(items: &[T], key: &impl Fn(&T) -> u64, base: u64, div: CellDiv, mut f: impl FnMut(&T, u32, u32, u32)) {
+fn step_cells<T>(
+    items: &[T],
+    key: &impl Fn(&T) -> u64,
+    base: u64,
+    div: CellDiv,
+    mut f: impl FnMut(&T, u32, u32, u32),
+) {
     let nx = div.nx;
     let mut row = u32::MAX;
     let (mut rj, mut rk) = (0u32, 0u32);
