@@ -740,6 +740,7 @@ fn reserve(table: &mut Reservations, owner: DroneId, traj: &Trajectory, from: u3
 /// candidate met someone) first, then every [`PROBE_STRIDE`]-th step, then the ones in
 /// between. A contact lasts several steps, so a plan in conflict is usually rejected
 /// after a few queries; a plan without one costs the same full scan either way.
+#[allow(clippy::too_many_arguments)]
 fn new_conflict(
     tables: &[&Reservations],
     me: DroneId,
@@ -747,9 +748,19 @@ fn new_conflict(
     (from, to): (u32, u32),
     start: u32,
     hint: Option<u32>,
+    lead: &Cell<usize>,
     default_meets: &impl Fn(u32) -> bool,
 ) -> Option<(u32, DroneId)> {
     let query = |s: u32| conflict_with(tables, me, at, s).map(|o| (s, o));
+    // Past the ordered steps only whether a step meets someone matters (not whom): the
+    // table of the last conflict found is asked first, since the next candidate usually
+    // meets the same drone.
+    let led = |s: u32| {
+        conflict_led(tables, lead.get(), me, at, s).map(|(i, o)| {
+            lead.set(i);
+            (s, o)
+        })
+    };
     // Only a pair in conflict at `start` can be forgiven after it, so the steps are
     // visited in order only from `from` up to `start` and, when such a pair was found
     // there, through the window after it.
@@ -777,15 +788,40 @@ fn new_conflict(
             h.saturating_sub(PROBE_STRIDE / 2).max(lo),
             h.saturating_add(PROBE_STRIDE / 2).min(to),
         );
-        if let found @ Some(_) = (a..=b).find_map(query) {
+        if let found @ Some(_) = (a..=b).find_map(led) {
             return found;
         }
     }
-    (0..PROBE_STRIDE).find_map(|phase| (lo + phase..=to).step_by(PROBE_STRIDE as usize).find_map(query))
+    (0..PROBE_STRIDE).find_map(|phase| (lo + phase..=to).step_by(PROBE_STRIDE as usize).find_map(led))
 }
 
 /// Step stride of [`new_conflict`]'s first pass.
 const PROBE_STRIDE: u32 = 4;
+
+/// [`conflict_with`], asking `tables[first]` before the others (all of them in order when
+/// there is no such table): the index of the table that answered and the drone met. The
+/// same step meets someone either way; only which drone is named may differ.
+fn conflict_led(
+    tables: &[&Reservations],
+    first: usize,
+    me: DroneId,
+    at: &impl Fn(u32) -> Option<Point3<f64>>,
+    s: u32,
+) -> Option<(usize, DroneId)> {
+    let a = at(s)?;
+    let b = at(s + 1).unwrap_or(a);
+    tables
+        .get(first)
+        .and_then(|t| t.conflicts(me, s, &a, &b))
+        .map(|o| (first, o))
+        .or_else(|| {
+            tables
+                .iter()
+                .enumerate()
+                .filter(|&(i, _)| i != first)
+                .find_map(|(i, t)| t.conflicts(me, s, &a, &b).map(|o| (i, o)))
+        })
+}
 
 /// The drone of `tables` that the plan `at` meets during step `s`, if any.
 fn conflict_with(
@@ -1521,6 +1557,8 @@ fn merge_one(
     // Where the last candidate met someone: the next one, flown a step later or through
     // another waypoint, usually meets the same drone there.
     let hint: Cell<Option<u32>> = Cell::new(None);
+    // The table of the last conflict found past the ordered steps (see `new_conflict`).
+    let lead = Cell::new(0usize);
     // With lag traces, the slot's first steps are asked against every table too: a drone
     // that joins its slot on the show's nominal position while its neighbours lag behind
     // theirs (a fast stretch into the wind) meets them where they really are, until it
@@ -1539,6 +1577,7 @@ fn merge_one(
             (start, (r + settle).min(window_end.max(r)).saturating_sub(1)),
             start,
             hint.get(),
+            &lead,
             &default_meets,
         )
         .or_else(|| {
@@ -1552,6 +1591,7 @@ fn merge_one(
                     (r, window_end.max(r + 1)),
                     start,
                     None,
+                    &lead,
                     &default_meets,
                 )
             }
@@ -2468,6 +2508,56 @@ mod tests {
     }
 
     #[test]
+    fn the_table_asked_first_changes_which_drone_is_named_never_the_step_found() {
+        let grid = crate::transit::tests::grid();
+        let (a, b, far) = (
+            Point3::new(0.0, 0.0, 10.0),
+            Point3::new(0.0, 8.0, 10.0),
+            Point3::new(20.0, 0.0, 10.0),
+        );
+        // Two tables: drone 1 hovers at `a`, drone 3 at `b`.
+        let hover = |owner: u32, p: Point3<f64>| {
+            let mut t = Reservations::for_plans(&grid, &Body::default());
+            t.reserve(DroneId(owner), &Trajectory::hover(0, p, 201).unwrap(), 0, 200);
+            t.seal();
+            t
+        };
+        let (t1, t3) = (hover(1, a), hover(3, b));
+        let tables = [&t1, &t3];
+        let me = DroneId(2);
+        let start = 50;
+        // On `b` during 90..=92, on `a` during 120..=122, far away otherwise.
+        let at = |s: u32| {
+            (s <= 200).then(|| match s {
+                90..=92 => b,
+                120..=122 => a,
+                _ => far,
+            })
+        };
+        let plain = (start..=180).find_map(|s| conflict_with(&tables, me, &at, s).map(|o| (s, o)));
+        assert_eq!(plain.map(|x| x.1), Some(DroneId(3)));
+        for first in 0..3 {
+            let lead = Cell::new(first);
+            let found = new_conflict(&tables, me, &at, (start, 180), start, None, &lead, &|_| true);
+            let (step, who) = found.unwrap_or_else(|| panic!("lead {first}: contact missed"));
+            assert!(
+                (89..=92).contains(&step) || (119..=122).contains(&step),
+                "lead {first}: {step}"
+            );
+            // The table that answered leads the next query.
+            assert_eq!(who, [DroneId(1), DroneId(3)][lead.get()], "lead {first}");
+            // The same steps meet someone whichever table is asked first.
+            for s in start..=180 {
+                assert_eq!(
+                    conflict_led(&tables, first, me, &at, s).is_some(),
+                    conflict_with(&tables, me, &at, s).is_some(),
+                    "step {s}, lead {first}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn new_conflict_finds_a_contact_wherever_it_is_and_forgives_only_inherited_ones() {
         let grid = crate::transit::tests::grid();
         let (near, far) = (Point3::new(0.0, 0.0, 10.0), Point3::new(20.0, 0.0, 10.0));
@@ -2491,7 +2581,16 @@ mod tests {
             }
         };
         let find = |at: &dyn Fn(u32) -> Option<Point3<f64>>, hint| {
-            new_conflict(&[&table], me, &at, (start, 180), start, hint, &|_| true)
+            new_conflict(
+                &[&table],
+                me,
+                &at,
+                (start, 180),
+                start,
+                hint,
+                &Cell::new(0),
+                &|_| true,
+            )
         };
         assert_eq!(find(&plan(&[]), None), None);
         for k in (52..=170).step_by(7) {
@@ -2517,7 +2616,7 @@ mod tests {
         // Forgiven only where the drone's motion without the plan meets someone too: a
         // plan that steers into a drone its own motion misses is not, even from the start.
         let judged = |at: &dyn Fn(u32) -> Option<Point3<f64>>, own: &dyn Fn(u32) -> bool| {
-            new_conflict(&[&table], me, &at, (start, 180), start, None, &own)
+            new_conflict(&[&table], me, &at, (start, 180), start, None, &Cell::new(0), &own)
         };
         let contact = plan(&[start..=start + 5]);
         assert_eq!(judged(&contact, &|_| false), Some((start, other)));
