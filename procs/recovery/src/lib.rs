@@ -2528,7 +2528,7 @@ mod tests {
         let start = 50;
         // On `b` during 90..=92, on `a` during 120..=122, far away otherwise.
         let at = |s: u32| {
-            (s <= 200).then(|| match s {
+            (s <= 200).then_some(match s {
                 90..=92 => b,
                 120..=122 => a,
                 _ => far,
