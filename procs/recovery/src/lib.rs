@@ -823,16 +823,15 @@ fn conflict_led(
         })
 }
 
-/// The drone of `tables` that the plan `at` meets during step `s`, if any.
+/// The drone of `tables` that the plan `at` meets during step `s`, if any (the tables
+/// asked in order: [`conflict_led`] without a table to ask first).
 fn conflict_with(
     tables: &[&Reservations],
     me: DroneId,
     at: &impl Fn(u32) -> Option<Point3<f64>>,
     s: u32,
 ) -> Option<DroneId> {
-    let a = at(s)?;
-    let b = at(s + 1).unwrap_or(a);
-    tables.iter().find_map(|t| t.conflicts(me, s, &a, &b))
+    conflict_led(tables, usize::MAX, me, at, s).map(|(_, o)| o)
 }
 
 /// The first conflict of `traj` over `from..=to` in any of `tables`.
