@@ -48,8 +48,8 @@ pub struct Track {
     pub planned: bool,
     /// The detection, once failed: reason and monotonic time, ns.
     pub failed: Option<(u8, u64)>,
-    /// The last WIND report: the wind it estimates (east, north), m/s, and its monotonic
-    /// arrival time, ns.
+    /// The drone's WIND reports smoothed over [`crate::intake::WIND_MEAN_S`] (its mean
+    /// wind, east and north, m/s), and the monotonic arrival time of the last one, ns.
     pub wind: Option<(Vector2<f64>, u64)>,
     accel_ref: Option<(u32, f64)>,
     freefall_run: u32,

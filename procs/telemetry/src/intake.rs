@@ -135,6 +135,27 @@ struct Source {
 
 /// Seconds between two warnings of the same kind.
 const LOG_EVERY_NS: u64 = 10_000_000_000;
+
+/// Time constant of the smoothing of each drone's WIND reports, s. An estimate follows
+/// the gusts (the fleet's mean of them swung 2.0–4.5 m/s within seconds in the demo), but
+/// what the stages want is the mean wind: the predictor was trained on the simulator's
+/// reading of the mean wind, and the lag model adds a gust of its own
+/// ([`showguard_shared::tracking`]). Over 10 s a 5 s gust cycle of ±1 m/s leaves about
+/// ±0.1 m/s.
+pub const WIND_MEAN_S: f64 = 10.0;
+
+/// The smoothed wind of a drone after a report `report` at `now_ns`: the report itself
+/// when there was none before, else the mean moved towards it by `1 − e^(−Δt/τ)` with
+/// `τ` = [`WIND_MEAN_S`] (a report after a long silence counts almost fully).
+fn mean_wind(before: Option<(Vector2<f64>, u64)>, report: Vector2<f64>, now_ns: u64) -> Vector2<f64> {
+    match before {
+        None => report,
+        Some((mean, at)) => {
+            let dt = now_ns.saturating_sub(at) as f64 / 1e9;
+            mean + (report - mean) * (1.0 - (-dt / WIND_MEAN_S).exp())
+        }
+    }
+}
 /// A signing stream new to the intake must not be older than this (10 µs units: 60 s),
 /// as in the MAVLink signing specification.
 const NEW_STREAM_SLACK: u64 = 6_000_000;
@@ -225,9 +246,9 @@ impl Intake {
         &self.mapping
     }
 
-    /// The wind the fleet reports (WIND messages): the mean of the estimates of the drones
-    /// not failed that reported within `max_age_ns` of `now_ns`, with their number; `None`
-    /// when none did.
+    /// The wind the fleet reports (WIND messages): the mean of the smoothed estimates
+    /// ([`WIND_MEAN_S`]) of the drones not failed that reported within `max_age_ns` of
+    /// `now_ns`, with their number; `None` when none did.
     pub fn wind(&self, now_ns: u64, max_age_ns: u64) -> Option<(Vector2<f64>, usize)> {
         let (sum, n) = self
             .tracks
@@ -412,7 +433,9 @@ impl Intake {
                     return self.count(Kind::BadPayload, now_ns);
                 }
                 let (s, c) = dir.to_radians().sin_cos();
-                self.tracks[d].wind = Some((Vector2::new(-speed * s, -speed * c), now_ns));
+                let report = Vector2::new(-speed * s, -speed * c);
+                let track = &mut self.tracks[d];
+                track.wind = Some((mean_wind(track.wind, report, now_ns), now_ns));
             }
             MavMessage::SYS_STATUS(s) => {
                 self.tracks[d].battery = (s.battery_remaining >= 0).then_some(s.battery_remaining);

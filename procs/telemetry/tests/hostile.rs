@@ -222,6 +222,35 @@ fn wind_reports_are_averaged_and_absurd_ones_dropped() {
 }
 
 #[test]
+fn gusting_wind_reports_give_the_mean_wind_and_follow_a_shift() {
+    let mut it = intakes()[0].clone();
+    let t0 = 1_000_000_000u64;
+    let age = 10_000_000_000;
+    // One drone's estimate from the west, gusting 2 ↔ 4 m/s every 0.5 s for 60 s: the
+    // reading stays near the 3 m/s mean, far inside the gusts.
+    let mut seq = 1u8;
+    let mut at = t0;
+    for k in 0..120u64 {
+        at = t0 + k * 500_000_000;
+        let speed = if (k / 5) % 2 == 0 { 2.0 } else { 4.0 };
+        it.datagram(0, &frame(&wind(270.0, speed), 1, seq, None), at);
+        seq = seq.wrapping_add(1);
+        if k >= 40 {
+            let (w, n) = it.wind(at, age).unwrap();
+            assert_eq!(n, 1);
+            assert!((w.x - 3.0).abs() < 0.35 && w.y.abs() < 1e-6, "{k}: {w}");
+        }
+    }
+    // The wind picks up to a steady 5 m/s: after 30 s the reading is within 0.25 m/s.
+    for k in 1..=60u64 {
+        it.datagram(0, &frame(&wind(270.0, 5.0), 1, seq, None), at + k * 500_000_000);
+        seq = seq.wrapping_add(1);
+    }
+    let (w, _) = it.wind(at + 60 * 500_000_000, age).unwrap();
+    assert!((w.x - 5.0).abs() < 0.25, "{w}");
+}
+
+#[test]
 fn a_flood_of_garbage_neither_panics_nor_stalls() {
     let mut it = intakes()[0].clone();
     let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
