@@ -156,6 +156,7 @@ fn mean_wind(before: Option<(Vector2<f64>, u64)>, report: Vector2<f64>, now_ns: 
         }
     }
 }
+
 /// A signing stream new to the intake must not be older than this (10 µs units: 60 s),
 /// as in the MAVLink signing specification.
 const NEW_STREAM_SLACK: u64 = 6_000_000;
