@@ -37,6 +37,10 @@ pub mod skyc;
 pub mod tracking;
 pub mod trajectory;
 
+/// Standard gravity, m/s²: the one figure the simulator, the baselines and the tracking
+/// model share.
+pub const G: f64 = 9.806_65;
+
 pub use config::{Config, ShowLimits};
 pub use footprint::{Body, Footprint};
 pub use grid::{Cell, CellKey, Grid, GridError, GridSpec, Stage, Tile, TileKey};

@@ -16,6 +16,7 @@
 //! the reference to a little beyond the model's position, for a reservation table: a
 //! drone is on one of them or between two, closer than a body to one.
 
+use crate::G;
 use crate::show::{DroneId, Show};
 use crate::trajectory::Trajectory;
 use nalgebra::{Point3, Vector2, Vector3};
@@ -38,9 +39,6 @@ pub const MAX_SIDE: f64 = 1.0;
 
 /// How far a wind reading may move before [`ShowLag`]'s traces are made again, m/s.
 pub const WIND_TOLERANCE: f64 = 0.25;
-
-/// Standard gravity, m/s².
-const G: f64 = 9.81;
 
 /// Integration sub-steps per trajectory step.
 const SUBSTEPS: u32 = 2;

@@ -5,8 +5,8 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Standard gravity, m/s².
-pub const G: f64 = 9.806_65;
+/// Standard gravity, m/s² (the workspace's one figure).
+pub use showguard_shared::G;
 /// Air density at sea level, 15 °C (ISA), kg/m³.
 pub const RHO: f64 = 1.225;
 
