@@ -34,6 +34,7 @@ use showguard_shared::Trajectory;
 use showguard_shared::footprint::{Body, capsule_cells};
 use showguard_shared::grid::{CellKey, Grid, TileKey};
 use showguard_shared::occupancy::{Occupancy, Space, Zone, merge_pr};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 pub mod stage;
 
@@ -719,32 +720,14 @@ pub fn fuse_with(
             );
         }
     }
-    // The drones are independent: split them over two threads (the base station's cores).
-    let half = rollouts.len().div_ceil(2);
-    let counts = |part: &[DroneRollouts<'_>]| -> Result<Vec<DroneCounts>, FusionError> {
-        part.iter()
-            .map(|r| {
-                let a = assigned.iter().find(|a| a.drone == r.drone);
-                drone_counts(grid, body, params.rollout_margin, r, a, t0)
-            })
-            .collect()
-    };
-    let (a, b) = rollouts.split_at(half.min(rollouts.len()));
-    let (ra, rb) = crossbeam::thread::scope(|s| {
-        let hb = s.spawn(|_| counts(b));
-        let ra = counts(a);
-        (ra, hb.join())
-    })
-    .map_err(|_| FusionError::Worker)?;
-    let mut drones = ra?;
-    drones.extend(rb.map_err(|_| FusionError::Worker)??);
+    let drones = all_counts(grid, body, t0, rollouts, assigned, params.rollout_margin)?;
     let first = drones.iter().map(|d| d.first_step).min().unwrap_or(t0);
     let end = drones
         .iter()
         .map(|d| d.first_step + d.ranges.len() as u32)
         .max()
         .unwrap_or(t0);
-    let mid = first + (end - first) / 2;
+    let mid = balanced_split(&drones, first, end);
     let th = params.hit_threshold;
     // The combined occupancy, in two halves of the steps side by side.
     type Half = (Vec<(TileKey, f64)>, Vec<u32>);
@@ -769,6 +752,73 @@ pub fn fuse_with(
         hit_zone,
         parking: ParkingSpace::new(k_lo, k_hi, blocked),
     })
+}
+
+/// Every drone's counts, in the order of `rollouts`. The drones are independent, so the
+/// base station's two cores share them: each thread takes the next drone not taken yet,
+/// the drones with the most rollout points first (longest job first), so neither thread
+/// is left with a long fall while the other idles.
+fn all_counts(
+    grid: &Grid,
+    body: &Body,
+    t0: u32,
+    rollouts: &[DroneRollouts<'_>],
+    assigned: &[AssignedPath<'_>],
+    margin: f64,
+) -> Result<Vec<DroneCounts>, FusionError> {
+    let mut order: Vec<usize> = (0..rollouts.len()).collect();
+    let points = |i: usize| -> usize { rollouts[i].paths.iter().map(Vec::len).sum() };
+    order.sort_by_key(|&i| std::cmp::Reverse(points(i)));
+    let next = AtomicUsize::new(0);
+    let work = || -> Vec<(usize, Result<DroneCounts, FusionError>)> {
+        let mut out = Vec::new();
+        while let Some(&i) = order.get(next.fetch_add(1, Ordering::Relaxed)) {
+            let r = &rollouts[i];
+            let a = assigned.iter().find(|a| a.drone == r.drone);
+            out.push((i, drone_counts(grid, body, margin, r, a, t0)));
+        }
+        out
+    };
+    let (mine, theirs) = crossbeam::thread::scope(|s| {
+        let other = s.spawn(|_| work());
+        let mine = work();
+        (mine, other.join())
+    })
+    .map_err(|_| FusionError::Worker)?;
+    let mut slots: Vec<Option<DroneCounts>> = (0..rollouts.len()).map(|_| None).collect();
+    for (i, c) in mine.into_iter().chain(theirs.map_err(|_| FusionError::Worker)?) {
+        slots[i] = Some(c?);
+    }
+    slots.into_iter().map(|c| c.ok_or(FusionError::Worker)).collect()
+}
+
+/// The step that splits `first..end` into two halves of about the same combining work
+/// (the cells of every drone's run, a step that repeats the step before costing
+/// nothing): the first half goes to one thread, the second to the other. The steps of
+/// a fall, when every rollout moves, cost far more than those after the landing.
+fn balanced_split(drones: &[DroneCounts], first: u32, end: u32) -> u32 {
+    let mut prev: Option<Vec<(u32, u32)>> = None;
+    let cost: Vec<u64> = (first..end)
+        .map(|step| {
+            let ranges: Vec<(u32, u32)> = drones.iter().map(|d| d.at(step)).collect();
+            let c = if prev.as_ref() == Some(&ranges) {
+                0
+            } else {
+                ranges.iter().map(|r| u64::from(r.1 - r.0)).sum()
+            };
+            prev = Some(ranges);
+            c
+        })
+        .collect();
+    let total: u64 = cost.iter().sum();
+    let mut acc = 0;
+    for (i, c) in cost.iter().enumerate() {
+        acc += c;
+        if 2 * acc >= total {
+            return first + i as u32 + 1;
+        }
+    }
+    first + (end - first) / 2
 }
 
 /// The fusion of fallen drones whose occupancies `Pr_v` ([`fall_occupancy`]) are already
@@ -1109,6 +1159,78 @@ mod tests {
         assert!(!wide.contains(&g, cell(nx - 1, 42)));
         assert!(fb.max_admitted_pr < 0.01 + 0.9 * f64::from(nx - 1) / f64::from(nx));
         assert!(fusion.parking.fallback().is_none());
+    }
+
+    #[test]
+    fn the_steps_are_split_where_half_the_combining_work_is_done() {
+        // A fall (many cells a step) followed by a long rest (the same run repeated).
+        let fall = DroneCounts {
+            n: 4,
+            first_step: 10,
+            ranges: vec![
+                (0, 400),
+                (400, 800),
+                (800, 810),
+                (800, 810),
+                (800, 810),
+                (800, 810),
+            ],
+            cells: Vec::new(),
+        };
+        // 400 + 400 + 10 of work: half is done after the second step.
+        assert_eq!(balanced_split(std::slice::from_ref(&fall), 10, 16), 12);
+        // Another drone resting from its start adds little.
+        let rest = DroneCounts {
+            n: 4,
+            first_step: 10,
+            ranges: vec![(0, 10); 6],
+            cells: Vec::new(),
+        };
+        assert_eq!(balanced_split(&[fall, rest.clone()], 10, 16), 12);
+        // No steps: the first; even work: the middle.
+        assert_eq!(balanced_split(&[rest], 10, 10), 10);
+        let even = DroneCounts {
+            n: 4,
+            first_step: 0,
+            ranges: (0..8).map(|i| (i * 10, i * 10 + 10)).collect(),
+            cells: Vec::new(),
+        };
+        assert_eq!(balanced_split(&[even], 0, 8), 4);
+    }
+
+    #[test]
+    fn counts_on_two_threads_keep_the_drones_order() {
+        let g = grid();
+        let body = Body::default();
+        let paths: Vec<Vec<Vec<Point3<f64>>>> = (0..5)
+            .map(|i| {
+                random_rollouts(
+                    i,
+                    10.0 + 8.0 * i as f64,
+                    20.0,
+                    30.0 + 5.0 * i as f64,
+                    3 + i as usize,
+                )
+            })
+            .collect();
+        let rollouts: Vec<DroneRollouts<'_>> = paths
+            .iter()
+            .enumerate()
+            .map(|(i, p)| DroneRollouts {
+                drone: i as u32,
+                start_step: 2,
+                paths: p,
+            })
+            .collect();
+        let all = all_counts(&g, &body, 2, &rollouts, &[], 0.0).unwrap();
+        assert_eq!(all.len(), rollouts.len());
+        for (c, r) in all.iter().zip(&rollouts) {
+            let one = drone_counts(&g, &body, 0.0, r, None, 2).unwrap();
+            assert_eq!(
+                (c.n, c.first_step, &c.ranges, &c.cells),
+                (one.n, one.first_step, &one.ranges, &one.cells)
+            );
+        }
     }
 
     #[test]
