@@ -554,6 +554,10 @@ pub struct PlannerRow {
     pub drones: usize,
     /// Incidents measured.
     pub incidents: usize,
+    /// Times each incident's fusion and plans were timed (`--repeats`): an incident's
+    /// figures are the medians of its repeats, so that a pause of the host during one run
+    /// does not stand for the incident.
+    pub repeats: usize,
     /// Mean movers (evacuees + detours) per incident.
     pub mean_movers: f64,
     /// Mean evacuees (movers whose footprint at `t0` is in the hit zone) per incident.
@@ -562,6 +566,8 @@ pub struct PlannerRow {
     pub p50_ms: f64,
     /// Fusion + planning, p99 ms.
     pub p99_ms: f64,
+    /// Fusion + planning of each incident's first run alone (no repeats), p99 ms.
+    pub p99_first_ms: f64,
     /// Planning alone, p50 ms.
     pub plan_p50_ms: f64,
     /// Planning alone, p99 ms.
@@ -601,8 +607,8 @@ impl PlannerReport {
                 format!("{lo}–{hi}")
             };
             s.push_str(&format!(
-                "rollouts of the {} predictor; incidents with {range} movers: {} of {} simulated\n",
-                r.predictor, r.incidents, r.simulated
+                "rollouts of the {} predictor; incidents with {range} movers: {} of {} simulated; each timed {} times (medians; p99 of the first runs alone: {:.1} ms)\n",
+                r.predictor, r.incidents, r.simulated, r.repeats, r.p99_first_ms
             ));
         }
         s.push_str(
@@ -643,7 +649,10 @@ fn cpu_ms() -> f64 {
 /// with the shared formation check. Only incidents whose movers (found outside the timed
 /// span) lie in `movers` are measured, until `incidents` of them are. The RRT-DAG is the
 /// one of `planner` (the `[planner]` section of the configuration: budget, early stop, …),
-/// the fusion the one of `fusion` (hit threshold, rollout margin).
+/// the fusion the one of `fusion` (hit threshold, rollout margin). Each measured
+/// incident's fusion and plans are timed `repeats` times (the same work: fusion and
+/// planners are pure) and the incident counts with the medians; the first runs alone
+/// give `p99_first_ms`.
 #[allow(clippy::too_many_arguments)]
 pub fn run_planner(
     planner: &showguard_shared::config::PlannerConfig,
@@ -653,8 +662,10 @@ pub fn run_planner(
     incidents: usize,
     fallen: usize,
     (movers_lo, movers_hi): (usize, usize),
+    repeats: usize,
     progress: &indicatif::ProgressBar,
 ) -> Result<PlannerReport> {
+    let repeats = repeats.max(1);
     use showguard_fusion::{DroneRollouts, fuse};
     use showguard_planner::prioritized::RrtDagPlanner;
     use showguard_planner::straight_line::StraightLine;
@@ -679,8 +690,8 @@ pub fn run_planner(
         ..StraightLine::default()
     };
     // [fusion + plan ms, plan ms, movers, valid, collision-free, mean psafe, evacuees,
-    // fusion + plan CPU ms] per planner.
-    let mut stats: [Vec<[f64; 8]>; 2] = Default::default();
+    // fusion + plan CPU ms, first run's fusion + plan ms] per planner.
+    let mut stats: [Vec<[f64; 9]>; 2] = Default::default();
     let mut simulated = 0usize;
     for k in 0..incidents.saturating_mul(MAX_DRAWS) {
         if stats[0].len() >= incidents {
@@ -713,8 +724,7 @@ pub fn run_planner(
         let started = Instant::now();
         let cpu0 = cpu_ms();
         let fusion = fuse(&grid, &cfg.drone, h.t0_step, &rollouts, &fusion_params)?;
-        let fusion_ms = started.elapsed().as_secs_f64() * 1e3;
-        let fusion_cpu_ms = cpu_ms() - cpu0;
+        let mut fusion_runs = vec![(started.elapsed().as_secs_f64() * 1e3, cpu_ms() - cpu0)];
         // The workload asked for: who moves, found once more outside the timed span.
         let n_movers = showguard_planner::who_moves(&show, &grid, &cfg.drone, &fusion, &failed).len();
         if !(movers_lo..=movers_hi).contains(&n_movers) {
@@ -725,17 +735,35 @@ pub fn run_planner(
             );
             continue;
         }
-        progress.inc(1);
-        for (i, stat) in stats.iter_mut().enumerate() {
+        // The repeats of the fusion (its result is the same each time).
+        for _ in 1..repeats {
             let started = Instant::now();
             let cpu0 = cpu_ms();
-            let out: PlanOutcome = if i == 0 {
-                rrt.plan(&show, &grid, &cfg.drone, &fusion, &failed, h.incident_id)?
-            } else {
-                straight.plan(&show, &grid, &cfg.drone, &fusion, &failed)?
-            };
-            let plan_ms = started.elapsed().as_secs_f64() * 1e3;
-            let plan_cpu_ms = cpu_ms() - cpu0;
+            std::hint::black_box(fuse(&grid, &cfg.drone, h.t0_step, &rollouts, &fusion_params)?);
+            fusion_runs.push((started.elapsed().as_secs_f64() * 1e3, cpu_ms() - cpu0));
+        }
+        progress.inc(1);
+        for (i, stat) in stats.iter_mut().enumerate() {
+            // [fusion + plan ms, plan ms, fusion + plan CPU ms] of each repeat.
+            let mut runs: Vec<[f64; 3]> = Vec::with_capacity(repeats);
+            let mut outcome: Option<PlanOutcome> = None;
+            for &(f_ms, f_cpu) in &fusion_runs {
+                let started = Instant::now();
+                let cpu0 = cpu_ms();
+                let out: PlanOutcome = if i == 0 {
+                    rrt.plan(&show, &grid, &cfg.drone, &fusion, &failed, h.incident_id)?
+                } else {
+                    straight.plan(&show, &grid, &cfg.drone, &fusion, &failed)?
+                };
+                let plan_ms = started.elapsed().as_secs_f64() * 1e3;
+                let plan_cpu_ms = cpu_ms() - cpu0;
+                runs.push([f_ms + plan_ms, plan_ms, f_cpu + plan_cpu_ms]);
+                outcome = Some(out);
+            }
+            let Some(out) = outcome else { continue };
+            let median = |c: usize| percentiles(runs.iter().map(|r| r[c]).collect()).0;
+            let (total_ms, plan_ms, cpu_total_ms) = (median(0), median(1), median(2));
+            let fusion_ms = total_ms - plan_ms;
             let evacuees = out
                 .movers
                 .iter()
@@ -747,10 +775,10 @@ pub fn run_planner(
                 movers = out.movers.len(),
                 evacuees,
                 fusion_ms,
-                fusion_cpu_ms,
                 plan_ms,
-                plan_cpu_ms,
-                "bench planner incident"
+                cpu_ms = cpu_total_ms,
+                first_ms = runs[0][0],
+                "bench planner incident (medians of the repeats)"
             );
             let end = out
                 .plan
@@ -769,14 +797,15 @@ pub fn run_planner(
                 out.psafe.iter().map(|x| x.1).sum::<f64>() / out.psafe.len() as f64
             };
             stat.push([
-                fusion_ms + plan_ms,
+                total_ms,
                 plan_ms,
                 out.movers.len() as f64,
                 f64::from(u8::from(free && out.unplaced.is_empty())),
                 f64::from(u8::from(free)),
                 psafe,
                 evacuees as f64,
-                fusion_cpu_ms + plan_cpu_ms,
+                cpu_total_ms,
+                runs[0][0],
             ]);
         }
     }
@@ -788,7 +817,7 @@ pub fn run_planner(
             "bench planner: fewer incidents in the movers range {movers_lo}-{movers_hi} than asked for"
         );
     }
-    let col = |v: &[[f64; 8]], c: usize| v.iter().map(|r| r[c]).collect::<Vec<f64>>();
+    let col = |v: &[[f64; 9]], c: usize| v.iter().map(|r| r[c]).collect::<Vec<f64>>();
     let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let straight_p99 = percentiles(col(&stats[1], 0)).1;
     let rows = PLANNERS
@@ -805,10 +834,12 @@ pub fn run_planner(
                 simulated,
                 drones,
                 incidents: v.len(),
+                repeats,
                 mean_movers: mean(col(v, 2)),
                 mean_evacuees: mean(col(v, 6)),
                 p50_ms: p50,
                 p99_ms: p99,
+                p99_first_ms: percentiles(col(v, 8)).1,
                 plan_p50_ms: plan_p50,
                 plan_p99_ms: plan_p99,
                 cpu_p50_ms: cpu_p50,

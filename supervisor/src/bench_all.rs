@@ -102,8 +102,9 @@ pub struct Sizes {
     pub predictor: (usize, usize, usize, usize),
     /// `bench pipeline`: fleet sizes, incidents per size, fallen per incident.
     pub pipeline: (Vec<usize>, usize, usize),
-    /// `bench planner`: drones, incidents, fallen per incident, movers range counted.
-    pub planner: (usize, usize, usize, (usize, usize)),
+    /// `bench planner`: drones, incidents, fallen per incident, movers range counted,
+    /// timings per incident.
+    pub planner: (usize, usize, usize, (usize, usize), usize),
     /// `bench recovery`: seeds, plans per method and seed.
     pub recovery: (Vec<u64>, usize),
     /// `bench telemetry`: latency-run drones, fallen, load-run drones, load-run seconds.
@@ -119,7 +120,7 @@ impl Sizes {
         Self {
             predictor: (50, 64, 60, 30),
             pipeline: (vec![1000], 10, 10),
-            planner: (1000, 50, 12, (40, 60)),
+            planner: (1000, 50, 12, (40, 60), 3),
             recovery: (vec![1, 2, 3], 20),
             telemetry: (200, 40, 1000, 30.0),
             quick: false,
@@ -133,7 +134,7 @@ impl Sizes {
         Self {
             predictor: (10, 16, 30, 3),
             pipeline: (vec![200], 1, 5),
-            planner: (300, 3, 8, (0, usize::MAX)),
+            planner: (300, 3, 8, (0, usize::MAX), 1),
             recovery: (vec![1], 2),
             telemetry: (60, 6, 200, 3.0),
             quick: true,
@@ -462,7 +463,7 @@ fn run_group(g: Group, exe: &Path, cfg: &Config, sizes: &Sizes, bar: &ProgressBa
             Ok(predictor_rows(&report))
         }
         Group::Planner => {
-            let (drones, incidents, fallen, movers) = sizes.planner;
+            let (drones, incidents, fallen, movers, repeats) = sizes.planner;
             // The workload of `bench planner`'s default (`--predictor ballistic`).
             let ballistic = showguard_shared::config::PipelineConfig {
                 predictor: "ballistic".into(),
@@ -477,6 +478,7 @@ fn run_group(g: Group, exe: &Path, cfg: &Config, sizes: &Sizes, bar: &ProgressBa
                 incidents,
                 fallen,
                 movers,
+                repeats,
                 bar,
             )?;
             Ok(planner_rows(&report))
@@ -611,7 +613,10 @@ fn planner_rows(r: &bench::PlannerReport) -> Vec<Row> {
     let (Some(rrt), Some(sl)) = (find("rrt-dag"), find("straight-line")) else {
         return Vec::new();
     };
-    let case = format!("rrt-dag, {} drones × {} incidents", rrt.drones, rrt.incidents);
+    let case = format!(
+        "rrt-dag, {} drones × {} incidents (medians of {} runs)",
+        rrt.drones, rrt.incidents, rrt.repeats
+    );
     let base = "straight-line";
     vec![
         Row::new(Group::Planner, &case, "fusion+plan p99", rrt.p99_ms, "ms").against(base, sl.p99_ms),

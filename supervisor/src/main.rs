@@ -273,6 +273,10 @@ enum BenchCmd {
         /// (at most 20 times as many). `0-100000` counts every incident.
         #[arg(long, default_value = "40-60")]
         movers: String,
+        /// Times each incident's fusion and plans are timed; the incident counts with the
+        /// medians (`p99_first_ms` gives the first runs alone).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
         /// Output format.
         #[arg(long, value_enum, default_value_t)]
         format: Format,
@@ -688,6 +692,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                     fallen,
                     predictor,
                     movers,
+                    repeats,
                     format,
                 }),
             ..
@@ -719,6 +724,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 incidents,
                 fallen,
                 movers,
+                repeats,
                 &bar,
             )?;
             bar.finish_and_clear();

@@ -542,6 +542,8 @@ fn bench_planner_reports_both_planners_with_cpu_time_and_the_p99_ratio() {
         "8",
         "--movers",
         "0-100000",
+        "--repeats",
+        "2",
         "--format",
         "json",
     ]);
@@ -554,7 +556,9 @@ fn bench_planner_reports_both_planners_with_cpu_time_and_the_p99_ratio() {
         assert_eq!(r["drones"], 300);
         assert_eq!(r["predictor"], "ballistic", "the bench's default workload: {v}");
         assert!(f(r, "incidents") >= 1.0, "{v}");
+        assert_eq!(r["repeats"], 2, "{v}");
         assert!(f(r, "p50_ms") > 0.0 && f(r, "p99_ms") >= f(r, "p50_ms"), "{v}");
+        assert!(f(r, "p99_first_ms") > 0.0, "{v}");
         assert!(
             f(r, "plan_p50_ms") <= f(r, "p50_ms") + 1e-9,
             "planning is part of the total: {v}"
