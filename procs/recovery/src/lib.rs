@@ -55,6 +55,7 @@ use showguard_shared::show::{DroneId, Show};
 use showguard_shared::tracking::ShowLag;
 use std::cell::{Cell, RefCell};
 use std::collections::HashSet;
+use std::sync::OnceLock;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use transit::{Leg, PlanProbe, Transit};
 
@@ -869,8 +870,16 @@ pub fn plan_recovery(
     let prep = prepare(input, params)?;
     if params.assigner != Assigner::Bottleneck {
         let never = AtomicBool::new(false);
-        return merge_with(input, params, &prep, params.assigner, &never, None)?
-            .ok_or(RecoveryError::Cancelled);
+        return merge_with(
+            input,
+            params,
+            &prep,
+            params.assigner,
+            &never,
+            &OnceLock::new(),
+            None,
+        )?
+        .ok_or(RecoveryError::Cancelled);
     }
     // The greedy merge runs on the other core while the bottleneck one does, and is
     // cancelled as soon as the bottleneck plan turns out not to need it. Its first tables
@@ -879,12 +888,25 @@ pub fn plan_recovery(
     let first = greedy_first_tables(input, params, &prep, 2);
     let cancel = AtomicBool::new(false);
     let never = AtomicBool::new(false);
+    // The bottleneck plan's (filled, full recovery s), once known: the greedy merge stops
+    // before its final check when it can no longer end better.
+    let beat: OnceLock<(usize, f64)> = OnceLock::new();
     let (plan, greedy) = std::thread::scope(|s| {
-        let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &cancel, first));
-        let plan = merge_with(input, params, &prep, Assigner::Bottleneck, &never, None);
-        let needed = matches!(&plan, Ok(Some(p)) if greedy_may_win(&p.metrics));
-        if !needed {
-            cancel.store(true, Ordering::Relaxed);
+        let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &cancel, &beat, first));
+        let plan = merge_with(
+            input,
+            params,
+            &prep,
+            Assigner::Bottleneck,
+            &never,
+            &OnceLock::new(),
+            None,
+        );
+        match &plan {
+            Ok(Some(p)) if greedy_may_win(&p.metrics) => {
+                let _ = beat.set((p.metrics.filled, p.metrics.recovery_s));
+            }
+            _ => cancel.store(true, Ordering::Relaxed),
         }
         (plan, greedy.join())
     });
@@ -897,8 +919,11 @@ pub fn plan_recovery(
         return Ok(plan);
     };
     let better = greedy.collision.is_ok()
-        && (greedy.metrics.filled > m.filled
-            || (greedy.metrics.filled == m.filled && greedy.metrics.recovery_s < m.recovery_s - 1e-9));
+        && fills_more_or_sooner(
+            greedy.metrics.filled,
+            greedy.metrics.recovery_s,
+            (m.filled, m.recovery_s),
+        );
     if !better {
         return Ok(plan);
     }
@@ -1087,13 +1112,34 @@ fn greedy_first_tables(
     Some(FirstTables { keep, idle })
 }
 
-/// Assigns with `assigner` and merges the transits; `None` when `cancel` was set.
+/// Whether a plan that fills `filled` vacancies with its full recovery at `recovery_s`
+/// is better than one with `than` = (filled, full recovery s): more vacancies filled, or
+/// as many sooner.
+///
+/// It also tells whether a merge whose rounds accepted `filled` assignments, the latest
+/// `recovery_s` after `t_end`, may still end better than `than`: its final check only
+/// takes assignments away, so it ends with at most as many, and with as many (none taken
+/// away) its full recovery is that latest rendezvous.
+fn fills_more_or_sooner(filled: usize, recovery_s: f64, than: (usize, f64)) -> bool {
+    filled > than.0 || (filled == than.0 && recovery_s < than.1 - 1e-9)
+}
+
+/// Seconds from `t_end` to `step` (0 before it).
+fn since_end(input: &RecoveryInput<'_>, step: u32) -> f64 {
+    f64::from(step.saturating_sub(input.t_end)) * input.show.dt()
+}
+
+/// Assigns with `assigner` and merges the transits; `None` when `cancel` was set, or
+/// when, once the rounds are done, `beat` holds a plan's (filled, full recovery s) this
+/// merge cannot end better than (see [`fills_more_or_sooner`]).
+#[allow(clippy::too_many_arguments)]
 fn merge_with(
     input: &RecoveryInput<'_>,
     params: &RecoveryParams,
     prep: &Prepared<'_>,
     assigner: Assigner,
     cancel: &AtomicBool,
+    beat: &OnceLock<(usize, f64)>,
     first: Option<FirstTables>,
 ) -> Result<Option<RecoveryPlan>, RecoveryError> {
     let start = input.start;
@@ -1297,6 +1343,21 @@ fn merge_with(
         rounds,
         "assigned and merged"
     );
+    let latest = accepted
+        .iter()
+        .map(|a| since_end(input, a.rendezvous))
+        .fold(0.0, f64::max);
+    if let Some(&b) = beat.get()
+        && !fills_more_or_sooner(accepted.len(), latest, b)
+    {
+        tracing::debug!(
+            accepted = accepted.len(),
+            beat = ?b,
+            "{} merge stopped before its final check: it cannot end better",
+            assigner.name()
+        );
+        return Ok(None);
+    }
     let keep = keep_table;
     let mut collision;
     loop {
@@ -2359,7 +2420,7 @@ fn finish(
 ) -> RecoveryPlan {
     let dt = input.show.dt();
     accepted.sort_by_key(|a| input.vacancies[a.row]);
-    let since_end = |step: u32| f64::from(step.saturating_sub(input.t_end)) * dt;
+    let since_end = |step: u32| since_end(input, step);
     let assignments: Vec<Assignment> = accepted
         .iter()
         .map(|a| {
@@ -2492,17 +2553,91 @@ mod tests {
             let prep = prepare(&input, &params).unwrap();
             let first = greedy_first_tables(&input, &params, &prep, 2);
             assert!(first.is_some(), "seed {seed}: a greedy assignment");
-            let own = merge_with(&input, &params, &prep, Assigner::Greedy, &never, None)
-                .unwrap()
-                .unwrap();
-            let ahead = merge_with(&input, &params, &prep, Assigner::Greedy, &never, first)
-                .unwrap()
-                .unwrap();
+            let own = merge_with(
+                &input,
+                &params,
+                &prep,
+                Assigner::Greedy,
+                &never,
+                &OnceLock::new(),
+                None,
+            )
+            .unwrap()
+            .unwrap();
+            let ahead = merge_with(
+                &input,
+                &params,
+                &prep,
+                Assigner::Greedy,
+                &never,
+                &OnceLock::new(),
+                first,
+            )
+            .unwrap()
+            .unwrap();
             assert!(own.metrics.filled > 0, "seed {seed}");
             assert_eq!(own.assignments, ahead.assignments, "seed {seed}");
             assert_eq!(own.idle_moves, ahead.idle_moves, "seed {seed}");
             assert_eq!(own.unfilled, ahead.unfilled, "seed {seed}");
             assert_eq!(own.collision, ahead.collision, "seed {seed}");
+        }
+    }
+
+    #[test]
+    fn a_plan_is_better_with_more_vacancies_filled_or_as_many_sooner() {
+        let than = (46, 10.4);
+        assert!(fills_more_or_sooner(47, 40.0, than));
+        assert!(fills_more_or_sooner(46, 10.0, than));
+        assert!(
+            !fills_more_or_sooner(46, 10.4, than),
+            "as many as soon is no better"
+        );
+        assert!(
+            !fills_more_or_sooner(46, 10.4 - 1e-12, than),
+            "rounding is no better"
+        );
+        assert!(!fills_more_or_sooner(46, 12.0, than));
+        assert!(
+            !fills_more_or_sooner(45, 1.0, than),
+            "fewer filled never wins on time"
+        );
+    }
+
+    /// A greedy merge told the bottleneck plan's figures stops before its final check
+    /// only when it cannot end better, so the plan is the one it gives when it runs on.
+    #[test]
+    fn a_greedy_merge_that_cannot_end_better_stops_and_the_plan_is_the_same() {
+        let (show, grid) = sixty();
+        let (_, input) = two_fallen(&show, &grid);
+        let params = RecoveryParams::default();
+        let prep = prepare(&input, &params).unwrap();
+        let never = AtomicBool::new(false);
+        let full = merge_with(
+            &input,
+            &params,
+            &prep,
+            Assigner::Greedy,
+            &never,
+            &OnceLock::new(),
+            None,
+        )
+        .unwrap()
+        .expect("not cancelled");
+        let (filled, rec) = (full.metrics.filled, full.metrics.recovery_s);
+        assert!(filled > 0 && rec > 0.0, "{:?}", full.metrics);
+        let told = |than: (usize, f64)| {
+            let beat = OnceLock::new();
+            beat.set(than).unwrap();
+            merge_with(&input, &params, &prep, Assigner::Greedy, &never, &beat, None).unwrap()
+        };
+        // Against a plan at least as good it stops; against a worse one it runs on to the
+        // same plan as without.
+        assert!(told((filled, rec)).is_none());
+        assert!(told((filled + 1, rec + 100.0)).is_none());
+        for worse in [(filled.saturating_sub(1), 0.0), (filled, rec + 1.0)] {
+            let on = told(worse).expect("a merge that may end better runs on");
+            assert_eq!(on.assignments, full.assignments);
+            assert_eq!(on.metrics, full.metrics);
         }
     }
 
