@@ -248,8 +248,9 @@ enum BenchCmd {
         format: Format,
     },
     /// Fusion + planning in process: the RRT-DAG against the straight-line baseline on the
-    /// same simulated incidents (JSON: `{"planner": [{"planner", "drones", "incidents",
-    /// "predictor", "movers_range", "simulated", "mean_movers", "mean_evacuees", "p50_ms", "p99_ms", "plan_p50_ms", "plan_p99_ms", "cpu_p50_ms",
+    /// same simulated incidents, each timed `--repeats` times and counted with its medians
+    /// (JSON: `{"planner": [{"planner", "drones", "incidents", "repeats",
+    /// "predictor", "movers_range", "simulated", "mean_movers", "mean_evacuees", "p50_ms", "p99_ms", "p99_first_ms", "plan_p50_ms", "plan_p99_ms", "cpu_p50_ms",
     /// "cpu_p99_ms", "valid_rate",
     /// "collision_free_rate", "mean_psafe", "ratio_p99_vs_straight_line"}]}`).
     Planner {
