@@ -869,44 +869,25 @@ pub fn plan_recovery(
 ) -> Result<RecoveryPlan, RecoveryError> {
     let prep = prepare(input, params)?;
     if params.assigner != Assigner::Bottleneck {
-        let never = AtomicBool::new(false);
-        return merge_with(
-            input,
-            params,
-            &prep,
-            params.assigner,
-            &never,
-            &OnceLock::new(),
-            None,
-        )?
-        .ok_or(RecoveryError::Cancelled);
+        return merge_with(input, params, &prep, params.assigner, &Stop::default(), None)?
+            .ok_or(RecoveryError::Cancelled);
     }
     // The greedy merge runs on the other core while the bottleneck one does, and is
     // cancelled as soon as the bottleneck plan turns out not to need it. Its first tables
     // (nearest drones arrive later: usually the longer window of the two) are made
     // first, on both cores.
     let first = greedy_first_tables(input, params, &prep, 2);
-    let cancel = AtomicBool::new(false);
-    let never = AtomicBool::new(false);
-    // The bottleneck plan's (filled, full recovery s), once known: the greedy merge stops
-    // before its final check when it can no longer end better.
-    let beat: OnceLock<(usize, f64)> = OnceLock::new();
+    let stop = Stop::default();
     let (plan, greedy) = std::thread::scope(|s| {
-        let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &cancel, &beat, first));
-        let plan = merge_with(
-            input,
-            params,
-            &prep,
-            Assigner::Bottleneck,
-            &never,
-            &OnceLock::new(),
-            None,
-        );
+        let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &stop, first));
+        let plan = merge_with(input, params, &prep, Assigner::Bottleneck, &Stop::default(), None);
         match &plan {
+            // Told the plan to beat, the greedy merge stops before its final check when it
+            // can no longer end better.
             Ok(Some(p)) if greedy_may_win(&p.metrics) => {
-                let _ = beat.set((p.metrics.filled, p.metrics.recovery_s));
+                let _ = stop.beat.set((p.metrics.filled, p.metrics.recovery_s));
             }
-            _ => cancel.store(true, Ordering::Relaxed),
+            _ => stop.cancel.store(true, Ordering::Relaxed),
         }
         (plan, greedy.join())
     });
@@ -1129,17 +1110,23 @@ fn since_end(input: &RecoveryInput<'_>, step: u32) -> f64 {
     f64::from(step.saturating_sub(input.t_end)) * input.show.dt()
 }
 
-/// Assigns with `assigner` and merges the transits; `None` when `cancel` was set, or
-/// when, once the rounds are done, `beat` holds a plan's (filled, full recovery s) this
-/// merge cannot end better than (see [`fills_more_or_sooner`]).
-#[allow(clippy::too_many_arguments)]
+/// What stops a merge another thread runs (the default: nothing).
+#[derive(Debug, Default)]
+struct Stop {
+    /// Set: the merge stops at its next candidate.
+    cancel: AtomicBool,
+    /// A plan's (filled, full recovery s): once the rounds are done, the merge stops when
+    /// it cannot end better than it (see [`fills_more_or_sooner`]).
+    beat: OnceLock<(usize, f64)>,
+}
+
+/// Assigns with `assigner` and merges the transits; `None` when `stop` stopped it.
 fn merge_with(
     input: &RecoveryInput<'_>,
     params: &RecoveryParams,
     prep: &Prepared<'_>,
     assigner: Assigner,
-    cancel: &AtomicBool,
-    beat: &OnceLock<(usize, f64)>,
+    stop: &Stop,
     first: Option<FirstTables>,
 ) -> Result<Option<RecoveryPlan>, RecoveryError> {
     let start = input.start;
@@ -1274,7 +1261,7 @@ fn merge_with(
         order.sort_by(|a, b| b.2.cmp(&a.2).then(a.0.cmp(&b.0)));
         let mut failed = 0usize;
         for (r, c, earliest) in order {
-            if cancel.load(Ordering::Relaxed) {
+            if stop.cancel.load(Ordering::Relaxed) {
                 return Ok(None);
             }
             let me = input.hidden[c].id;
@@ -1343,12 +1330,14 @@ fn merge_with(
         rounds,
         "assigned and merged"
     );
-    let latest = accepted
-        .iter()
-        .map(|a| since_end(input, a.rendezvous))
-        .fold(0.0, f64::max);
-    if let Some(&b) = beat.get()
-        && !fills_more_or_sooner(accepted.len(), latest, b)
+    let latest = || {
+        accepted
+            .iter()
+            .map(|a| since_end(input, a.rendezvous))
+            .fold(0.0, f64::max)
+    };
+    if let Some(&b) = stop.beat.get()
+        && !fills_more_or_sooner(accepted.len(), latest(), b)
     {
         tracing::debug!(
             accepted = accepted.len(),
@@ -2420,7 +2409,6 @@ fn finish(
 ) -> RecoveryPlan {
     let dt = input.show.dt();
     accepted.sort_by_key(|a| input.vacancies[a.row]);
-    let since_end = |step: u32| since_end(input, step);
     let assignments: Vec<Assignment> = accepted
         .iter()
         .map(|a| {
@@ -2446,7 +2434,10 @@ fn finish(
         .filter(|r| !filled.contains(r))
         .map(|r| input.vacancies[r])
         .collect();
-    let each: Vec<f64> = assignments.iter().map(|a| since_end(a.rendezvous_step)).collect();
+    let each: Vec<f64> = assignments
+        .iter()
+        .map(|a| since_end(input, a.rendezvous_step))
+        .collect();
     let n = input.vacancies.len();
     let metrics = RecoveryMetrics {
         vacancies: n,
@@ -2460,7 +2451,7 @@ fn finish(
         max_transit_s: assignments.iter().map(|a| a.transit_s).fold(0.0, f64::max),
         total_travel_m: assignments.iter().map(|a| a.travel_m).sum(),
         recovery_s_each: each,
-        assigned_recovery_s: first.1.map_or(0.0, since_end),
+        assigned_recovery_s: first.1.map_or(0.0, |s| since_end(input, s)),
         assigned: first.0,
         retimed,
         rounds,
@@ -2542,7 +2533,6 @@ mod tests {
     #[test]
     fn the_greedy_tables_made_ahead_give_the_same_plan() {
         let params = RecoveryParams::default();
-        let never = AtomicBool::new(false);
         for seed in [2, 3] {
             let bp = crate::bench::BenchParams {
                 seed,
@@ -2553,28 +2543,12 @@ mod tests {
             let prep = prepare(&input, &params).unwrap();
             let first = greedy_first_tables(&input, &params, &prep, 2);
             assert!(first.is_some(), "seed {seed}: a greedy assignment");
-            let own = merge_with(
-                &input,
-                &params,
-                &prep,
-                Assigner::Greedy,
-                &never,
-                &OnceLock::new(),
-                None,
-            )
-            .unwrap()
-            .unwrap();
-            let ahead = merge_with(
-                &input,
-                &params,
-                &prep,
-                Assigner::Greedy,
-                &never,
-                &OnceLock::new(),
-                first,
-            )
-            .unwrap()
-            .unwrap();
+            let own = merge_with(&input, &params, &prep, Assigner::Greedy, &Stop::default(), None)
+                .unwrap()
+                .unwrap();
+            let ahead = merge_with(&input, &params, &prep, Assigner::Greedy, &Stop::default(), first)
+                .unwrap()
+                .unwrap();
             assert!(own.metrics.filled > 0, "seed {seed}");
             assert_eq!(own.assignments, ahead.assignments, "seed {seed}");
             assert_eq!(own.idle_moves, ahead.idle_moves, "seed {seed}");
@@ -2611,24 +2585,15 @@ mod tests {
         let (_, input) = two_fallen(&show, &grid);
         let params = RecoveryParams::default();
         let prep = prepare(&input, &params).unwrap();
-        let never = AtomicBool::new(false);
-        let full = merge_with(
-            &input,
-            &params,
-            &prep,
-            Assigner::Greedy,
-            &never,
-            &OnceLock::new(),
-            None,
-        )
-        .unwrap()
-        .expect("not cancelled");
+        let full = merge_with(&input, &params, &prep, Assigner::Greedy, &Stop::default(), None)
+            .unwrap()
+            .expect("not cancelled");
         let (filled, rec) = (full.metrics.filled, full.metrics.recovery_s);
         assert!(filled > 0 && rec > 0.0, "{:?}", full.metrics);
         let told = |than: (usize, f64)| {
-            let beat = OnceLock::new();
-            beat.set(than).unwrap();
-            merge_with(&input, &params, &prep, Assigner::Greedy, &never, &beat, None).unwrap()
+            let stop = Stop::default();
+            stop.beat.set(than).unwrap();
+            merge_with(&input, &params, &prep, Assigner::Greedy, &stop, None).unwrap()
         };
         // Against a plan at least as good it stops; against a worse one it runs on to the
         // same plan as without.
