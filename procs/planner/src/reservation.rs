@@ -8,9 +8,10 @@
 //! last sample.
 //!
 //! A table of every tile would cost millions of hash inserts per incident at 1,000 drones;
-//! instead each step keeps its segments sorted by the coarse bucket of their midpoint (a
-//! sorted key array beside them), a query looks at the neighbouring buckets only, one run
-//! of the array per row of buckets along x (found by binary search), and only
+//! instead each step keeps its segments sorted by the coarse bucket of their midpoint, a
+//! query looks at the neighbouring buckets only, one run of segments per row of buckets
+//! along x (two lookups in a directory of every bucket of the step's box, or a binary
+//! search of a sorted key array when the step's segments are spread thin), and only
 //! pairs at a distance between `2r` (surely sharing a cell) and `2r` + a cell diagonal
 //! (surely not) are decided on their cells.
 //!
@@ -53,13 +54,12 @@ struct StepIndex {
     /// The step's segments: once indexed, `segs[..tail]` sorted by the key of their
     /// midpoint's bucket (in the order reserved within a bucket), the rest as reserved.
     segs: Vec<Segment>,
-    /// The bucket key of each of `segs[..tail]` (empty while the step is not indexed:
-    /// at most [`LINEAR`] segments). Keys of buckets side by side along x are
-    /// consecutive, so the buckets a query meets along x are one run of this array.
-    keys: Vec<u64>,
+    /// How `segs[..tail]` are found by bucket.
+    index: BucketIndex,
     /// Segments from this index on are not in the index (scanned one by one): a few
     /// reserved after the last rebuild, so that fixing one plan after another does not
-    /// re-sort every step each time.
+    /// re-sort every step each time. 0 while the step is not indexed (at most [`LINEAR`]
+    /// segments).
     tail: usize,
     sealed: bool,
     /// Segments longer than [`LONG_HALF`] twice (a body reported far from where it was a
@@ -72,6 +72,36 @@ struct StepIndex {
     lo: [f64; 3],
     hi: [f64; 3],
 }
+
+/// How a step's indexed segments (sorted by bucket key: `z`, then `y`, then `x`) are
+/// found by the buckets of their midpoints.
+#[derive(Debug, Clone, Default)]
+enum BucketIndex {
+    /// Not indexed (at most [`LINEAR`] segments, scanned one by one).
+    #[default]
+    None,
+    /// The bucket key of each indexed segment: the buckets a query meets along x are one
+    /// run of this array (keys of buckets side by side along x are consecutive), found by
+    /// binary search. For steps whose segments are spread over far more buckets than
+    /// there are segments.
+    Keys(Vec<u64>),
+    /// Every bucket of the box `lo ..= lo + n - 1` (bucket indices) that holds every
+    /// indexed midpoint, `x` fastest, then `y`, then `z` (the keys' order): the segments
+    /// of bucket `c` are `segs[starts[c]..starts[c + 1]]`, so a query's run of buckets
+    /// along x is two lookups. For steps with at most [`DENSE_CELLS`] buckets per
+    /// segment in that box (a formation: drones metres apart).
+    Dense {
+        lo: [i64; 3],
+        n: [usize; 3],
+        starts: Vec<u32>,
+    },
+}
+
+/// A step's index is [`BucketIndex::Dense`] when the box of its midpoints' buckets has at
+/// most this many buckets per segment (plus [`DENSE_EXTRA`]): its directory is then no
+/// larger than a key array of 8 bytes a segment would be, twice over.
+const DENSE_CELLS: usize = 4;
+const DENSE_EXTRA: usize = 64;
 
 impl StepIndex {
     /// Adds `seg`; its half-length if it widens the queries' reach (0 for a long one).
@@ -113,6 +143,9 @@ pub struct Reservations {
     parked: usize,
     /// Owners whose bodies the queries pass over ([`Reservations::set_ignored`]).
     ignored: HashSet<DroneId, BuildHasherDefault<KeyHasher>>,
+    /// Whether steps may be indexed [`BucketIndex::Dense`] (off only in the tests that
+    /// compare both indexes).
+    dense: bool,
 }
 
 impl Reservations {
@@ -133,6 +166,7 @@ impl Reservations {
             parked_at: KeyMap::default(),
             parked: 0,
             ignored: HashSet::default(),
+            dense: true,
         }
     }
 
@@ -301,30 +335,65 @@ impl Reservations {
     fn seal_parts(&mut self, threads: usize, min_new: usize) {
         let grid = self.grid;
         let bucket = self.bucket;
+        let dense = self.dense;
         let seal_step = move |idx: &mut StepIndex| {
             if idx.sealed {
                 return;
             }
             idx.sealed = true;
             let loose = idx.segs.len() - idx.tail;
-            if idx.segs.len() <= LINEAR || (!idx.keys.is_empty() && loose <= LINEAR) {
+            if idx.segs.len() <= LINEAR || (idx.tail > 0 && loose <= LINEAR) {
                 return;
             }
-            let mut keyed: Vec<(u64, u32)> = idx
+            let buckets: Vec<[i64; 3]> = idx
                 .segs
                 .iter()
-                .enumerate()
-                .map(|(i, s)| {
-                    let b = bucket_index(&grid, bucket, &nalgebra::center(&s.a, &s.b));
-                    (Self::key(b), i as u32)
-                })
+                .map(|s| bucket_index(&grid, bucket, &nalgebra::center(&s.a, &s.b)))
                 .collect();
-            // (key, position): within a bucket the order the segments were reserved in
-            // (the sorted prefix already is, and the tail comes after it).
-            keyed.sort_unstable();
-            idx.segs = keyed.iter().map(|&(_, i)| idx.segs[i as usize]).collect();
-            idx.keys.clear();
-            idx.keys.extend(keyed.iter().map(|&(k, _)| k));
+            let (mut lo, mut hi) = ([i64::MAX; 3], [i64::MIN; 3]);
+            for b in &buckets {
+                for ax in 0..3 {
+                    lo[ax] = lo[ax].min(b[ax]);
+                    hi[ax] = hi[ax].max(b[ax]);
+                }
+            }
+            let n = [0, 1, 2].map(|ax| (hi[ax] - lo[ax]) as usize + 1);
+            let cells = n[0].saturating_mul(n[1]).saturating_mul(n[2]);
+            if dense && cells <= DENSE_CELLS * idx.segs.len() + DENSE_EXTRA {
+                // A counting sort by bucket, stable: within a bucket the order the segments
+                // were reserved in (the sorted prefix already is, and the tail comes after
+                // it), as the keys' sort below.
+                let cell = |b: &[i64; 3]| {
+                    ((b[2] - lo[2]) as usize * n[1] + (b[1] - lo[1]) as usize) * n[0]
+                        + (b[0] - lo[0]) as usize
+                };
+                let mut starts = vec![0u32; cells + 1];
+                for b in &buckets {
+                    starts[cell(b) + 1] += 1;
+                }
+                for c in 0..cells {
+                    starts[c + 1] += starts[c];
+                }
+                let mut next = starts[..cells].to_vec();
+                let mut sorted = idx.segs.clone();
+                for (seg, b) in idx.segs.iter().zip(&buckets) {
+                    let c = cell(b);
+                    sorted[next[c] as usize] = *seg;
+                    next[c] += 1;
+                }
+                idx.segs = sorted;
+                idx.index = BucketIndex::Dense { lo, n, starts };
+            } else {
+                let mut keyed: Vec<(u64, u32)> = buckets
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &b)| (Self::key(b), i as u32))
+                    .collect();
+                // (key, position): within a bucket the order the segments were reserved in.
+                keyed.sort_unstable();
+                idx.segs = keyed.iter().map(|&(_, i)| idx.segs[i as usize]).collect();
+                idx.index = BucketIndex::Keys(keyed.iter().map(|&(k, _)| k).collect());
+            }
             idx.tail = idx.segs.len();
         };
         // One thread (every seal after a plan is fixed) counts nothing.
@@ -373,6 +442,7 @@ impl Reservations {
             parked_at: KeyMap::default(),
             parked: 0,
             ignored: HashSet::default(),
+            dense: self.dense,
         }
     }
 
@@ -423,41 +493,63 @@ impl Reservations {
         if let Some(seg) = idx.segs[idx.tail.min(idx.segs.len())..].iter().find(|s| check(s)) {
             return Some(seg.owner);
         }
-        if idx.keys.is_empty() {
+        if matches!(idx.index, BucketIndex::None) {
             return None;
         }
-        // The buckets of midpoints within reach.
+        // The buckets of midpoints within reach. Both indexes visit the segments within
+        // reach in key order, so the owner found is the first conflicting one in that
+        // order whichever index the step has.
         let mid = nalgebra::center(a, b);
         let reach = near + self.half_max + 0.5 * (b - a).norm();
         let b0 = self.bucket_of(&(mid - Vector3::repeat(reach)));
         let b1 = self.bucket_of(&(mid + Vector3::repeat(reach)));
-        // More rows of buckets than indexed segments (a query segment far longer than a
-        // step's flight): scanning the segments is the cheaper exact answer. So no query
-        // visits more rows than the step has segments.
-        let rows = (b1[1] - b0[1] + 1)
-            .max(0)
-            .saturating_mul((b1[2] - b0[2] + 1).max(0));
-        if rows > idx.keys.len() as i64 {
-            return idx.segs[..idx.keys.len()]
-                .iter()
-                .find(|s| check(s))
-                .map(|s| s.owner);
-        }
-        for bk in b0[2]..=b1[2] {
-            for bj in b0[1]..=b1[1] {
-                let (first, last) = (Self::key([b0[0], bj, bk]), Self::key([b1[0], bj, bk]));
-                let start = idx.keys.partition_point(|&k| k < first);
-                for (&k, seg) in idx.keys[start..].iter().zip(&idx.segs[start..]) {
-                    if k > last {
-                        break;
-                    }
-                    if check(seg) {
-                        return Some(seg.owner);
+        match &idx.index {
+            BucketIndex::None => None,
+            BucketIndex::Dense { lo, n, starts } => {
+                let span = |ax: usize| (b0[ax].max(lo[ax]), b1[ax].min(lo[ax] + n[ax] as i64 - 1));
+                let ((i0, i1), (j0, j1), (k0, k1)) = (span(0), span(1), span(2));
+                if i0 > i1 {
+                    return None;
+                }
+                let (x0, x1) = ((i0 - lo[0]) as usize, (i1 - lo[0]) as usize);
+                for bk in k0..=k1 {
+                    for bj in j0..=j1 {
+                        let row = ((bk - lo[2]) as usize * n[1] + (bj - lo[1]) as usize) * n[0];
+                        let run = starts[row + x0] as usize..starts[row + x1 + 1] as usize;
+                        if let Some(seg) = idx.segs[run].iter().find(|s| check(s)) {
+                            return Some(seg.owner);
+                        }
                     }
                 }
+                None
+            }
+            BucketIndex::Keys(keys) => {
+                // More rows of buckets than indexed segments (a query segment far longer
+                // than a step's flight): scanning the segments is the cheaper exact
+                // answer. So no query visits more rows than the step has segments.
+                let rows = (b1[1] - b0[1] + 1)
+                    .max(0)
+                    .saturating_mul((b1[2] - b0[2] + 1).max(0));
+                if rows > keys.len() as i64 {
+                    return idx.segs[..keys.len()].iter().find(|s| check(s)).map(|s| s.owner);
+                }
+                for bk in b0[2]..=b1[2] {
+                    for bj in b0[1]..=b1[1] {
+                        let (first, last) = (Self::key([b0[0], bj, bk]), Self::key([b1[0], bj, bk]));
+                        let start = keys.partition_point(|&k| k < first);
+                        for (&k, seg) in keys[start..].iter().zip(&idx.segs[start..]) {
+                            if k > last {
+                                break;
+                            }
+                            if check(seg) {
+                                return Some(seg.owner);
+                            }
+                        }
+                    }
+                }
+                None
             }
         }
-        None
     }
 
     /// The first step of `traj` from `from` on that conflicts, with the other drone (see
@@ -725,6 +817,48 @@ mod tests {
                 .is_err()
             });
             proptest::prop_assert_eq!(table, check);
+        }
+
+        /// The dense bucket directory and the sorted keys name the same owner for every
+        /// query (both visit the segments within reach in key order), with a tail of
+        /// segments reserved after the index was built as well.
+        #[test]
+        fn the_dense_directory_finds_the_owner_the_sorted_keys_find(
+            ends in proptest::collection::vec(line_end(), 30..90),
+            late in 0usize..30,
+            queries in proptest::collection::vec(line_end(), 1..12),
+        ) {
+            let g = grid();
+            let body = Body::default();
+            let trajs: Vec<Trajectory> = ends.iter().map(short_line).collect();
+            let (mut dense, mut keys) = (Reservations::new(&g, &body), Reservations::new(&g, &body));
+            keys.dense = false;
+            let split = trajs.len() - late.min(trajs.len());
+            for table in [&mut dense, &mut keys] {
+                for (i, t) in trajs[..split].iter().enumerate() {
+                    table.reserve(DroneId(i as u32 + 10), t, 0, 10);
+                }
+                table.seal();
+                for (i, t) in trajs.iter().enumerate().skip(split) {
+                    table.reserve(DroneId(i as u32 + 10), t, 0, 10);
+                }
+                table.seal();
+            }
+            let is_dense = |s: &StepIndex| matches!(s.index, BucketIndex::Dense { .. });
+            proptest::prop_assert!(dense.steps.iter().any(is_dense), "no step of the dense table is dense");
+            proptest::prop_assert!(!keys.steps.iter().any(is_dense), "a step of the keys' table is dense");
+            for q in &queries {
+                let mine = short_line(q);
+                for s in 0..=10 {
+                    let a = mine.at(s).unwrap();
+                    let b = mine.at(s + 1).unwrap_or(a);
+                    proptest::prop_assert_eq!(
+                        dense.conflicts(DroneId(1), s, &a, &b),
+                        keys.conflicts(DroneId(1), s, &a, &b),
+                        "step {}", s
+                    );
+                }
+            }
         }
 
         /// A table grown window by window (the steps after the last window added, then
