@@ -130,7 +130,8 @@ impl StepIndex {
 pub struct Reservations {
     grid: Grid,
     radius: f64,
-    bucket: f64,
+    /// Buckets per metre (the inverse of a bucket's width).
+    per_bucket: f64,
     first_step: u32,
     steps: Vec<StepIndex>,
     /// Largest half-length of a reserved segment up to [`LONG_HALF`] (widens a query's
@@ -156,10 +157,11 @@ impl Reservations {
         // within `near` plus both half-lengths: with buckets twice that wide (for segments
         // up to a metre), a query looks at two buckets per axis.
         let near = 2.0 * body.radius + 3f64.sqrt() * grid.spec().cell;
+        let bucket = (2.0 * (near + 1.0)).max(1.0);
         Self {
             grid: *grid,
             radius: body.radius,
-            bucket: (2.0 * (near + 1.0)).max(1.0),
+            per_bucket: 1.0 / bucket,
             first_step: 0,
             steps: Vec::new(),
             half_max: 0.0,
@@ -186,7 +188,7 @@ impl Reservations {
     }
 
     fn bucket_of(&self, p: &Point3<f64>) -> [i64; 3] {
-        bucket_index(&self.grid, self.bucket, p)
+        bucket_index(&self.grid, self.per_bucket, p)
     }
 
     fn key([i, j, k]: [i64; 3]) -> u64 {
@@ -334,7 +336,7 @@ impl Reservations {
     /// segments.
     fn seal_parts(&mut self, threads: usize, min_new: usize) {
         let grid = self.grid;
-        let bucket = self.bucket;
+        let per_bucket = self.per_bucket;
         let dense = self.dense;
         let seal_step = move |idx: &mut StepIndex| {
             if idx.sealed {
@@ -348,7 +350,7 @@ impl Reservations {
             let buckets: Vec<[i64; 3]> = idx
                 .segs
                 .iter()
-                .map(|s| bucket_index(&grid, bucket, &nalgebra::center(&s.a, &s.b)))
+                .map(|s| bucket_index(&grid, per_bucket, &nalgebra::center(&s.a, &s.b)))
                 .collect();
             let (mut lo, mut hi) = ([i64::MAX; 3], [i64::MIN; 3]);
             for b in &buckets {
@@ -435,7 +437,7 @@ impl Reservations {
         Self {
             grid: self.grid,
             radius: self.radius,
-            bucket: self.bucket,
+            per_bucket: self.per_bucket,
             first_step: 0,
             steps: Vec::new(),
             half_max: 0.0,
@@ -566,12 +568,17 @@ impl Reservations {
 /// Offset of bucket indices in a key (21 bits per axis).
 const BUCKET_OFFSET: i64 = 1 << 20;
 
-/// The bucket of `p` on `grid` for buckets of `bucket` metres, each index clamped to the
+/// The bucket of `p` on `grid` for buckets `1 / per_metre` metres wide, each index clamped to the
 /// 21 bits of a key: every point further than about a million buckets from the stage
 /// shares the edge bucket, which only makes the exact checks look at more segments.
-fn bucket_index(grid: &Grid, bucket: f64, p: &Point3<f64>) -> [i64; 3] {
+///
+/// `per_metre` is the inverse of the bucket's width: a product, not a quotient, as every
+/// query finds two buckets. The buckets stay ordered as the points are (the floor of a
+/// product with a positive constant is monotone), which is all the index needs.
+fn bucket_index(grid: &Grid, per_metre: f64, p: &Point3<f64>) -> [i64; 3] {
     let m = grid.stage().min();
-    [0, 1, 2].map(|a| floor_i64((p[a] - m[a]) / bucket).clamp(-BUCKET_OFFSET, BUCKET_OFFSET - 1))
+    let index = |x: f64, o: f64| floor_i64((x - o) * per_metre).clamp(-BUCKET_OFFSET, BUCKET_OFFSET - 1);
+    [index(p.x, m.x), index(p.y, m.y), index(p.z, m.z)]
 }
 
 /// `x.floor() as i64` without the libm call (`floor` is not an instruction on baseline
