@@ -976,15 +976,6 @@ fn prepare<'a>(input: &RecoveryInput<'a>, params: &RecoveryParams) -> Result<Pre
         })
         .collect();
     let clock = std::time::Instant::now();
-    let Idles {
-        plans: idles,
-        unresolved: idle_conflict,
-        closes,
-    } = choose_idles(input, &slots)?;
-    tracing::debug!(
-        ms = clock.elapsed().as_secs_f64() * 1e3,
-        "idle plans of the parked drones"
-    );
     // A slot that a fallen drone still in the air may cross is joined only after that.
     let obstacles = input.obstacle_table();
     let nobody = DroneId(u32::MAX);
@@ -1010,7 +1001,21 @@ fn prepare<'a>(input: &RecoveryInput<'a>, params: &RecoveryParams) -> Result<Pre
         latest_clear = ?not_before.iter().max(),
         "slots crossed by fallen drones still in the air"
     );
-    let table = cost_table(input, &legs, &not_before, max_transit);
+    // The parked drones' idle plans on one core first, while the cost table starts on
+    // the other.
+    let (table, idles) = cost_table_and(input, &legs, &not_before, max_transit, || {
+        let idles = choose_idles(input, &slots);
+        tracing::debug!(
+            ms = clock.elapsed().as_secs_f64() * 1e3,
+            "idle plans of the parked drones"
+        );
+        idles
+    })?;
+    let Idles {
+        plans: idles,
+        unresolved: idle_conflict,
+        closes,
+    } = idles?;
     tracing::debug!(ms = clock.elapsed().as_secs_f64() * 1e3, "cost table");
     Ok(Prepared {
         slots,
@@ -1504,15 +1509,18 @@ fn check_input(input: &RecoveryInput<'_>) -> Result<(), RecoveryError> {
     Ok(())
 }
 
-/// The cost of every (vacancy, hidden) pair, on both cores.
+/// The cost of every (vacancy, hidden) pair, on both cores, and what `other` returns, run
+/// first on the second core (the rows are handed out one by one, so the first core does
+/// more of them meanwhile).
 /// A rendezvous comes at most `max_transit` steps after the start, or after the slot's
 /// `not_before` step.
-fn cost_table(
+fn cost_table_and<T: Send>(
     input: &RecoveryInput<'_>,
     legs: &[Vec<Leg<'_>>],
     not_before: &[u32],
     max_transit: u32,
-) -> CostTable {
+    other: impl FnOnce() -> T + Send,
+) -> Result<(CostTable, T), RecoveryError> {
     let dt = input.show.dt();
     let (rows, cols) = (legs.len(), input.hidden.len());
     let row_costs = |r: usize| -> Vec<Option<Cost>> {
@@ -1525,21 +1533,34 @@ fn cost_table(
             })
             .collect()
     };
-    let half = rows / 2;
-    let parallel = std::thread::scope(|s| {
-        let h = s.spawn(|| (half..rows).map(row_costs).collect::<Vec<_>>());
-        let mut a: Vec<Vec<Option<Cost>>> = (0..half).map(row_costs).collect();
-        h.join().map(|b| {
-            a.extend(b);
-            a
-        })
+    let next = AtomicUsize::new(0);
+    let take_rows = || {
+        let mut done = Vec::new();
+        loop {
+            let r = next.fetch_add(1, Ordering::Relaxed);
+            if r >= rows {
+                return done;
+            }
+            done.push((r, row_costs(r)));
+        }
+    };
+    let (mut mine, theirs) = std::thread::scope(|s| {
+        let h = s.spawn(|| {
+            let t = other();
+            (t, take_rows())
+        });
+        let mine = take_rows();
+        (mine, h.join())
     });
-    let per_row = parallel.unwrap_or_else(|_| (0..rows).map(row_costs).collect());
-    CostTable {
+    let (t, theirs) = theirs.map_err(|_| RecoveryError::Worker)?;
+    mine.extend(theirs);
+    mine.sort_unstable_by_key(|(r, _)| *r);
+    let table = CostTable {
         rows,
         cols,
-        cells: per_row.into_iter().flatten().collect(),
-    }
+        cells: mine.into_iter().flat_map(|(_, costs)| costs).collect(),
+    };
+    Ok((table, t))
 }
 
 /// Finds a conflict-free transit of `me` to its slot: the earliest rendezvous, later ones
