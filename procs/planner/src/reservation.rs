@@ -241,13 +241,27 @@ impl Reservations {
         if from > to {
             return;
         }
+        // Trajectory by trajectory (each read in order, not a point of every one per
+        // step), so each step still takes the items' segments in their order.
         let fill = |chunk: &mut [StepIndex], first: u32| -> f64 {
             let mut half = 0.0f64;
-            for (s, idx) in (first..).zip(chunk.iter_mut()) {
+            for idx in chunk.iter_mut() {
                 idx.segs.reserve(items.len());
-                for &(owner, traj) in items {
-                    let Some(a) = traj.at(s) else { continue };
-                    let b = traj.at(s + 1).unwrap_or(a);
+            }
+            let last = first + (chunk.len() as u32 - 1);
+            for &(owner, traj) in items {
+                let (lo, hi) = (first.max(traj.start_step()), last.min(traj.end_step()));
+                if lo > hi {
+                    continue;
+                }
+                let points = traj.points();
+                let i0 = (lo - traj.start_step()) as usize;
+                for (k, idx) in chunk[(lo - first) as usize..=(hi - first) as usize]
+                    .iter_mut()
+                    .enumerate()
+                {
+                    let a = points[i0 + k];
+                    let b = points.get(i0 + k + 1).copied().unwrap_or(a);
                     half = half.max(idx.push(Segment { a, b, owner }));
                 }
             }
