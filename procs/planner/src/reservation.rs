@@ -98,9 +98,11 @@ enum BucketIndex {
 }
 
 /// A step's index is [`BucketIndex::Dense`] when the box of its midpoints' buckets has at
-/// most this many buckets per segment (plus [`DENSE_EXTRA`]): its directory is then no
-/// larger than a key array of 8 bytes a segment would be, twice over.
+/// most this many buckets per segment (plus [`DENSE_EXTRA`]): its directory (4 bytes a
+/// bucket) then takes at most twice what a key array (8 bytes a segment) would.
 const DENSE_CELLS: usize = 4;
+/// Buckets a step's directory may have beyond [`DENSE_CELLS`] per segment (a step of few
+/// segments in a box of a few buckets).
 const DENSE_EXTRA: usize = 64;
 
 impl StepIndex {
