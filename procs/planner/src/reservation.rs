@@ -689,6 +689,20 @@ mod tests {
         )
     }
 
+    /// Reserves `trajs` (drone `10 + i` each, steps 0–10) and seals, the last `late` of
+    /// them after the first seal: a bucket index and a tail reserved after it.
+    fn reserve_with_a_late_tail(table: &mut Reservations, trajs: &[Trajectory], late: usize) {
+        let split = trajs.len() - late.min(trajs.len());
+        for (i, t) in trajs[..split].iter().enumerate() {
+            table.reserve(DroneId(i as u32 + 10), t, 0, 10);
+        }
+        table.seal();
+        for (i, t) in trajs.iter().enumerate().skip(split) {
+            table.reserve(DroneId(i as u32 + 10), t, 0, 10);
+        }
+        table.seal();
+    }
+
     fn line(from: Point3<f64>, to: Point3<f64>, steps: u32) -> Trajectory {
         let pts = (0..=steps)
             .map(|s| from + (to - from) * (f64::from(s) / f64::from(steps)))
@@ -818,15 +832,7 @@ mod tests {
             let body = Body::default();
             let trajs: Vec<Trajectory> = ends.iter().map(short_line).collect();
             let mut r = Reservations::new(&g, &body);
-            let split = trajs.len() - late.min(trajs.len());
-            for (i, t) in trajs[..split].iter().enumerate() {
-                r.reserve(DroneId(i as u32 + 10), t, 0, 10);
-            }
-            r.seal();
-            for (i, t) in trajs.iter().enumerate().skip(split) {
-                r.reserve(DroneId(i as u32 + 10), t, 0, 10);
-            }
-            r.seal();
+            reserve_with_a_late_tail(&mut r, &trajs, late);
             let mine = short_line(&q);
             let table = r.trajectory_conflicts(DroneId(1), &mine, 0).is_some();
             let check = trajs.iter().enumerate().any(|(i, t)| {
@@ -856,16 +862,8 @@ mod tests {
             let trajs: Vec<Trajectory> = ends.iter().map(short_line).collect();
             let (mut dense, mut keys) = (Reservations::new(&g, &body), Reservations::new(&g, &body));
             keys.dense = false;
-            let split = trajs.len() - late.min(trajs.len());
             for table in [&mut dense, &mut keys] {
-                for (i, t) in trajs[..split].iter().enumerate() {
-                    table.reserve(DroneId(i as u32 + 10), t, 0, 10);
-                }
-                table.seal();
-                for (i, t) in trajs.iter().enumerate().skip(split) {
-                    table.reserve(DroneId(i as u32 + 10), t, 0, 10);
-                }
-                table.seal();
+                reserve_with_a_late_tail(table, &trajs, late);
             }
             let is_dense = |s: &StepIndex| matches!(s.index, BucketIndex::Dense { .. });
             proptest::prop_assert!(dense.steps.iter().any(is_dense), "no step of the dense table is dense");
