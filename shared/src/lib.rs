@@ -15,6 +15,7 @@
 //! * [`notify`]: readiness and heartbeat messages from a stage to its supervisor.
 //! * [`occupancy`]: per-tile probabilities, `combine`, `psafe`, zones and spaces.
 //! * [`plan`]: formation plans and their collision check.
+//! * [`par`]: work shared by the two cores.
 //! * [`show`]: the show model and its validation.
 //! * [`showgen`]: the built-in, seeded show generator.
 //! * [`showfile`]: loading and saving show files (`.skyc`, `.sgshow`).
@@ -27,6 +28,7 @@ pub mod grid;
 pub mod ipc;
 pub mod notify;
 pub mod occupancy;
+pub mod par;
 pub mod plan;
 pub mod runtime;
 pub mod show;

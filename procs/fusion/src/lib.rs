@@ -34,7 +34,6 @@ use showguard_shared::Trajectory;
 use showguard_shared::footprint::{Body, capsule_cells};
 use showguard_shared::grid::{CellKey, Grid, TileKey};
 use showguard_shared::occupancy::{Occupancy, Space, Zone, merge_pr};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 pub mod stage;
 
@@ -769,24 +768,19 @@ fn all_counts(
     let mut order: Vec<usize> = (0..rollouts.len()).collect();
     let points = |i: usize| -> usize { rollouts[i].paths.iter().map(Vec::len).sum() };
     order.sort_by_key(|&i| std::cmp::Reverse(points(i)));
-    let next = AtomicUsize::new(0);
-    let work = || -> Vec<(usize, Result<DroneCounts, FusionError>)> {
-        let mut out = Vec::new();
-        while let Some(&i) = order.get(next.fetch_add(1, Ordering::Relaxed)) {
-            let r = &rollouts[i];
+    let (counts, ()) = showguard_shared::par::map_on_two(
+        order.len(),
+        |k| {
+            let r = &rollouts[order[k]];
             let a = assigned.iter().find(|a| a.drone == r.drone);
-            out.push((i, drone_counts(grid, body, margin, r, a, t0)));
-        }
-        out
-    };
-    let (mine, theirs) = crossbeam::thread::scope(|s| {
-        let other = s.spawn(|_| work());
-        let mine = work();
-        (mine, other.join())
-    })
+            drone_counts(grid, body, margin, r, a, t0)
+        },
+        || (),
+    )
     .map_err(|_| FusionError::Worker)?;
+    // Back in the order of `rollouts`.
     let mut slots: Vec<Option<DroneCounts>> = (0..rollouts.len()).map(|_| None).collect();
-    for (i, c) in mine.into_iter().chain(theirs.map_err(|_| FusionError::Worker)?) {
+    for (&i, c) in order.iter().zip(counts) {
         slots[i] = Some(c?);
     }
     slots.into_iter().map(|c| c.ok_or(FusionError::Worker)).collect()

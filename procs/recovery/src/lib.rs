@@ -1510,8 +1510,8 @@ fn check_input(input: &RecoveryInput<'_>) -> Result<(), RecoveryError> {
 }
 
 /// The cost of every (vacancy, hidden) pair, on both cores, and what `other` returns, run
-/// first on the second core (the rows are handed out one by one, so the first core does
-/// more of them meanwhile).
+/// first on the second core ([`showguard_shared::par::map_on_two`]: the rows are handed
+/// out one by one, so the first core does more of them meanwhile).
 /// A rendezvous comes at most `max_transit` steps after the start, or after the slot's
 /// `not_before` step.
 fn cost_table_and<T: Send>(
@@ -1533,32 +1533,12 @@ fn cost_table_and<T: Send>(
             })
             .collect()
     };
-    let next = AtomicUsize::new(0);
-    let take_rows = || {
-        let mut done = Vec::new();
-        loop {
-            let r = next.fetch_add(1, Ordering::Relaxed);
-            if r >= rows {
-                return done;
-            }
-            done.push((r, row_costs(r)));
-        }
-    };
-    let (mut mine, theirs) = std::thread::scope(|s| {
-        let h = s.spawn(|| {
-            let t = other();
-            (t, take_rows())
-        });
-        let mine = take_rows();
-        (mine, h.join())
-    });
-    let (t, theirs) = theirs.map_err(|_| RecoveryError::Worker)?;
-    mine.extend(theirs);
-    mine.sort_unstable_by_key(|(r, _)| *r);
+    let (per_row, t) =
+        showguard_shared::par::map_on_two(rows, row_costs, other).map_err(|_| RecoveryError::Worker)?;
     let table = CostTable {
         rows,
         cols,
-        cells: mine.into_iter().flat_map(|(_, costs)| costs).collect(),
+        cells: per_row.into_iter().flatten().collect(),
     };
     Ok((table, t))
 }
