@@ -737,9 +737,9 @@ fn reserve(table: &mut Reservations, owner: DroneId, traj: &Trajectory, from: u3
 /// necessarily the first: up to `start` the steps are visited in order, and through the
 /// [`INHERITED_STEPS`] after it when a conflict at `start` was forgiven (the forgiving
 /// needs the order; with none at `start`, none later can be), after that the steps
-/// around `hint` (where an earlier
-/// candidate met someone) first, then every [`PROBE_STRIDE`]-th step, then the ones in
-/// between. A contact lasts several steps, so a plan in conflict is usually rejected
+/// around `hint` (where an earlier candidate met someone) first, then every
+/// [`PROBE_STRIDE`]-th step, then the ones in between (with a hint, each pass outward
+/// from it: see [`outward`]). A contact lasts several steps, so a plan in conflict is usually rejected
 /// after a few queries; a plan without one costs the same full scan either way.
 #[allow(clippy::too_many_arguments)]
 fn new_conflict(
@@ -784,16 +784,48 @@ fn new_conflict(
     if lo > to {
         return None;
     }
-    if let Some(h) = hint {
-        let (a, b) = (
-            h.saturating_sub(PROBE_STRIDE / 2).max(lo),
-            h.saturating_add(PROBE_STRIDE / 2).min(to),
-        );
-        if let found @ Some(_) = (a..=b).find_map(led) {
-            return found;
-        }
+    let Some(h) = hint else {
+        return (0..PROBE_STRIDE)
+            .find_map(|phase| (lo + phase..=to).step_by(PROBE_STRIDE as usize).find_map(led));
+    };
+    let (a, b) = (
+        h.saturating_sub(PROBE_STRIDE / 2).max(lo),
+        h.saturating_add(PROBE_STRIDE / 2).min(to),
+    );
+    if let found @ Some(_) = (a..=b).find_map(led) {
+        return found;
     }
-    (0..PROBE_STRIDE).find_map(|phase| (lo + phase..=to).step_by(PROBE_STRIDE as usize).find_map(led))
+    // The rest outward from the hint: a candidate that misses the drone met there
+    // usually meets it (or another one) a little earlier or later.
+    let h = h.clamp(lo, to);
+    (0..PROBE_STRIDE).find_map(|phase| {
+        outward(h + phase, lo, to, PROBE_STRIDE)
+            .filter(|s| *s < a || *s > b)
+            .find_map(led)
+    })
+}
+
+/// The steps of `lo..=to` that `stride` apart from `centre` (`centre` itself, when in
+/// range, and the steps that differ from it by a multiple of `stride`), nearest first:
+/// `centre`, then one stride up, one down, two up, …
+fn outward(centre: u32, lo: u32, to: u32, stride: u32) -> impl Iterator<Item = u32> {
+    let (c, lo, to, stride) = (
+        i64::from(centre),
+        i64::from(lo),
+        i64::from(to),
+        i64::from(stride.max(1)),
+    );
+    // Enough rings to reach both ends of the range from the centre.
+    let rings = ((c - lo).abs().max((to - c).abs()) / stride) + 1;
+    (0..=rings)
+        .flat_map(move |k| {
+            let up = c + k * stride;
+            let down = c - k * stride;
+            [Some(up), (k > 0).then_some(down)]
+        })
+        .flatten()
+        .filter(move |s| (lo..=to).contains(s))
+        .map(|s| s as u32)
 }
 
 /// Step stride of [`new_conflict`]'s first pass.
@@ -1296,7 +1328,7 @@ fn merge_with(
                     });
                 }
                 None => {
-                    tracing::debug!(slot = %input.vacancies[r], hidden = %me, "no conflict-free transit; pair forbidden");
+                    tracing::debug!(assigner = assigner.name(), slot = %input.vacancies[r], hidden = %me, "no conflict-free transit; pair forbidden");
                     table.forbid(r, c);
                     failed += 1;
                 }
@@ -2604,6 +2636,33 @@ mod tests {
             let on = told(worse).expect("a merge that may end better runs on");
             assert_eq!(on.assignments, full.assignments);
             assert_eq!(on.metrics, full.metrics);
+        }
+    }
+
+    #[test]
+    fn outward_visits_every_step_of_its_phase_once_nearest_first() {
+        for (centre, lo, to) in [
+            (50, 10, 90),
+            (10, 10, 90),
+            (90, 10, 90),
+            (200, 10, 90),
+            (0, 10, 90),
+            (7, 7, 7),
+        ] {
+            let mut all = Vec::new();
+            for phase in 0..PROBE_STRIDE {
+                let steps: Vec<u32> = outward(centre + phase, lo, to, PROBE_STRIDE).collect();
+                let d: Vec<u32> = steps.iter().map(|s| s.abs_diff(centre + phase)).collect();
+                assert!(d.windows(2).all(|w| w[0] <= w[1]), "{centre} {phase}: {steps:?}");
+                assert!(
+                    steps
+                        .iter()
+                        .all(|s| (s % PROBE_STRIDE) == (centre + phase) % PROBE_STRIDE)
+                );
+                all.extend(steps);
+            }
+            all.sort_unstable();
+            assert_eq!(all, (lo..=to).collect::<Vec<_>>(), "centre {centre}");
         }
     }
 

@@ -23,6 +23,13 @@ const ACCEL_MARGIN: f64 = 0.9;
 /// Speed samples per Hermite piece (τ = 0, 1/16, …, 1).
 const SPEED_SAMPLES: u32 = 16;
 
+/// The interior samples `k` (τ = k / [`SPEED_SAMPLES`]) in the order they are checked:
+/// the middle first, then the quarters, then the rest. A piece that is too fast is
+/// usually too fast in its middle (the speed of a curve from rest to rest peaks there at
+/// 1.5× the average), so most rejected pieces cost one sample; every sample is checked
+/// before a piece is accepted, so the answer is the same in any order.
+const SAMPLE_ORDER: [u32; 15] = [8, 4, 12, 2, 6, 10, 14, 1, 3, 5, 7, 9, 11, 13, 15];
+
 /// One cubic Hermite piece: from `(p, v)` to `(q, u)` in `t` seconds.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Hermite {
@@ -88,7 +95,7 @@ impl Hermite {
             return false;
         }
         let (vxy, vz) = (SPEED_MARGIN * lim.max_speed_xy, SPEED_MARGIN * lim.max_speed_z);
-        for k in 1..SPEED_SAMPLES {
+        for k in SAMPLE_ORDER {
             let x = f64::from(k) / f64::from(SPEED_SAMPLES);
             let w = self.velocity(x);
             if w.xy().norm_squared() > vxy * vxy || w.z.abs() > vz {
@@ -458,6 +465,13 @@ pub(crate) mod tests {
             .fold(0.0, f64::max);
         assert!(peak <= h.max_accel() + 1e-3, "{peak} > {}", h.max_accel());
         assert!(h.length() >= (h.q - h.p).norm());
+    }
+
+    #[test]
+    fn every_interior_speed_sample_is_checked_once() {
+        let mut k = SAMPLE_ORDER.to_vec();
+        k.sort_unstable();
+        assert_eq!(k, (1..SPEED_SAMPLES).collect::<Vec<_>>());
     }
 
     #[test]
