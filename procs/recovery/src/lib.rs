@@ -57,7 +57,7 @@ use std::cell::{Cell, RefCell};
 use std::collections::HashSet;
 use std::sync::OnceLock;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use transit::{Leg, PlanProbe, Transit};
+use transit::{Leg, PlanProbe, SlotSpeed, Transit};
 
 /// Errors of recovery planning.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -1556,11 +1556,16 @@ fn cost_table_and<T: Send>(
     let dt = input.show.dt();
     let (rows, cols) = (legs.len(), input.hidden.len());
     let row_costs = |r: usize| -> Vec<Option<Cost>> {
-        let last = not_before[r].max(input.start).saturating_add(max_transit);
+        let from = not_before[r].max(input.start);
+        let last = from.saturating_add(max_transit);
+        let Some(slot) = legs[r].first().map(|l| l.slot) else {
+            return Vec::new();
+        };
+        let speed = SlotSpeed::of(slot, from, last, dt);
         legs[r]
             .iter()
             .map(|leg| {
-                leg.earliest(not_before[r], last, dt, &input.limits, input.grid)
+                leg.earliest(not_before[r], last, dt, &input.limits, input.grid, &speed)
                     .map(|(step, travel)| Cost { step, travel })
             })
             .collect()

@@ -102,7 +102,9 @@ impl Hermite {
                 return false;
             }
         }
-        (0..=4).all(|k| grid.cell_of(&self.at(self.t * f64::from(k) / 4.0)).is_ok())
+        // In the grid: on the stage (what `Grid::cell_of` asks first, without the cell).
+        let stage = grid.stage();
+        (0..=4).all(|k| stage.contains(&self.at(self.t * f64::from(k) / 4.0)))
     }
 
     /// Necessary condition for [`Hermite::within`], a few flops: the average velocity and
@@ -278,6 +280,11 @@ impl Leg<'_> {
     /// is always feasible).
     /// No rendezvous comes before `not_before` (a slot that a fallen drone still in the
     /// air may cross until then).
+    ///
+    /// `speed` bounds how fast the slot moves over `not_before ..= last` (see
+    /// [`SlotSpeed`]): the scan jumps over the steps the middle of a transit could not
+    /// even reach at the speed limits, which are not feasible either, so the step found
+    /// is the same as when every step is tried.
     pub fn earliest(
         &self,
         not_before: u32,
@@ -285,6 +292,7 @@ impl Leg<'_> {
         dt: f64,
         lim: &MotionLimits,
         grid: &Grid,
+        speed: &SlotSpeed,
     ) -> Option<(u32, f64)> {
         let first = not_before.max(self.start + 1);
         let last = last.min(self.slot.end_step());
@@ -314,9 +322,77 @@ impl Leg<'_> {
             if s == last {
                 break;
             }
-            s = (s + SCAN_STRIDE).min(last);
+            let skip = self.unreachable_for(s, dt, lim, speed) / (f64::from(SCAN_STRIDE) * dt);
+            // The stride points strictly less than `skip` strides ahead are unreachable.
+            let strides = if skip.is_finite() && skip > 1.0 {
+                (skip - 1e-6).ceil().min(f64::from(u32::MAX / 2)) as u32
+            } else {
+                1
+            };
+            s = s
+                .saturating_add(SCAN_STRIDE.saturating_mul(strides.max(1)))
+                .min(last);
         }
         None
+    }
+
+    /// How long after step `s` (s) every direct transit of this leg is still too fast in
+    /// its middle: a necessary condition of [`Hermite::within`] (its middle speed sample,
+    /// `1.5 d / t − (v + u) / 4`), with the slot's distance and velocity bounded through
+    /// `speed`. 0 when the middle of the transit arriving at `s` is within the limits.
+    fn unreachable_for(&self, s: u32, dt: f64, lim: &MotionLimits, speed: &SlotSpeed) -> f64 {
+        let t = f64::from(s.saturating_sub(self.start)) * dt;
+        let d = self.slot.at_clamped(s) - self.p;
+        // Per component (horizontal, vertical): distance D, own speed w, slot speed S and
+        // limit V. Arriving τ later, the middle speed is at least
+        // 1.5 (D − S τ) / (t + τ) − (w + S) / 4, above V while
+        // τ < (1.5 D − K t) / (K + 1.5 S) with K = V + (w + S) / 4.
+        let part = |dist: f64, own: f64, slot: f64, limit: f64| -> f64 {
+            let k = limit + (own + slot) / 4.0;
+            let gap = 1.5 * dist - k * t;
+            if gap > 0.0 { gap / (k + 1.5 * slot) } else { 0.0 }
+        };
+        let xy = part(
+            d.xy().norm(),
+            self.v.xy().norm(),
+            speed.xy,
+            SPEED_MARGIN * lim.max_speed_xy,
+        );
+        let z = part(d.z.abs(), self.v.z.abs(), speed.z, SPEED_MARGIN * lim.max_speed_z);
+        xy.max(z)
+    }
+}
+
+/// Upper bounds on a slot's speed over a span of steps (m/s): the largest horizontal and
+/// vertical distance it covers in one step, over `dt`. [`Leg::earliest`] uses them to
+/// bound how near a later rendezvous point can be.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlotSpeed {
+    /// Horizontal, m/s.
+    pub xy: f64,
+    /// Vertical, m/s.
+    pub z: f64,
+}
+
+impl SlotSpeed {
+    /// The bounds of `slot` over the steps `from ..= to` (and the one after, whose
+    /// velocity a rendezvous at `to` takes), a little widened against rounding.
+    pub fn of(slot: &Trajectory, from: u32, to: u32, dt: f64) -> Self {
+        let (mut xy, mut z) = (0.0f64, 0.0f64);
+        let mut prev = None;
+        for s in from..=to.saturating_add(1).min(slot.end_step()) {
+            let p = slot.at_clamped(s);
+            if let Some(q) = prev {
+                let d: Vector3<f64> = p - q;
+                xy = xy.max(d.xy().norm());
+                z = z.max(d.z.abs());
+            }
+            prev = Some(p);
+        }
+        Self {
+            xy: xy / dt * (1.0 + 1e-9) + 1e-9,
+            z: z / dt * (1.0 + 1e-9) + 1e-9,
+        }
     }
 }
 
@@ -485,13 +561,14 @@ pub(crate) mod tests {
             start: 0,
         };
         let lim = MotionLimits::default();
-        let (s, d) = leg.earliest(0, 399, 0.1, &lim, &g).unwrap();
+        let speed = SlotSpeed::of(&slot, 0, 399, 0.1);
+        let (s, d) = leg.earliest(0, 399, 0.1, &lim, &g, &speed).unwrap();
         assert!((d - 20.0).abs() < 1e-9);
         // 20 m at ≤ 8 m/s takes ≥ 2.5 s; a Hermite curve peaks at 1.5× its average speed.
         let t = f64::from(s) * 0.1;
         assert!(t >= 20.0 * 1.5 / (0.95 * 8.0) - 0.1, "{t}");
         assert!(leg.direct(s - 1, 0.1, &lim, &g).is_none());
         // Out of reach before the slot ends.
-        assert!(leg.earliest(0, 20, 0.1, &lim, &g).is_none());
+        assert!(leg.earliest(0, 20, 0.1, &lim, &g, &speed).is_none());
     }
 }
