@@ -550,6 +550,50 @@ pub(crate) mod tests {
         assert_eq!(k, (1..SPEED_SAMPLES).collect::<Vec<_>>());
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 200, .. Default::default() })]
+
+        /// The scan that jumps over unreachable steps finds the step the scan of every
+        /// stride point finds (infinite slot speeds: no jump), on slots that circle,
+        /// climb and speed up.
+        #[test]
+        fn the_jumping_scan_finds_the_step_every_stride_point_finds(
+            x in -40.0f64..40.0, y in -40.0f64..40.0, z in 0.5f64..39.0,
+            vx in -3.0f64..3.0, vz in -1.0f64..1.0,
+            radius in 0.0f64..30.0, omega in 0.0f64..0.6, climb in -0.5f64..0.5,
+            from in 0u32..40, span in 1u32..400,
+        ) {
+            let g = grid();
+            let dt = 0.1;
+            let points: Vec<Point3<f64>> = (0..600)
+                .map(|k| {
+                    let t = f64::from(k) * dt;
+                    let a = omega * t * (1.0 + 0.02 * t);
+                    Point3::new(
+                        radius * a.cos(),
+                        radius * a.sin(),
+                        (20.0 + climb * t).clamp(1.0, 39.0),
+                    )
+                })
+                .collect();
+            let slot = Trajectory::new(0, points).unwrap();
+            let leg = Leg {
+                p: Point3::new(x, y, z),
+                v: Vector3::new(vx, 0.0, vz),
+                slot: &slot,
+                start: 0,
+            };
+            let lim = MotionLimits::default();
+            let last = from + span;
+            let every = SlotSpeed { xy: f64::INFINITY, z: f64::INFINITY };
+            let bounded = SlotSpeed::of(&slot, from, last, dt);
+            proptest::prop_assert_eq!(
+                leg.earliest(from, last, dt, &lim, &g, &bounded),
+                leg.earliest(from, last, dt, &lim, &g, &every)
+            );
+        }
+    }
+
     #[test]
     fn earliest_rendezvous_of_a_hovering_slot_respects_the_speed_limit() {
         let g = grid();
