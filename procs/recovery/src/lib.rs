@@ -55,8 +55,8 @@ use showguard_shared::show::{DroneId, Show};
 use showguard_shared::tracking::ShowLag;
 use std::cell::{Cell, RefCell};
 use std::collections::HashSet;
-use std::sync::OnceLock;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{OnceLock, PoisonError, RwLock, mpsc};
 use transit::{Leg, PlanProbe, SlotSpeed, Transit};
 
 /// Errors of recovery planning.
@@ -901,7 +901,7 @@ pub fn plan_recovery(
 ) -> Result<RecoveryPlan, RecoveryError> {
     let prep = prepare(input, params)?;
     if params.assigner != Assigner::Bottleneck {
-        return merge_with(input, params, &prep, params.assigner, &Stop::default(), None)?
+        return merge_with(input, params, &prep, params.assigner, &Stop::on_two_cores(), None)?
             .ok_or(RecoveryError::Cancelled);
     }
     // The greedy merge runs on the other core while the bottleneck one does, and is
@@ -918,6 +918,8 @@ pub fn plan_recovery(
             // can no longer end better.
             Ok(Some(p)) if greedy_may_win(&p.metrics) => {
                 let _ = stop.beat.set((p.metrics.filled, p.metrics.recovery_s));
+                // This core is free now: the greedy merge takes its pairs two at a time.
+                stop.second_core.store(true, Ordering::Relaxed);
             }
             _ => stop.cancel.store(true, Ordering::Relaxed),
         }
@@ -1155,6 +1157,18 @@ struct Stop {
     /// A plan's (filled, full recovery s): once the rounds are done, the merge stops when
     /// it cannot end better than it (see [`fills_more_or_sooner`]).
     beat: OnceLock<(usize, f64)>,
+    /// Set: a second core is free, and the merge takes its pairs two at a time (see
+    /// [`merge_pairs`]).
+    second_core: AtomicBool,
+}
+
+impl Stop {
+    /// Nothing stops the merge, and it has two cores.
+    fn on_two_cores() -> Self {
+        let stop = Self::default();
+        stop.second_core.store(true, Ordering::Relaxed);
+        stop
+    }
 }
 
 /// Assigns with `assigner` and merges the transits; `None` when `stop` stopped it.
@@ -1297,42 +1311,60 @@ fn merge_with(
             .collect();
         order.sort_by(|a, b| b.2.cmp(&a.2).then(a.0.cmp(&b.0)));
         let mut failed = 0usize;
-        for (r, c, earliest) in order {
-            if stop.cancel.load(Ordering::Relaxed) {
-                return Ok(None);
-            }
-            let me = input.hidden[c].id;
-            let tables = [idle, &*fixed, obstacles, &pending, keep];
-            let found = merge_one(
+        let merge = |(r, c, earliest): (usize, usize, u32), fixed: &Reservations| {
+            let tables = [idle, fixed, obstacles, &pending, keep];
+            merge_one(
                 input,
                 &legs[r][c],
                 slots[r],
-                me,
+                input.hidden[c].id,
                 earliest,
                 retime,
                 window_end,
                 &tables,
                 &input.hidden[c].idle,
-            )?;
-            match found {
-                Some((rendezvous, transit, trajectory)) => {
-                    reserve(fixed, me, &trajectory, start, window_end);
-                    fixed.seal();
-                    accepted.push(Candidate {
-                        row: r,
-                        col: c,
-                        rendezvous,
-                        earliest,
-                        transit,
-                        trajectory,
-                    });
+            )
+        };
+        let outcome = merge_pairs(
+            &order,
+            fixed,
+            stop,
+            merge,
+            |(r, c, earliest), found, fixed| {
+                let me = input.hidden[c].id;
+                match found {
+                    Some((rendezvous, transit, trajectory)) => {
+                        reserve(fixed, me, &trajectory, start, window_end);
+                        fixed.seal();
+                        accepted.push(Candidate {
+                            row: r,
+                            col: c,
+                            rendezvous,
+                            earliest,
+                            transit,
+                            trajectory,
+                        });
+                    }
+                    None => {
+                        tracing::debug!(assigner = assigner.name(), slot = %input.vacancies[r], hidden = %me, "no conflict-free transit; pair forbidden");
+                        table.forbid(r, c);
+                        failed += 1;
+                    }
                 }
-                None => {
-                    tracing::debug!(assigner = assigner.name(), slot = %input.vacancies[r], hidden = %me, "no conflict-free transit; pair forbidden");
-                    table.forbid(r, c);
-                    failed += 1;
-                }
-            }
+            },
+            |(_, c, _), ahead, accepted_plan| {
+                let probe = probe_table(keep, accepted_plan, start, window_end.saturating_add(1));
+                still_found(
+                    input,
+                    &probe,
+                    (input.hidden[c].id, &input.hidden[c].idle),
+                    ahead,
+                    window_end,
+                )
+            },
+        )?;
+        if outcome.is_none() {
+            return Ok(None);
         }
         tracing::debug!(
             assigner = assigner.name(),
@@ -2190,6 +2222,124 @@ fn filled<'p>(
 /// over the round's window): asked with the earlier recoveries' transits and the ones given
 /// back passed over, it holds the accepted transits still standing. Returns how many were
 /// given back.
+/// What [`merge_one`] finds for a pair: the rendezvous, the transit and the drone's plan.
+type Found = Option<(u32, Transit, Trajectory)>;
+
+/// The pairs sent to [`merge_pairs`]' helper thread, and what it found for them.
+type Helper<P> = (mpsc::Sender<P>, mpsc::Receiver<Result<Found, RecoveryError>>);
+
+/// Merges the pairs of `order` one after the other into `fixed` (`merge` finds a pair's
+/// transit against `fixed`, `accept` takes it, adding an accepted transit to `fixed`),
+/// with the same result as merging them one by one in that order; `None` when `stop`
+/// cancelled it.
+///
+/// While [`Stop::second_core`] is set the pairs go two at a time: the second is merged by
+/// a helper thread (started once, fed over a channel: starting a thread costs about a
+/// tenth of a millisecond here, as much as a pair's merge) against `fixed` as it was
+/// before the first, and its result is kept when the first found nothing (`fixed` did
+/// not change) or when the first's plan changes nothing the second's search depends on
+/// (`unchanged(second, its result, the first's plan)`); otherwise the second is merged
+/// again.
+fn merge_pairs<P: Copy + Send + Sync>(
+    order: &[P],
+    fixed: &mut Reservations,
+    stop: &Stop,
+    merge: impl Fn(P, &Reservations) -> Result<Found, RecoveryError> + Sync,
+    mut accept: impl FnMut(P, Found, &mut Reservations),
+    unchanged: impl Fn(P, &Found, &Trajectory) -> bool,
+) -> Result<Option<()>, RecoveryError> {
+    let shared = RwLock::new(std::mem::replace(fixed, fixed.empty_like()));
+    let read = || shared.read().unwrap_or_else(PoisonError::into_inner);
+    let write = || shared.write().unwrap_or_else(PoisonError::into_inner);
+    let merge = &merge;
+    let out = std::thread::scope(|s| -> Result<Option<()>, RecoveryError> {
+        // Jobs to the helper and its results, once it is started.
+        let mut helper: Option<Helper<P>> = None;
+        let mut i = 0;
+        while i < order.len() {
+            if stop.cancel.load(Ordering::Relaxed) {
+                return Ok(None);
+            }
+            let first = order[i];
+            let Some(&second) = order
+                .get(i + 1)
+                .filter(|_| stop.second_core.load(Ordering::Relaxed))
+            else {
+                let found = merge(first, &read())?;
+                accept(first, found, &mut write());
+                i += 1;
+                continue;
+            };
+            let (jobs, results) = helper.get_or_insert_with(|| {
+                let (jobs, inbox) = mpsc::channel::<P>();
+                let (outbox, results) = mpsc::channel();
+                let shared = &shared;
+                s.spawn(move || {
+                    for job in inbox {
+                        let found = merge(job, &shared.read().unwrap_or_else(PoisonError::into_inner));
+                        if outbox.send(found).is_err() {
+                            break;
+                        }
+                    }
+                });
+                (jobs, results)
+            });
+            jobs.send(second).map_err(|_| RecoveryError::Worker)?;
+            let found = merge(first, &read());
+            let ahead = results.recv().map_err(|_| RecoveryError::Worker)?;
+            let (found, ahead) = (found?, ahead?);
+            let kept = match &found {
+                None => true,
+                Some((_, _, plan)) => unchanged(second, &ahead, plan),
+            };
+            tracing::trace!(kept, "second pair merged ahead");
+            accept(first, found, &mut write());
+            let ahead = if kept { ahead } else { merge(second, &read())? };
+            accept(second, ahead, &mut write());
+            i += 2;
+        }
+        Ok(Some(()))
+    });
+    *fixed = shared.into_inner().unwrap_or_else(PoisonError::into_inner);
+    out
+}
+
+/// A table like `like` holding only `trajectory` over `from..=to` (owned by a stand-in
+/// nobody else is).
+fn probe_table(like: &Reservations, trajectory: &Trajectory, from: u32, to: u32) -> Reservations {
+    let mut t = like.empty_like();
+    reserve(&mut t, DroneId(u32::MAX), trajectory, from, to);
+    t.seal();
+    t
+}
+
+/// Whether [`merge_one`] for the drone `me` (whose motion without a plan is `default`)
+/// finds `ahead` again once the plan held by `probe` (accepted just before, against
+/// which `ahead` was not checked) is fixed too. More reservations only reject more
+/// candidates, so the result stands when the accepted candidate of `ahead` (if any)
+/// keeps clear of that plan, and the plan cannot change which conflicts near the start
+/// are forgiven: it does not meet `default` there.
+fn still_found(
+    input: &RecoveryInput<'_>,
+    probe: &Reservations,
+    (me, default): (DroneId, &Trajectory),
+    ahead: &Found,
+    window_end: u32,
+) -> bool {
+    let start = input.start;
+    let tables = [probe];
+    let forgiving = start.saturating_add(INHERITED_STEPS);
+    if first_conflict(&tables, me, default, start, forgiving).is_some() {
+        return false;
+    }
+    match ahead {
+        None => true,
+        Some((_, _, plan)) => {
+            first_conflict(&tables, me, plan, start, window_end.saturating_add(1)).is_none()
+        }
+    }
+}
+
 fn release_blocked(
     input: &RecoveryInput<'_>,
     idles: &[Trajectory],
@@ -2592,6 +2742,35 @@ mod tests {
             assert_eq!(own.idle_moves, ahead.idle_moves, "seed {seed}");
             assert_eq!(own.unfilled, ahead.unfilled, "seed {seed}");
             assert_eq!(own.collision, ahead.collision, "seed {seed}");
+        }
+    }
+
+    #[test]
+    fn pairs_merged_two_at_a_time_give_the_plan_of_one_at_a_time() {
+        let params = RecoveryParams::default();
+        // Seed 8 has a pair merged ahead that the transit accepted beside it changes.
+        for seed in [3, 8] {
+            let bp = crate::bench::BenchParams {
+                seed,
+                ..Default::default()
+            };
+            let work = crate::bench::Workload::new(&bp).unwrap();
+            let input = work.input(&bp).unwrap();
+            let prep = prepare(&input, &params).unwrap();
+            for assigner in [Assigner::Bottleneck, Assigner::Greedy] {
+                let one = merge_with(&input, &params, &prep, assigner, &Stop::default(), None)
+                    .unwrap()
+                    .unwrap();
+                let two = merge_with(&input, &params, &prep, assigner, &Stop::on_two_cores(), None)
+                    .unwrap()
+                    .unwrap();
+                // Pairs fail on these incidents, and transits accepted next to each other.
+                assert!(one.metrics.rounds > 1, "seed {seed}: {:?}", one.metrics);
+                assert_eq!(one.assignments, two.assignments, "seed {seed} {assigner:?}");
+                assert_eq!(one.idle_moves, two.idle_moves, "seed {seed} {assigner:?}");
+                assert_eq!(one.unfilled, two.unfilled, "seed {seed} {assigner:?}");
+                assert_eq!(one.collision, two.collision, "seed {seed} {assigner:?}");
+            }
         }
     }
 
