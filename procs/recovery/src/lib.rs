@@ -739,8 +739,9 @@ fn reserve(table: &mut Reservations, owner: DroneId, traj: &Trajectory, from: u3
 /// needs the order; with none at `start`, none later can be), after that the steps
 /// around `hint` (where an earlier candidate met someone) first, then every
 /// [`PROBE_STRIDE`]-th step, then the ones in between (with a hint, each pass outward
-/// from it: see [`outward`]). A contact lasts several steps, so a plan in conflict is usually rejected
-/// after a few queries; a plan without one costs the same full scan either way.
+/// from it: see [`outward`]). A contact lasts several steps, so a plan in conflict is
+/// usually rejected after a few queries; a plan without one costs the same full scan
+/// either way.
 #[allow(clippy::too_many_arguments)]
 fn new_conflict(
     tables: &[&Reservations],
@@ -805,9 +806,8 @@ fn new_conflict(
     })
 }
 
-/// The steps of `lo..=to` that `stride` apart from `centre` (`centre` itself, when in
-/// range, and the steps that differ from it by a multiple of `stride`), nearest first:
-/// `centre`, then one stride up, one down, two up, …
+/// The steps of `lo..=to` a whole number of strides away from `centre` (`centre` itself
+/// when in range), nearest first: `centre`, then one stride up, one down, two up, …
 fn outward(centre: u32, lo: u32, to: u32, stride: u32) -> impl Iterator<Item = u32> {
     let (c, lo, to, stride) = (
         i64::from(centre),
