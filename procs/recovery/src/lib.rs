@@ -2714,34 +2714,46 @@ mod tests {
         (start, input)
     }
 
+    /// Runs `check` on the input of the bench's incident of `seed` (`showguard bench
+    /// recovery`: 50 vacancies, 150 hidden drones) and what both assigners start from.
+    fn on_bench_incident(seed: u64, check: impl FnOnce(&RecoveryInput<'_>, &Prepared<'_>)) {
+        let bp = crate::bench::BenchParams {
+            seed,
+            ..Default::default()
+        };
+        let work = crate::bench::Workload::new(&bp).unwrap();
+        let input = work.input(&bp).unwrap();
+        let prep = prepare(&input, &RecoveryParams::default()).unwrap();
+        check(&input, &prep);
+    }
+
+    /// `a` and `b` assign, move, leave vacant and check alike.
+    fn assert_same_plan(a: &RecoveryPlan, b: &RecoveryPlan, what: &str) {
+        assert_eq!(a.assignments, b.assignments, "{what}");
+        assert_eq!(a.idle_moves, b.idle_moves, "{what}");
+        assert_eq!(a.unfilled, b.unfilled, "{what}");
+        assert_eq!(a.collision, b.collision, "{what}");
+    }
+
     /// The greedy merge's first tables made ahead on two threads ([`greedy_first_tables`])
     /// give the plan the merge gives when it builds them itself, on the bench's incidents
-    /// (`showguard bench recovery`: 50 vacancies, 150 hidden drones; seed 3 has rounds of
-    /// failed transits and slots given back).
+    /// (seed 3 has rounds of failed transits and slots given back).
     #[test]
     fn the_greedy_tables_made_ahead_give_the_same_plan() {
         let params = RecoveryParams::default();
         for seed in [2, 3] {
-            let bp = crate::bench::BenchParams {
-                seed,
-                ..Default::default()
-            };
-            let work = crate::bench::Workload::new(&bp).unwrap();
-            let input = work.input(&bp).unwrap();
-            let prep = prepare(&input, &params).unwrap();
-            let first = greedy_first_tables(&input, &params, &prep, 2);
-            assert!(first.is_some(), "seed {seed}: a greedy assignment");
-            let own = merge_with(&input, &params, &prep, Assigner::Greedy, &Stop::default(), None)
-                .unwrap()
-                .unwrap();
-            let ahead = merge_with(&input, &params, &prep, Assigner::Greedy, &Stop::default(), first)
-                .unwrap()
-                .unwrap();
-            assert!(own.metrics.filled > 0, "seed {seed}");
-            assert_eq!(own.assignments, ahead.assignments, "seed {seed}");
-            assert_eq!(own.idle_moves, ahead.idle_moves, "seed {seed}");
-            assert_eq!(own.unfilled, ahead.unfilled, "seed {seed}");
-            assert_eq!(own.collision, ahead.collision, "seed {seed}");
+            on_bench_incident(seed, |input, prep| {
+                let first = greedy_first_tables(input, &params, prep, 2);
+                assert!(first.is_some(), "seed {seed}: a greedy assignment");
+                let own = merge_with(input, &params, prep, Assigner::Greedy, &Stop::default(), None)
+                    .unwrap()
+                    .unwrap();
+                let ahead = merge_with(input, &params, prep, Assigner::Greedy, &Stop::default(), first)
+                    .unwrap()
+                    .unwrap();
+                assert!(own.metrics.filled > 0, "seed {seed}");
+                assert_same_plan(&own, &ahead, &format!("seed {seed}"));
+            });
         }
     }
 
@@ -2750,27 +2762,19 @@ mod tests {
         let params = RecoveryParams::default();
         // Seed 8 has a pair merged ahead that the transit accepted beside it changes.
         for seed in [3, 8] {
-            let bp = crate::bench::BenchParams {
-                seed,
-                ..Default::default()
-            };
-            let work = crate::bench::Workload::new(&bp).unwrap();
-            let input = work.input(&bp).unwrap();
-            let prep = prepare(&input, &params).unwrap();
-            for assigner in [Assigner::Bottleneck, Assigner::Greedy] {
-                let one = merge_with(&input, &params, &prep, assigner, &Stop::default(), None)
-                    .unwrap()
-                    .unwrap();
-                let two = merge_with(&input, &params, &prep, assigner, &Stop::on_two_cores(), None)
-                    .unwrap()
-                    .unwrap();
-                // Pairs fail on these incidents, and transits accepted next to each other.
-                assert!(one.metrics.rounds > 1, "seed {seed}: {:?}", one.metrics);
-                assert_eq!(one.assignments, two.assignments, "seed {seed} {assigner:?}");
-                assert_eq!(one.idle_moves, two.idle_moves, "seed {seed} {assigner:?}");
-                assert_eq!(one.unfilled, two.unfilled, "seed {seed} {assigner:?}");
-                assert_eq!(one.collision, two.collision, "seed {seed} {assigner:?}");
-            }
+            on_bench_incident(seed, |input, prep| {
+                for assigner in [Assigner::Bottleneck, Assigner::Greedy] {
+                    let one = merge_with(input, &params, prep, assigner, &Stop::default(), None)
+                        .unwrap()
+                        .unwrap();
+                    let two = merge_with(input, &params, prep, assigner, &Stop::on_two_cores(), None)
+                        .unwrap()
+                        .unwrap();
+                    // Pairs fail on these incidents, and transits accepted next to each other.
+                    assert!(one.metrics.rounds > 1, "seed {seed}: {:?}", one.metrics);
+                    assert_same_plan(&one, &two, &format!("seed {seed} {assigner:?}"));
+                }
+            });
         }
     }
 
