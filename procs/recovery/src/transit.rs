@@ -329,9 +329,7 @@ impl Leg<'_> {
             } else {
                 1
             };
-            s = s
-                .saturating_add(SCAN_STRIDE.saturating_mul(strides.max(1)))
-                .min(last);
+            s = s.saturating_add(SCAN_STRIDE.saturating_mul(strides)).min(last);
         }
         None
     }
