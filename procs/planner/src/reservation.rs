@@ -393,13 +393,15 @@ impl Reservations {
                     starts[c + 1] += starts[c];
                 }
                 let mut next = starts[..cells].to_vec();
-                let mut sorted = idx.segs.clone();
-                for (seg, b) in idx.segs.iter().zip(&buckets) {
+                // Where each segment goes, then the segments gathered in that order (no
+                // copy of the segments to scatter into).
+                let mut order = vec![0u32; idx.segs.len()];
+                for (i, b) in buckets.iter().enumerate() {
                     let c = cell(b);
-                    sorted[next[c] as usize] = *seg;
+                    order[next[c] as usize] = i as u32;
                     next[c] += 1;
                 }
-                idx.segs = sorted;
+                idx.segs = order.iter().map(|&i| idx.segs[i as usize]).collect();
                 idx.index = BucketIndex::Dense { lo, n, starts };
             } else {
                 let mut keyed: Vec<(u64, u32)> = buckets
