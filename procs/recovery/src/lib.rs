@@ -2273,10 +2273,10 @@ fn merge_pairs<P: Copy + Send + Sync>(
             let (jobs, results) = helper.get_or_insert_with(|| {
                 let (jobs, inbox) = mpsc::channel::<P>();
                 let (outbox, results) = mpsc::channel();
-                let shared = &shared;
+                let read = &read;
                 s.spawn(move || {
                     for job in inbox {
-                        let found = merge(job, &shared.read().unwrap_or_else(PoisonError::into_inner));
+                        let found = merge(job, &read());
                         if outbox.send(found).is_err() {
                             break;
                         }
