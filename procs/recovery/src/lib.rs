@@ -901,18 +901,45 @@ pub fn plan_recovery(
 ) -> Result<RecoveryPlan, RecoveryError> {
     let prep = prepare(input, params)?;
     if params.assigner != Assigner::Bottleneck {
-        return merge_with(input, params, &prep, params.assigner, &Stop::on_two_cores(), None)?
-            .ok_or(RecoveryError::Cancelled);
+        return merge_with(
+            input,
+            params,
+            &prep,
+            params.assigner,
+            &Stop::on_two_cores(),
+            Ahead::default(),
+        )?
+        .ok_or(RecoveryError::Cancelled);
     }
     // The greedy merge runs on the other core while the bottleneck one does, and is
     // cancelled as soon as the bottleneck plan turns out not to need it. Its first tables
     // (nearest drones arrive later: usually the longer window of the two) are made
     // first, on both cores.
-    let first = greedy_first_tables(input, params, &prep, 2);
+    let (keep, idle) = greedy_first_tables(input, params, &prep, 2)
+        .map_or((None, None), |FirstTables { keep, idle }| {
+            (Some(keep), Some(idle))
+        });
     let stop = Stop::default();
     let (plan, greedy) = std::thread::scope(|s| {
-        let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &stop, first));
-        let plan = merge_with(input, params, &prep, Assigner::Bottleneck, &Stop::default(), None);
+        let ahead = Ahead {
+            keep: keep.as_ref(),
+            idle,
+        };
+        let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &stop, ahead));
+        // The drones that keep flying are the same for both merges: the bottleneck one
+        // asks the greedy one's table too (its window is usually the shorter).
+        let ahead = Ahead {
+            keep: keep.as_ref(),
+            idle: None,
+        };
+        let plan = merge_with(
+            input,
+            params,
+            &prep,
+            Assigner::Bottleneck,
+            &Stop::default(),
+            ahead,
+        );
         match &plan {
             // Told the plan to beat, the greedy merge stops before its final check when it
             // can no longer end better.
@@ -1132,6 +1159,16 @@ fn greedy_first_tables(
     Some(FirstTables { keep, idle })
 }
 
+/// The tables a merge starts from instead of building them (see [`FirstTables`]).
+#[derive(Default)]
+struct Ahead<'t> {
+    /// The drones that keep flying, read by both merges at once: a merge whose window
+    /// outgrows it grows a copy of its own.
+    keep: Option<&'t (u32, Reservations)>,
+    /// The idle hidden drones, the merge's own (it sets the drones to pass over).
+    idle: Option<(u32, Reservations)>,
+}
+
 /// Whether a plan that fills `filled` vacancies with its full recovery at `recovery_s`
 /// is better than one with `than` = (filled, full recovery s): more vacancies filled, or
 /// as many sooner.
@@ -1178,7 +1215,7 @@ fn merge_with(
     prep: &Prepared<'_>,
     assigner: Assigner,
     stop: &Stop,
-    first: Option<FirstTables>,
+    ahead: Ahead<'_>,
 ) -> Result<Option<RecoveryPlan>, RecoveryError> {
     let start = input.start;
     let retime = params.retime_steps(input.show.dt());
@@ -1204,10 +1241,10 @@ fn merge_with(
     let mut accepted: Vec<Candidate> = Vec::new();
     let mut first_assignment: Option<(usize, Option<u32>)> = None;
     let mut rounds = 0u32;
-    let (mut keep_table, mut idle_table) = match first {
-        Some(FirstTables { keep, idle }) => (Some(keep), Some(idle)),
-        None => (None, None),
-    };
+    // The drones that keep flying: the table made ahead while it covers the window, then
+    // a copy of it grown (or a table of its own) once the window outgrows it.
+    let mut keep_table: Option<(u32, Reservations)> = None;
+    let mut idle_table = ahead.idle;
     let mut fixed_table: Option<(u32, Reservations)> = None;
     // An assigned drone is checked against the obstacles until the last one is down, and
     // against the transits earlier recoveries sent until they are on their slots (the
@@ -1248,22 +1285,32 @@ fn merge_with(
             retime,
         );
         if rounds == 1
-            && let Some((end, _)) = &keep_table
+            && let Some((end, _)) = &idle_table
             && *end > window_end
         {
-            // Tables made ahead for another window: made here instead.
-            keep_table = None;
+            // A table made ahead for another window: made here instead.
             idle_table = None;
         }
-        grow(
-            &mut keep_table,
-            || Reservations::for_plans(input.grid, &input.body),
-            input.keep_reserved(),
-            start,
-            window_end,
-        );
-        let Some((_, keep)) = keep_table.as_ref() else {
-            break;
+        let keep = match ahead.keep {
+            Some((end, k)) if keep_table.is_none() && *end >= window_end => k,
+            shared => {
+                grow(
+                    &mut keep_table,
+                    || {
+                        shared.map_or_else(
+                            || Reservations::for_plans(input.grid, &input.body),
+                            |(_, k)| k.clone(),
+                        )
+                    },
+                    input.keep_reserved(),
+                    shared.map_or(start, |(end, _)| end + 1),
+                    window_end,
+                );
+                let Some((_, keep)) = keep_table.as_ref() else {
+                    break;
+                };
+                keep
+            }
         };
         // Every hidden drone's idle plan, built once (grown with the window) and asked
         // with this round's busy drones passed over.
@@ -1416,7 +1463,7 @@ fn merge_with(
         );
         return Ok(None);
     }
-    let keep = keep_table;
+    let keep = keep_table.as_ref().or(ahead.keep);
     let mut collision;
     loop {
         // A parked drone left idle in the way of vacant slots keeps them vacant: a drone given
@@ -1442,7 +1489,7 @@ fn merge_with(
         // idle) is dropped and its drone goes idle, until none is left in conflict. A
         // parked drone gone idle that way may be in the way of slots others took: again.
         let checked = accepted.len();
-        collision = verify(input, idles, &accepted, keep.as_ref(), obstacles);
+        collision = verify(input, idles, &accepted, keep, obstacles);
         while let Err((conflict, culprit)) = &collision {
             let Some(i) = culprit.and_then(|d| accepted.iter().position(|a| input.hidden[a.col].id == d))
             else {
@@ -1451,7 +1498,7 @@ fn merge_with(
             };
             let a = accepted.remove(i);
             tracing::debug!(slot = %input.vacancies[a.row], "assignment dropped in the final check: {conflict}");
-            collision = verify(input, idles, &accepted, keep.as_ref(), obstacles);
+            collision = verify(input, idles, &accepted, keep, obstacles);
         }
         if accepted.len() == checked {
             break;
@@ -2169,8 +2216,9 @@ fn rest_spots(
 }
 
 /// Grows `table` (made by `new` when there is none yet) to hold `plans` over
-/// `start..=window_end`: only the steps after its current end are added and indexed, so
-/// the table is the one a build over the whole window would give.
+/// `..=window_end`: only the steps after its current end are added and indexed (from
+/// `start` in a table `new` made: `new` may hold the steps before it already), so the
+/// table is the one a build over the whole window would give.
 fn grow<'p>(
     table: &mut Option<(u32, Reservations)>,
     new: impl FnOnce() -> Reservations,
@@ -2736,23 +2784,34 @@ mod tests {
     }
 
     /// The greedy merge's first tables made ahead on two threads ([`greedy_first_tables`])
-    /// give the plan the merge gives when it builds them itself, on the bench's incidents
-    /// (seed 3 has rounds of failed transits and slots given back).
+    /// give the plan the merge gives when it builds them itself, on the bench's incidents;
+    /// so does the bottleneck merge asking the greedy one's table of the drones that keep
+    /// flying. Seed 3 has rounds of failed transits and slots given back, and its greedy
+    /// window grows past the table made ahead; on seed 9 the bottleneck window outgrows
+    /// the greedy one's.
     #[test]
-    fn the_greedy_tables_made_ahead_give_the_same_plan() {
+    fn the_tables_made_ahead_give_the_same_plans() {
         let params = RecoveryParams::default();
-        for seed in [2, 3] {
+        for seed in [2, 3, 9] {
             on_bench_incident(seed, |input, prep| {
                 let first = greedy_first_tables(input, &params, prep, 2);
-                assert!(first.is_some(), "seed {seed}: a greedy assignment");
-                let own = merge_with(input, &params, prep, Assigner::Greedy, &Stop::default(), None)
-                    .unwrap()
-                    .unwrap();
-                let ahead = merge_with(input, &params, prep, Assigner::Greedy, &Stop::default(), first)
-                    .unwrap()
-                    .unwrap();
-                assert!(own.metrics.filled > 0, "seed {seed}");
-                assert_same_plan(&own, &ahead, &format!("seed {seed}"));
+                let Some(FirstTables { keep, idle }) = first else {
+                    panic!("seed {seed}: no greedy assignment");
+                };
+                for assigner in [Assigner::Greedy, Assigner::Bottleneck] {
+                    let own = merge_with(input, &params, prep, assigner, &Stop::default(), Ahead::default())
+                        .unwrap()
+                        .unwrap();
+                    let ahead = Ahead {
+                        keep: Some(&keep),
+                        idle: (assigner == Assigner::Greedy).then(|| idle.clone()),
+                    };
+                    let with = merge_with(input, &params, prep, assigner, &Stop::default(), ahead)
+                        .unwrap()
+                        .unwrap();
+                    assert!(own.metrics.filled > 0, "seed {seed}");
+                    assert_same_plan(&own, &with, &format!("seed {seed} {assigner:?}"));
+                }
             });
         }
     }
@@ -2764,12 +2823,19 @@ mod tests {
         for seed in [3, 8] {
             on_bench_incident(seed, |input, prep| {
                 for assigner in [Assigner::Bottleneck, Assigner::Greedy] {
-                    let one = merge_with(input, &params, prep, assigner, &Stop::default(), None)
+                    let one = merge_with(input, &params, prep, assigner, &Stop::default(), Ahead::default())
                         .unwrap()
                         .unwrap();
-                    let two = merge_with(input, &params, prep, assigner, &Stop::on_two_cores(), None)
-                        .unwrap()
-                        .unwrap();
+                    let two = merge_with(
+                        input,
+                        &params,
+                        prep,
+                        assigner,
+                        &Stop::on_two_cores(),
+                        Ahead::default(),
+                    )
+                    .unwrap()
+                    .unwrap();
                     // Pairs fail on these incidents, and transits accepted next to each other.
                     assert!(one.metrics.rounds > 1, "seed {seed}: {:?}", one.metrics);
                     assert_same_plan(&one, &two, &format!("seed {seed} {assigner:?}"));
@@ -2806,15 +2872,22 @@ mod tests {
         let (_, input) = two_fallen(&show, &grid);
         let params = RecoveryParams::default();
         let prep = prepare(&input, &params).unwrap();
-        let full = merge_with(&input, &params, &prep, Assigner::Greedy, &Stop::default(), None)
-            .unwrap()
-            .expect("not cancelled");
+        let full = merge_with(
+            &input,
+            &params,
+            &prep,
+            Assigner::Greedy,
+            &Stop::default(),
+            Ahead::default(),
+        )
+        .unwrap()
+        .expect("not cancelled");
         let (filled, rec) = (full.metrics.filled, full.metrics.recovery_s);
         assert!(filled > 0 && rec > 0.0, "{:?}", full.metrics);
         let told = |than: (usize, f64)| {
             let stop = Stop::default();
             stop.beat.set(than).unwrap();
-            merge_with(&input, &params, &prep, Assigner::Greedy, &stop, None).unwrap()
+            merge_with(&input, &params, &prep, Assigner::Greedy, &stop, Ahead::default()).unwrap()
         };
         // Against a plan at least as good it stops; against a worse one it runs on to the
         // same plan as without.
@@ -2852,6 +2925,71 @@ mod tests {
             all.sort_unstable();
             assert_eq!(all, (lo..=to).collect::<Vec<_>>(), "centre {centre}");
         }
+    }
+
+    /// A merge whose window outgrows the table of the drones that keep flying made ahead
+    /// grows a copy of it from the step after its end: every step is asked as in a table
+    /// built over the whole window at once, the grown steps included.
+    #[test]
+    fn a_copy_of_a_table_made_ahead_grows_into_the_table_of_the_whole_window() {
+        let grid = crate::transit::tests::grid();
+        // Drone 1 crosses x = 0 at step 130, past the end of the table made ahead.
+        let cross = Trajectory::new(
+            0,
+            (0..=200)
+                .map(|s| Point3::new(-13.0 + 0.1 * f64::from(s), 0.0, 10.0))
+                .collect(),
+        )
+        .unwrap();
+        let hover = Trajectory::hover(0, Point3::new(5.0, 5.0, 10.0), 201).unwrap();
+        let plans = [(DroneId(1), &cross), (DroneId(3), &hover)];
+        let (start, ahead_end, window_end) = (20, 100, 160);
+        let whole = filled(
+            Reservations::for_plans(&grid, &Body::default()),
+            plans.into_iter(),
+            start,
+            window_end,
+        );
+        let ahead = (
+            ahead_end,
+            filled(
+                Reservations::for_plans(&grid, &Body::default()),
+                plans.into_iter(),
+                start,
+                ahead_end,
+            ),
+        );
+        let mut own = None;
+        grow(
+            &mut own,
+            || ahead.1.clone(),
+            plans.into_iter(),
+            ahead_end + 1,
+            window_end,
+        );
+        let (end, grown) = own.unwrap();
+        assert_eq!(end, window_end);
+        let me = DroneId(2);
+        let mut met = 0;
+        for s in start..=window_end + 5 {
+            for p in [Point3::new(0.0, 0.0, 10.0), Point3::new(5.0, 5.0, 10.0)] {
+                let want = whole.conflicts(me, s, &p, &p);
+                assert_eq!(grown.conflicts(me, s, &p, &p), want, "step {s} at {p}");
+                met += usize::from(want.is_some());
+            }
+        }
+        // The crossing past the table made ahead is found, and so is the hovering drone.
+        assert!(
+            whole
+                .conflicts(
+                    me,
+                    130,
+                    &Point3::new(0.0, 0.0, 10.0),
+                    &Point3::new(0.0, 0.0, 10.0)
+                )
+                .is_some()
+        );
+        assert!(met > window_end as usize - start as usize);
     }
 
     #[test]
