@@ -56,7 +56,7 @@ use showguard_shared::tracking::ShowLag;
 use std::cell::{Cell, RefCell};
 use std::collections::HashSet;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::{OnceLock, PoisonError, RwLock, mpsc};
+use std::sync::{Arc, OnceLock, PoisonError, RwLock, mpsc};
 use transit::{Leg, PlanProbe, SlotSpeed, Transit};
 
 /// Errors of recovery planning.
@@ -917,21 +917,18 @@ pub fn plan_recovery(
     // first, on both cores.
     let (keep, idle) = greedy_first_tables(input, params, &prep, 2)
         .map_or((None, None), |FirstTables { keep, idle }| {
-            (Some(keep), Some(idle))
+            (Some(Arc::new(keep)), Some(idle))
         });
     let stop = Stop::default();
     let (plan, greedy) = std::thread::scope(|s| {
         let ahead = Ahead {
-            keep: keep.as_ref(),
+            keep: keep.clone(),
             idle,
         };
         let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &stop, ahead));
         // The drones that keep flying are the same for both merges: the bottleneck one
         // asks the greedy one's table too (its window is usually the shorter).
-        let ahead = Ahead {
-            keep: keep.as_ref(),
-            idle: None,
-        };
+        let ahead = Ahead { keep, idle: None };
         let plan = merge_with(
             input,
             params,
@@ -1161,10 +1158,11 @@ fn greedy_first_tables(
 
 /// The tables a merge starts from instead of building them (see [`FirstTables`]).
 #[derive(Default)]
-struct Ahead<'t> {
-    /// The drones that keep flying, read by both merges at once: a merge whose window
-    /// outgrows it grows a copy of its own.
-    keep: Option<&'t (u32, Reservations)>,
+struct Ahead {
+    /// The drones that keep flying (with the last step they cover), read by both merges
+    /// at once: a merge whose window outgrows it grows it, in place once the other merge
+    /// is done with it, in a copy of its own before.
+    keep: Option<Arc<(u32, Reservations)>>,
     /// The idle hidden drones, the merge's own (it sets the drones to pass over).
     idle: Option<(u32, Reservations)>,
 }
@@ -1215,7 +1213,7 @@ fn merge_with(
     prep: &Prepared<'_>,
     assigner: Assigner,
     stop: &Stop,
-    ahead: Ahead<'_>,
+    ahead: Ahead,
 ) -> Result<Option<RecoveryPlan>, RecoveryError> {
     let start = input.start;
     let retime = params.retime_steps(input.show.dt());
@@ -1241,9 +1239,7 @@ fn merge_with(
     let mut accepted: Vec<Candidate> = Vec::new();
     let mut first_assignment: Option<(usize, Option<u32>)> = None;
     let mut rounds = 0u32;
-    // The drones that keep flying: the table made ahead while it covers the window, then
-    // a copy of it grown (or a table of its own) once the window outgrows it.
-    let mut keep_table: Option<(u32, Reservations)> = None;
+    let mut keep_table = ahead.keep;
     let mut idle_table = ahead.idle;
     let mut fixed_table: Option<(u32, Reservations)> = None;
     // An assigned drone is checked against the obstacles until the last one is down, and
@@ -1291,26 +1287,23 @@ fn merge_with(
             // A table made ahead for another window: made here instead.
             idle_table = None;
         }
-        let keep = match ahead.keep {
-            Some((end, k)) if keep_table.is_none() && *end >= window_end => k,
-            shared => {
-                grow(
-                    &mut keep_table,
-                    || {
-                        shared.map_or_else(
-                            || Reservations::for_plans(input.grid, &input.body),
-                            |(_, k)| k.clone(),
-                        )
-                    },
+        match &mut keep_table {
+            Some(shared) if shared.0 < window_end => {
+                extend(Arc::make_mut(shared), input.keep_reserved(), window_end);
+            }
+            Some(_) => {}
+            None => {
+                let table = filled(
+                    Reservations::for_plans(input.grid, &input.body),
                     input.keep_reserved(),
-                    shared.map_or(start, |(end, _)| end + 1),
+                    start,
                     window_end,
                 );
-                let Some((_, keep)) = keep_table.as_ref() else {
-                    break;
-                };
-                keep
+                keep_table = Some(Arc::new((window_end, table)));
             }
+        }
+        let Some(keep) = keep_table.as_deref().map(|(_, k)| k) else {
+            break;
         };
         // Every hidden drone's idle plan, built once (grown with the window) and asked
         // with this round's busy drones passed over.
@@ -1463,7 +1456,7 @@ fn merge_with(
         );
         return Ok(None);
     }
-    let keep = keep_table.as_ref().or(ahead.keep);
+    let keep = keep_table.as_deref();
     let mut collision;
     loop {
         // A parked drone left idle in the way of vacant slots keeps them vacant: a drone given
@@ -2216,9 +2209,8 @@ fn rest_spots(
 }
 
 /// Grows `table` (made by `new` when there is none yet) to hold `plans` over
-/// `..=window_end`: only the steps after its current end are added and indexed (from
-/// `start` in a table `new` made: `new` may hold the steps before it already), so the
-/// table is the one a build over the whole window would give.
+/// `start..=window_end`: only the steps after its current end are added and indexed, so
+/// the table is the one a build over the whole window would give.
 fn grow<'p>(
     table: &mut Option<(u32, Reservations)>,
     new: impl FnOnce() -> Reservations,
@@ -2226,14 +2218,23 @@ fn grow<'p>(
     start: u32,
     window_end: u32,
 ) {
-    let from = match table {
-        Some((end, _)) if *end >= window_end => return,
-        Some((end, _)) => *end + 1,
-        None => start,
-    };
-    let (end, t) = table.get_or_insert_with(|| (start, new()));
-    fill(t, plans, from, window_end);
-    *end = window_end;
+    match table {
+        Some(t) => extend(t, plans, window_end),
+        None => *table = Some((window_end, filled(new(), plans, start, window_end))),
+    }
+}
+
+/// Grows a table holding `plans` up to step `end` to hold them up to `window_end` (a
+/// table that covers it already stays as it is): see [`grow`].
+fn extend<'p>(
+    (end, table): &mut (u32, Reservations),
+    plans: impl Iterator<Item = (DroneId, &'p Trajectory)>,
+    window_end: u32,
+) {
+    if *end < window_end {
+        fill(table, plans, *end + 1, window_end);
+        *end = window_end;
+    }
 }
 
 /// Reserves `plans` over `from..=to` in `table` and seals it: step by step
@@ -2798,12 +2799,14 @@ mod tests {
                 let Some(FirstTables { keep, idle }) = first else {
                     panic!("seed {seed}: no greedy assignment");
                 };
+                // Held here too, as the other merge would: a merge that outgrows it copies it.
+                let keep = Arc::new(keep);
                 for assigner in [Assigner::Greedy, Assigner::Bottleneck] {
                     let own = merge_with(input, &params, prep, assigner, &Stop::default(), Ahead::default())
                         .unwrap()
                         .unwrap();
                     let ahead = Ahead {
-                        keep: Some(&keep),
+                        keep: Some(Arc::clone(&keep)),
                         idle: (assigner == Assigner::Greedy).then(|| idle.clone()),
                     };
                     let with = merge_with(input, &params, prep, assigner, &Stop::default(), ahead)
@@ -2928,10 +2931,11 @@ mod tests {
     }
 
     /// A merge whose window outgrows the table of the drones that keep flying made ahead
-    /// grows a copy of it from the step after its end: every step is asked as in a table
-    /// built over the whole window at once, the grown steps included.
+    /// grows it from the step after its end: every step is asked as in a table built over
+    /// the whole window at once, the grown steps included; the other merge, still asking
+    /// the table made ahead, sees it as it was.
     #[test]
-    fn a_copy_of_a_table_made_ahead_grows_into_the_table_of_the_whole_window() {
+    fn a_table_made_ahead_grows_into_the_table_of_the_whole_window() {
         let grid = crate::transit::tests::grid();
         // Drone 1 crosses x = 0 at step 130, past the end of the table made ahead.
         let cross = Trajectory::new(
@@ -2944,52 +2948,35 @@ mod tests {
         let hover = Trajectory::hover(0, Point3::new(5.0, 5.0, 10.0), 201).unwrap();
         let plans = [(DroneId(1), &cross), (DroneId(3), &hover)];
         let (start, ahead_end, window_end) = (20, 100, 160);
-        let whole = filled(
-            Reservations::for_plans(&grid, &Body::default()),
-            plans.into_iter(),
-            start,
-            window_end,
-        );
-        let ahead = (
-            ahead_end,
+        let build = |end| {
             filled(
                 Reservations::for_plans(&grid, &Body::default()),
                 plans.into_iter(),
                 start,
-                ahead_end,
-            ),
-        );
-        let mut own = None;
-        grow(
-            &mut own,
-            || ahead.1.clone(),
-            plans.into_iter(),
-            ahead_end + 1,
-            window_end,
-        );
-        let (end, grown) = own.unwrap();
-        assert_eq!(end, window_end);
+                end,
+            )
+        };
+        let whole = build(window_end);
+        let other = Arc::new((ahead_end, build(ahead_end)));
+        let mut mine = Arc::clone(&other);
+        extend(Arc::make_mut(&mut mine), plans.into_iter(), window_end);
+        assert_eq!((mine.0, other.0), (window_end, ahead_end));
         let me = DroneId(2);
         let mut met = 0;
         for s in start..=window_end + 5 {
             for p in [Point3::new(0.0, 0.0, 10.0), Point3::new(5.0, 5.0, 10.0)] {
                 let want = whole.conflicts(me, s, &p, &p);
-                assert_eq!(grown.conflicts(me, s, &p, &p), want, "step {s} at {p}");
+                assert_eq!(mine.1.conflicts(me, s, &p, &p), want, "step {s} at {p}");
+                if s > ahead_end {
+                    assert_eq!(other.1.conflicts(me, s, &p, &p), None, "step {s} at {p}");
+                }
                 met += usize::from(want.is_some());
             }
         }
         // The crossing past the table made ahead is found, and so is the hovering drone.
-        assert!(
-            whole
-                .conflicts(
-                    me,
-                    130,
-                    &Point3::new(0.0, 0.0, 10.0),
-                    &Point3::new(0.0, 0.0, 10.0)
-                )
-                .is_some()
-        );
-        assert!(met > window_end as usize - start as usize);
+        let x0 = Point3::new(0.0, 0.0, 10.0);
+        assert_eq!(whole.conflicts(me, 130, &x0, &x0), Some(DroneId(1)));
+        assert!(met > (window_end - start) as usize);
     }
 
     #[test]
