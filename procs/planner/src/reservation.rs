@@ -354,7 +354,9 @@ impl Reservations {
         let grid = self.grid;
         let per_bucket = self.per_bucket;
         let dense = self.dense;
-        let seal_step = move |idx: &mut StepIndex| {
+        // `prev`: the order the last step indexed by keys took its segments in (their
+        // positions as reserved), the one to start sorting this step from.
+        let seal_step = move |idx: &mut StepIndex, prev: &mut Vec<u32>| {
             if idx.sealed {
                 return;
             }
@@ -404,13 +406,21 @@ impl Reservations {
                 idx.segs = order.iter().map(|&i| idx.segs[i as usize]).collect();
                 idx.index = BucketIndex::Dense { lo, n, starts };
             } else {
-                let mut keyed: Vec<(u64, u32)> = buckets
-                    .iter()
-                    .enumerate()
-                    .map(|(i, &b)| (Self::key(b), i as u32))
-                    .collect();
                 // (key, position): within a bucket the order the segments were reserved in.
-                keyed.sort_unstable();
+                // The pairs are distinct, so their sorted order is the same whatever order
+                // they start in; they start in the previous step's order when it has as
+                // many segments: drones that hover or fly slowly keep their buckets from
+                // step to step, and the sort (adaptive) then only merges a few runs.
+                let mut keyed: Vec<(u64, u32)> = if prev.len() == buckets.len() {
+                    prev.iter()
+                        .map(|&i| (Self::key(buckets[i as usize]), i))
+                        .collect()
+                } else {
+                    (0u32..).zip(&buckets).map(|(i, &b)| (Self::key(b), i)).collect()
+                };
+                keyed.sort();
+                prev.clear();
+                prev.extend(keyed.iter().map(|&(_, i)| i));
                 idx.segs = keyed.iter().map(|&(_, i)| idx.segs[i as usize]).collect();
                 idx.index = BucketIndex::Keys(keyed.iter().map(|&(k, _)| k).collect());
             }
@@ -426,14 +436,18 @@ impl Reservations {
                 .sum();
             new < min_new
         };
+        let seal_steps = |steps: &mut [StepIndex]| {
+            let mut prev = Vec::new();
+            for idx in steps {
+                seal_step(idx, &mut prev);
+            }
+        };
         if threads <= 1 || few() {
-            self.steps.iter_mut().for_each(seal_step);
+            seal_steps(&mut self.steps);
             return;
         }
         let per = self.steps.len().div_ceil(threads);
-        crate::par_map(self.steps.chunks_mut(per.max(1)), |chunk| {
-            chunk.iter_mut().for_each(seal_step)
-        });
+        crate::par_map(self.steps.chunks_mut(per.max(1)), seal_steps);
     }
 
     /// The grid of the table.
