@@ -106,9 +106,17 @@ fn mix(x: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// Parked drones keep at least this far apart, m.
+pub const PARKED_APART: f64 = 3.0;
+
 /// A synthetic incident at `t_end`: the `fallen` visible drones nearest to a seeded
-/// visible drone, and the next `parked` nearest, parked 3 m apart in a row 6 m behind
-/// every drone of the show at `t_end` (inside the stage). Returns `(fallen, parked)`.
+/// visible drone, and the next `parked` nearest, parked [`PARKED_APART`] apart in a row 6 m
+/// behind every drone of the show at `t_end` (inside the stage), each at its own altitude,
+/// rows stacked above one another when the stage is too narrow for one. A spot that
+/// comes closer than [`PARKED_APART`] to one taken before it (columns squeezed against
+/// the side of the stage, or two rows' altitudes meeting) moves to the nearest spot of
+/// the same lattice in the vertical plane of the row that keeps clear of them. Returns
+/// `(fallen, parked)`.
 pub fn synthetic_incident(
     show: &Show,
     t_end: u32,
@@ -144,19 +152,31 @@ pub fn synthetic_incident(
     let (lo, hi) = (stage.min(), stage.max());
     let y = y_back.min(hi.y - 1.0);
     let per_row = (((hi.x - lo.x - 2.0) / 3.0).floor().max(1.0)) as usize;
-    let parked_ids: Vec<(DroneId, Point3<f64>)> = by_distance
-        .iter()
-        .skip(fallen)
-        .take(parked)
-        .enumerate()
-        .map(|(k, &(id, p))| {
-            let (col, row) = (k % per_row, k / per_row);
-            let x = (centre.x + (col as f64 - (parked.min(per_row) as f64 - 1.0) / 2.0) * 3.0)
-                .clamp(lo.x + 1.0, hi.x - 1.0);
-            let z = (p.z + 3.0 * row as f64).clamp(lo.z + 1.0, hi.z - 1.0);
-            (id, Point3::new(x, y, z))
-        })
-        .collect();
+    let inside = |q: &Point3<f64>| {
+        (lo.x + 1.0..=hi.x - 1.0).contains(&q.x) && (lo.z + 1.0..=hi.z - 1.0).contains(&q.z)
+    };
+    // Lattice steps (x, z) from a spot, nearest first.
+    let mut steps: Vec<(i32, i32)> = (-12..=12).flat_map(|i| (-12..=12).map(move |j| (i, j))).collect();
+    steps.sort_by_key(|&(i, j)| (i * i + j * j, -j, i));
+    let mut parked_ids: Vec<(DroneId, Point3<f64>)> = Vec::with_capacity(parked);
+    for (k, &(id, p)) in by_distance.iter().skip(fallen).take(parked).enumerate() {
+        let (col, row) = (k % per_row, k / per_row);
+        let x = (centre.x + (col as f64 - (parked.min(per_row) as f64 - 1.0) / 2.0) * PARKED_APART)
+            .clamp(lo.x + 1.0, hi.x - 1.0);
+        let z = (p.z + PARKED_APART * row as f64).clamp(lo.z + 1.0, hi.z - 1.0);
+        let spot = Point3::new(x, y, z);
+        let clear = |q: &Point3<f64>| {
+            parked_ids
+                .iter()
+                .all(|(_, t)| (t - q).norm() >= PARKED_APART - 1e-9)
+        };
+        let spot = steps
+            .iter()
+            .map(|&(i, j)| spot + nalgebra::Vector3::new(f64::from(i), 0.0, f64::from(j)) * PARKED_APART)
+            .find(|q| inside(q) && clear(q))
+            .unwrap_or(spot);
+        parked_ids.push((id, spot));
+    }
     (fallen_ids, parked_ids)
 }
 
@@ -273,4 +293,64 @@ pub fn bench(params: &BenchParams) -> Result<BenchReport, RecoveryError> {
         t_end_s: f64::from(work.t_end) * work.show.dt(),
         rows,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// More parked drones than a row holds, on small shows: their spots keep
+    /// [`PARKED_APART`] from one another and stay inside the stage, where the rows laid
+    /// out at the drones' own altitudes alone come closer (checked below).
+    #[test]
+    fn parked_drones_keep_apart_inside_the_stage() {
+        let mut squeezed = 0;
+        for seed in 1..=4 {
+            let show = generate(&GenerateParams {
+                drones: 120,
+                spares: Some(6),
+                seed,
+                ..GenerateParams::default()
+            })
+            .unwrap();
+            let t_end = (show.n_steps() / 2) as u32;
+            let (fallen, parked) = synthetic_incident(&show, t_end, 10, 70, seed);
+            assert_eq!((fallen.len(), parked.len()), (10, 70));
+            let (lo, hi) = (show.stage().min(), show.stage().max());
+            for (i, (id, p)) in parked.iter().enumerate() {
+                assert!(!fallen.contains(id));
+                assert!(
+                    (lo.x..=hi.x).contains(&p.x)
+                        && (lo.y..=hi.y).contains(&p.y)
+                        && (lo.z..=hi.z).contains(&p.z)
+                );
+                for (_, q) in &parked[..i] {
+                    assert!((p - q).norm() >= PARKED_APART - 1e-9, "seed {seed}: {p} and {q}");
+                }
+            }
+            // The spots of the rows at the drones' own altitudes, before any moves apart.
+            let spots: Vec<Point3<f64>> = parked
+                .iter()
+                .enumerate()
+                .map(|(k, (id, p))| {
+                    let own = show.drone(*id).unwrap().trajectory.at_clamped(t_end).z;
+                    let per_row = (((hi.x - lo.x - 2.0) / 3.0).floor().max(1.0)) as usize;
+                    Point3::new(
+                        p.x,
+                        p.y,
+                        (own + PARKED_APART * (k / per_row) as f64).clamp(lo.z + 1.0, hi.z - 1.0),
+                    )
+                })
+                .collect();
+            squeezed += spots
+                .iter()
+                .enumerate()
+                .filter(|(i, p)| spots[..*i].iter().any(|q| (*p - q).norm() < PARKED_APART - 1e-9))
+                .count();
+        }
+        assert!(
+            squeezed > 0,
+            "no row came closer than {PARKED_APART} m on its own"
+        );
+    }
 }
