@@ -793,12 +793,14 @@ fn new_conflict(
         h.saturating_sub(PROBE_STRIDE / 2).max(lo),
         h.saturating_add(PROBE_STRIDE / 2).min(to),
     );
-    if let found @ Some(_) = (a..=b).find_map(led) {
+    // The hint's step first, then its neighbours, nearest first: most candidates meet
+    // the drone of the last one at its very step.
+    let h = h.clamp(lo, to);
+    if let found @ Some(_) = outward(h, a, b, 1).find_map(led) {
         return found;
     }
     // The rest outward from the hint: a candidate that misses the drone met there
     // usually meets it (or another one) a little earlier or later.
-    let h = h.clamp(lo, to);
     (0..PROBE_STRIDE).find_map(|phase| {
         outward(h + phase, lo, to, PROBE_STRIDE)
             .filter(|s| *s < a || *s > b)
