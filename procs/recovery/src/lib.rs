@@ -1715,9 +1715,19 @@ fn merge_one(
         }
         None
     };
-    // Where the last candidate met someone: the next one, flown a step later or through
-    // another waypoint, usually meets the same drone there.
-    let hint: Cell<Option<u32>> = Cell::new(None);
+    // Where the last candidate met someone, and its rendezvous: the next one, flown a step
+    // later or through another waypoint, usually meets the same drone at the same share
+    // of its transit.
+    let hint: Cell<Option<(u32, u32)>> = Cell::new(None);
+    let hint_for = |r: u32| {
+        hint.get().map(|(step, was)| {
+            if step >= was || was <= start {
+                return step;
+            }
+            let share = f64::from(step - start) / f64::from(was - start);
+            start + (share * f64::from(r - start)).round() as u32
+        })
+    };
     // The table of the last conflict found past the ordered steps (see `new_conflict`).
     let lead = Cell::new(0usize);
     // With lag traces, the slot's first steps are asked against every table too: a drone
@@ -1737,7 +1747,7 @@ fn merge_one(
             &at,
             (start, (r + settle).min(window_end.max(r)).saturating_sub(1)),
             start,
-            hint.get(),
+            hint_for(r),
             &lead,
             &default_meets,
         )
@@ -1766,7 +1776,7 @@ fn merge_one(
             Some((start + i as u32, me))
         });
         if let Some((step, _)) = found {
-            hint.set(Some(step));
+            hint.set(Some((step, r)));
         }
         found
     };
