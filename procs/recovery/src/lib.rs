@@ -2457,11 +2457,12 @@ fn release_blocked(
 }
 
 /// Checks the recovery formation over the transit window: every assigned plan and every
-/// idle hidden drone against everything else (the idle parked drones' plans are checked
+/// idle hidden drone's against everything else (the idle parked drones' plans are checked
 /// long-range by [`choose_idles`]; after its rendezvous an assigned drone flies a show
 /// slot, and show trajectories keep apart by construction: a validated show keeps its
-/// drones further apart than two bodies can share a cell). Returns the conflict and the assigned drone in
-/// it, if one is.
+/// drones further apart than two bodies can share a cell, so an idle spare on its own show
+/// trajectory is met only by plans checked from their side, unless earlier recoveries'
+/// transits fly). Returns the conflict and the assigned drone in it, if one is.
 fn verify(
     input: &RecoveryInput<'_>,
     idles: &[Trajectory],
@@ -2567,7 +2568,11 @@ fn verify(
         }
     };
     // (drone, plan, its motion without the plan, show from, assigned): the assigned
-    // drones, then the idle hidden ones.
+    // drones, then the idle hidden ones. An idle spare flying its own show trajectory
+    // keeps apart from the other show trajectories by construction, and the plans of
+    // the assigned drones and the idle parked ones are checked against it from their
+    // side: it is checked itself only when earlier recoveries' transits (checked from no
+    // other side) fly.
     type Item<'t> = (DroneId, &'t Trajectory, &'t Trajectory, u32, bool);
     type Checked = (Option<(u32, DroneId)>, Vec<PlanConflict>);
     let items: Vec<Item<'_>> = accepted
@@ -2581,10 +2586,13 @@ fn verify(
                 true,
             )
         })
-        .chain(idle_hidden().map(|(c, h)| {
+        .chain(idle_hidden().filter_map(|(c, h)| {
             let flies_show = !h.parked && idles[c] == h.idle;
+            if flies_show && input.commanded_transits.is_empty() {
+                return None;
+            }
             let show_from = if flies_show { start } else { window_end + 1 };
-            (h.id, &idles[c], &h.idle, show_from, false)
+            Some((h.id, &idles[c], &h.idle, show_from, false))
         }))
         .collect();
     // The drones are checked independently, on both cores (each thread takes the next
