@@ -115,8 +115,8 @@ pub const PARKED_APART: f64 = 3.0;
 /// rows stacked above one another when the stage is too narrow for one. A spot that
 /// comes closer than [`PARKED_APART`] to one taken before it (columns squeezed against
 /// the side of the stage, or two rows' altitudes meeting) moves to the nearest spot of
-/// the same lattice in the vertical plane of the row that keeps clear of them. Returns
-/// `(fallen, parked)`.
+/// the same lattice in the vertical plane of the row that keeps clear of them (up to 12
+/// lattice steps away along each axis; past that it stays). Returns `(fallen, parked)`.
 pub fn synthetic_incident(
     show: &Show,
     t_end: u32,
@@ -151,7 +151,7 @@ pub fn synthetic_incident(
     let stage = show.stage();
     let (lo, hi) = (stage.min(), stage.max());
     let y = y_back.min(hi.y - 1.0);
-    let per_row = (((hi.x - lo.x - 2.0) / 3.0).floor().max(1.0)) as usize;
+    let per_row = (((hi.x - lo.x - 2.0) / PARKED_APART).floor().max(1.0)) as usize;
     let inside = |q: &Point3<f64>| {
         (lo.x + 1.0..=hi.x - 1.0).contains(&q.x) && (lo.z + 1.0..=hi.z - 1.0).contains(&q.z)
     };
@@ -334,7 +334,7 @@ mod tests {
                 .enumerate()
                 .map(|(k, (id, p))| {
                     let own = show.drone(*id).unwrap().trajectory.at_clamped(t_end).z;
-                    let per_row = (((hi.x - lo.x - 2.0) / 3.0).floor().max(1.0)) as usize;
+                    let per_row = (((hi.x - lo.x - 2.0) / PARKED_APART).floor().max(1.0)) as usize;
                     Point3::new(
                         p.x,
                         p.y,

@@ -1237,10 +1237,10 @@ fn merge_with(
         Assigner::Greedy => assign::greedy(t, &distance),
         Assigner::Off => Vec::new(),
     };
-    // Every drone that keeps flying, over the transit window (rebuilt if it grows).
     let mut accepted: Vec<Candidate> = Vec::new();
     let mut first_assignment: Option<(usize, Option<u32>)> = None;
     let mut rounds = 0u32;
+    // Every drone that keeps flying, over the transit window (grown with it).
     let mut keep_table = ahead.keep;
     let mut idle_table = ahead.idle;
     let mut fixed_table: Option<(u32, Reservations)> = None;
