@@ -707,7 +707,8 @@ impl Inherited {
 const LAG_SETTLE_S: f64 = 3.0;
 
 /// The merge's tables are `[idle, fixed, obstacles, pending, keep]`; the first three
-/// hold non-show motion (asked along the slot after the rendezvous too).
+/// hold non-show motion (asked along the slot after a rendezvous within the inherited
+/// steps; past them, `merge_one`'s `slot_only` tables are).
 const SLOT_TABLES: usize = 3;
 
 /// A pair under consideration: vacancy row, hidden column, the transit and where it
@@ -999,6 +1000,12 @@ struct Prepared<'a> {
     idle_conflict: Vec<Option<PlanConflict>>,
     /// The vacancies each parked drone's idle plan stays in the way of ([`Idles::closes`]).
     closes: Vec<Vec<usize>>,
+    /// The hidden drones whose idle plans may meet a vacant slot after the inherited
+    /// steps: the parked drones [`choose_idles`] found no clear plan for. Every other idle
+    /// plan keeps clear of every slot (a spare flies its own show trajectory; a parked
+    /// drone's plan was checked against the slots to the show's end), so a slot is asked
+    /// against these drones only.
+    meets_slots: Vec<usize>,
     table: CostTable,
     /// The obstacles' table ([`RecoveryInput::obstacles`]).
     obstacles: Reservations,
@@ -1077,12 +1084,16 @@ fn prepare<'a>(input: &RecoveryInput<'a>, params: &RecoveryParams) -> Result<Pre
         closes,
     } = idles?;
     tracing::debug!(ms = clock.elapsed().as_secs_f64() * 1e3, "cost table");
+    let meets_slots = (0..input.hidden.len())
+        .filter(|&c| input.hidden[c].parked && (idle_conflict[c].is_some() || !closes[c].is_empty()))
+        .collect();
     Ok(Prepared {
         slots,
         legs,
         idles,
         idle_conflict,
         closes,
+        meets_slots,
         table,
         obstacles,
     })
@@ -1225,6 +1236,7 @@ fn merge_with(
         idles,
         idle_conflict,
         closes,
+        meets_slots,
         table,
         obstacles,
     } = prep;
@@ -1243,7 +1255,9 @@ fn merge_with(
     // Every drone that keeps flying, over the transit window (grown with it).
     let mut keep_table = ahead.keep;
     let mut idle_table = ahead.idle;
-    let mut fixed_table: Option<(u32, Reservations)> = None;
+    let mut fixed_table: Option<(u32, Fixed)> = None;
+    // The idle plans that may meet a slot ([`Prepared::meets_slots`]), grown with the window.
+    let mut slot_idle_table: Option<(u32, Reservations)> = None;
     // An assigned drone is checked against the obstacles until the last one is down, and
     // against the transits earlier recoveries sent until they are on their slots (the
     // window reaches `RecoveryInput::hazards_window_end`).
@@ -1321,16 +1335,32 @@ fn merge_with(
         };
         idle.set_ignored(busy.iter().map(|&c| input.hidden[c].id));
         let idle = &*idle;
+        grow(
+            &mut slot_idle_table,
+            || keep.empty_like(),
+            meets_slots.iter().map(|&c| (input.hidden[c].id, &idles[c])),
+            start,
+            window_end,
+        );
+        let Some((_, slot_idle)) = slot_idle_table.as_mut() else {
+            break;
+        };
+        slot_idle.set_ignored(busy.iter().map(|&c| input.hidden[c].id));
+        let slot_idle = &*slot_idle;
         // The transits earlier recoveries sent and those accepted so far (grown with the
         // window; rebuilt after a transit was given back).
-        grow(
+        grow_fixed(
             &mut fixed_table,
             || keep.empty_like(),
             input
                 .commanded_transits
                 .iter()
-                .map(|(d, t)| (*d, t))
-                .chain(accepted.iter().map(|a| (input.hidden[a.col].id, &a.trajectory))),
+                .map(|(d, t)| (*d, t, u32::MAX))
+                .chain(
+                    accepted
+                        .iter()
+                        .map(|a| (input.hidden[a.col].id, &a.trajectory, a.rendezvous)),
+                ),
             start,
             window_end,
         );
@@ -1353,8 +1383,9 @@ fn merge_with(
             .collect();
         order.sort_by(|a, b| b.2.cmp(&a.2).then(a.0.cmp(&b.0)));
         let mut failed = 0usize;
-        let merge = |(r, c, earliest): (usize, usize, u32), fixed: &Reservations| {
-            let tables = [idle, fixed, obstacles, &pending, keep];
+        let merge = |(r, c, earliest): (usize, usize, u32), fixed: &Fixed| {
+            let tables = [idle, &fixed.all, obstacles, &pending, keep];
+            let slot_tables = [slot_idle, &fixed.transits, obstacles];
             merge_one(
                 input,
                 &legs[r][c],
@@ -1364,6 +1395,7 @@ fn merge_with(
                 retime,
                 window_end,
                 &tables,
+                &slot_tables,
                 &input.hidden[c].idle,
             )
         };
@@ -1376,8 +1408,7 @@ fn merge_with(
                 let me = input.hidden[c].id;
                 match found {
                     Some((rendezvous, transit, trajectory)) => {
-                        reserve(fixed, me, &trajectory, start, window_end);
-                        fixed.seal();
+                        fixed.reserve(me, &trajectory, rendezvous, start, window_end);
                         accepted.push(Candidate {
                             row: r,
                             col: c,
@@ -1425,7 +1456,7 @@ fn merge_with(
                 .filter(|&c| accepted.iter().all(|a| a.col != c))
                 .collect();
             let released = fixed_table.as_mut().map_or(0, |(_, fixed)| {
-                release_blocked(input, idles, &mut accepted, waiting, fixed, window_end)
+                release_blocked(input, idles, &mut accepted, waiting, &mut fixed.all, window_end)
             });
             if released > 0 {
                 fixed_table = None;
@@ -1655,7 +1686,11 @@ fn cost_table_and<T: Send>(
 }
 
 /// Finds a conflict-free transit of `me` to its slot: the earliest rendezvous, later ones
-/// up to `retime` steps, then detours through waypoints.
+/// up to `retime` steps, then detours through waypoints. `tables` are the merge's
+/// (`[idle, fixed, obstacles, pending, keep]`); `slot_only` = `[idle, fixed, obstacles]`
+/// with only the motion that may meet a show slot past the inherited steps: the idle
+/// plans of [`Prepared::meets_slots`], the fixed transits up to their rendezvous (an
+/// accepted drone flies its own slot from there, a show trajectory too), the obstacles.
 #[allow(clippy::too_many_arguments)]
 fn merge_one(
     input: &RecoveryInput<'_>,
@@ -1666,6 +1701,7 @@ fn merge_one(
     retime: u32,
     window_end: u32,
     tables: &[&Reservations],
+    slot_only: &[&Reservations],
     default: &Trajectory,
 ) -> Result<Option<(u32, Transit, Trajectory)>, RecoveryError> {
     let dt = input.show.dt();
@@ -1678,12 +1714,14 @@ fn merge_one(
     // The transit against every table; from the rendezvous on the drone flies a show slot,
     // which keeps apart from the other show trajectories by construction, so only the
     // tables of non-show motion (`tables[..SLOT_TABLES]`: idle hidden drones and fixed
-    // transits) are asked there. The final check asks every table anyway.
+    // transits; `slot_only` past the inherited steps) are asked there. The final check
+    // asks every table anyway.
     let start = input.start;
     let stage = input.grid.stage();
     let slot_tables = &tables[..SLOT_TABLES.min(tables.len())];
     // From its rendezvous `r` on, every candidate flies the slot itself, so the slot's
-    // conflicts with those tables are the same for every transit: found once here, and a
+    // conflicts with those tables are the same for every transit: found once here (in
+    // `slot_only`, which holds every one of them past the inherited steps), and a
     // rendezvous that leaves one of them ahead is not even tried. Near the start the
     // inherited conflicts are forgiven (`new_conflict`), so those rendezvous are
     // checked candidate by candidate as before.
@@ -1706,7 +1744,7 @@ fn merge_one(
         while *next <= end.min(slot_end) {
             let s = *next;
             *next += 1;
-            if let Some(o) = conflict_at(slot_tables, me, slot, s) {
+            if let Some(o) = conflict_at(slot_only, me, slot, s) {
                 found.push((s, o));
                 if s >= r {
                     return Some((s, o));
@@ -2249,6 +2287,63 @@ fn extend<'p>(
     }
 }
 
+/// The fixed motion of a merge round: the transits earlier recoveries sent and the plans
+/// accepted so far, over the round's window.
+struct Fixed {
+    /// Every one of them, whole: what a transit is asked against.
+    all: Reservations,
+    /// The same up to where each flies a show trajectory (an accepted plan: up to its
+    /// rendezvous, from where it flies its slot; an earlier recovery's transit: whole):
+    /// what a slot is asked against, since show trajectories keep apart by construction.
+    transits: Reservations,
+}
+
+impl Fixed {
+    /// Fixes `plan` of `me`, on its slot from `rendezvous` on, over `from..=to`.
+    fn reserve(&mut self, me: DroneId, plan: &Trajectory, rendezvous: u32, from: u32, to: u32) {
+        reserve(&mut self.all, me, plan, from, to);
+        self.all.seal();
+        reserve(&mut self.transits, me, plan, from, to.min(rendezvous));
+        self.transits.seal();
+    }
+}
+
+/// [`grow`] for [`Fixed`]: `plans` are (drone, plan, the step it flies a show trajectory
+/// from; `u32::MAX` for never).
+fn grow_fixed<'p>(
+    table: &mut Option<(u32, Fixed)>,
+    new: impl Fn() -> Reservations,
+    plans: impl Iterator<Item = (DroneId, &'p Trajectory, u32)>,
+    start: u32,
+    window_end: u32,
+) {
+    let from = match table {
+        Some((end, _)) if *end >= window_end => return,
+        Some((end, _)) => *end + 1,
+        None => start,
+    };
+    let (end, fixed) = table.get_or_insert_with(|| {
+        (
+            start,
+            Fixed {
+                all: new(),
+                transits: new(),
+            },
+        )
+    });
+    let plans: Vec<(DroneId, &Trajectory, u32)> = plans.collect();
+    let whole: Vec<(DroneId, &Trajectory)> = plans.iter().map(|&(d, t, _)| (d, t)).collect();
+    fixed.all.reserve_many(&whole, from, window_end, 1);
+    fixed.all.seal();
+    for &(d, t, show_from) in &plans {
+        if show_from >= from {
+            reserve(&mut fixed.transits, d, t, from, window_end.min(show_from));
+        }
+    }
+    fixed.transits.seal();
+    *end = window_end;
+}
+
 /// Reserves `plans` over `from..=to` in `table` and seals it: step by step
 /// ([`Reservations::reserve_many`] on this thread: each step's segments written in one
 /// place), in the order reserving the plans one after the other would give.
@@ -2274,15 +2369,6 @@ fn filled<'p>(
     table
 }
 
-/// Gives back the slots of the transits that meet a drone of `waiting` on its idle plan
-/// (drones whose transit failed in this round: the round's transits were merged while they
-/// were busy, so not against their idle plans), and of the transits that meet a drone
-/// given back in turn. Their vacancies are assigned again in the next round, against the
-/// idle plans; without this the final check would drop them with nobody to take over.
-/// `fixed` is the round's table of fixed transits (the earlier recoveries' and `accepted`,
-/// over the round's window): asked with the earlier recoveries' transits and the ones given
-/// back passed over, it holds the accepted transits still standing. Returns how many were
-/// given back.
 /// What [`merge_one`] finds for a pair: the rendezvous, the transit and the drone's plan.
 type Found = Option<(u32, Transit, Trajectory)>;
 
@@ -2303,13 +2389,17 @@ type Helper<P> = (mpsc::Sender<P>, mpsc::Receiver<Result<Found, RecoveryError>>)
 /// again.
 fn merge_pairs<P: Copy + Send + Sync>(
     order: &[P],
-    fixed: &mut Reservations,
+    fixed: &mut Fixed,
     stop: &Stop,
-    merge: impl Fn(P, &Reservations) -> Result<Found, RecoveryError> + Sync,
-    mut accept: impl FnMut(P, Found, &mut Reservations),
+    merge: impl Fn(P, &Fixed) -> Result<Found, RecoveryError> + Sync,
+    mut accept: impl FnMut(P, Found, &mut Fixed),
     unchanged: impl Fn(P, &Found, &Trajectory) -> bool,
 ) -> Result<Option<()>, RecoveryError> {
-    let shared = RwLock::new(std::mem::replace(fixed, fixed.empty_like()));
+    let blank = Fixed {
+        all: fixed.all.empty_like(),
+        transits: fixed.transits.empty_like(),
+    };
+    let shared = RwLock::new(std::mem::replace(fixed, blank));
     let read = || shared.read().unwrap_or_else(PoisonError::into_inner);
     let write = || shared.write().unwrap_or_else(PoisonError::into_inner);
     let merge = &merge;
@@ -2401,6 +2491,15 @@ fn still_found(
     }
 }
 
+/// Gives back the slots of the transits that meet a drone of `waiting` on its idle plan
+/// (drones whose transit failed in this round: the round's transits were merged while they
+/// were busy, so not against their idle plans), and of the transits that meet a drone
+/// given back in turn. Their vacancies are assigned again in the next round, against the
+/// idle plans; without this the final check would drop them with nobody to take over.
+/// `fixed` is the round's table of fixed transits (the earlier recoveries' and `accepted`,
+/// over the round's window): asked with the earlier recoveries' transits and the ones given
+/// back passed over, it holds the accepted transits still standing. Returns how many were
+/// given back.
 fn release_blocked(
     input: &RecoveryInput<'_>,
     idles: &[Trajectory],
@@ -2794,6 +2893,53 @@ mod tests {
         let input = work.input(&bp).unwrap();
         let prep = prepare(&input, &RecoveryParams::default()).unwrap();
         check(&input, &prep);
+    }
+
+    /// What `merge_one` leaves out when it asks a slot (`slot_only`) meets no slot: the
+    /// idle plans of the hidden drones outside [`Prepared::meets_slots`] keep clear of every
+    /// slot past the inherited steps, to the show's end, and an assigned drone flies its
+    /// slot's samples from its rendezvous on (the fixed transits' show part).
+    #[test]
+    fn what_a_slot_is_not_asked_against_never_meets_it() {
+        for seed in [1, 2, 3] {
+            on_bench_incident(seed, |input, prep| {
+                let from = input.start + INHERITED_STEPS + 1;
+                let end = prep.slots.iter().map(|t| t.end_step()).max().unwrap();
+                let mut table = Reservations::for_plans(input.grid, &input.body);
+                for (c, h) in input.hidden.iter().enumerate() {
+                    if !prep.meets_slots.contains(&c) {
+                        reserve(&mut table, h.id, &prep.idles[c], from, end);
+                    }
+                }
+                table.seal();
+                let nobody = DroneId(u32::MAX);
+                for (r, slot) in prep.slots.iter().enumerate() {
+                    assert_eq!(
+                        first_conflict(&[&table], nobody, slot, from, end),
+                        None,
+                        "seed {seed}: slot {} meets an idle plan",
+                        input.vacancies[r]
+                    );
+                }
+                let plan = plan_recovery(input, &RecoveryParams::default()).unwrap();
+                assert!(
+                    plan.assignments.len() > 40,
+                    "seed {seed}: {}",
+                    plan.assignments.len()
+                );
+                for a in &plan.assignments {
+                    let slot = &input.show.drone(a.slot).unwrap().trajectory;
+                    for s in a.rendezvous_step..=slot.end_step() {
+                        assert_eq!(
+                            a.trajectory.at(s),
+                            slot.at(s),
+                            "seed {seed}: {} at step {s}",
+                            a.hidden
+                        );
+                    }
+                }
+            });
+        }
     }
 
     /// `a` and `b` assign, move, leave vacant and check alike.
@@ -3495,6 +3641,12 @@ mod tests {
             "it stays in the way of its own slot only"
         );
         assert_eq!(idles.plans[c], input.hidden[c].idle, "it hovers on");
+        let prep = prepare(&input, &RecoveryParams::default()).unwrap();
+        assert_eq!(
+            prep.meets_slots,
+            vec![c],
+            "a slot is asked against the idle plan that stays in its way"
+        );
         // The spares would take the slot over and fly into it: nobody does.
         let plan = plan_recovery(&input, &RecoveryParams::default()).unwrap();
         assert_eq!(plan.collision, Ok(()));
