@@ -45,6 +45,10 @@ const LONG_HALF: f64 = 5.0;
 /// Steps with at most this many segments are scanned without a bucket index.
 const LINEAR: usize = 24;
 
+/// Steps [`Reservations::reserve_many`] fills at a time (8 and 16 were as fast, 32
+/// slower).
+const FILL_BLOCK: usize = 16;
+
 /// Tables with fewer new segments than this are sealed on one thread.
 const PAR_MIN_SEGMENTS: usize = 20_000;
 
@@ -243,28 +247,35 @@ impl Reservations {
         if from > to {
             return;
         }
-        // Trajectory by trajectory (each read in order, not a point of every one per
-        // step), so each step still takes the items' segments in their order.
+        // A block of steps at a time, trajectory by trajectory within it: each trajectory
+        // is read in order and each step written in order, with only a block's worth of
+        // steps' buffers and points in use at once (every step of one trajectory after
+        // the other, or step by step over every trajectory, touches hundreds of pages in
+        // turn: seed 3's 450 × 458 table of `showguard bench recovery` filled in about
+        // 1.5 ms less). Each step takes the items' segments in their order.
         let fill = |chunk: &mut [StepIndex], first: u32| -> f64 {
             let mut half = 0.0f64;
             for idx in chunk.iter_mut() {
                 idx.segs.reserve(items.len());
             }
-            let last = first + (chunk.len() as u32 - 1);
-            for &(owner, traj) in items {
-                let (lo, hi) = (first.max(traj.start_step()), last.min(traj.end_step()));
-                if lo > hi {
-                    continue;
-                }
-                let points = traj.points();
-                let i0 = (lo - traj.start_step()) as usize;
-                for (k, idx) in chunk[(lo - first) as usize..=(hi - first) as usize]
-                    .iter_mut()
-                    .enumerate()
-                {
-                    let a = points[i0 + k];
-                    let b = points.get(i0 + k + 1).copied().unwrap_or(a);
-                    half = half.max(idx.push(Segment { a, b, owner }));
+            for (b, block) in chunk.chunks_mut(FILL_BLOCK).enumerate() {
+                let first = first + (b * FILL_BLOCK) as u32;
+                let last = first + (block.len() as u32 - 1);
+                for &(owner, traj) in items {
+                    let (lo, hi) = (first.max(traj.start_step()), last.min(traj.end_step()));
+                    if lo > hi {
+                        continue;
+                    }
+                    let points = traj.points();
+                    let i0 = (lo - traj.start_step()) as usize;
+                    for (k, idx) in block[(lo - first) as usize..=(hi - first) as usize]
+                        .iter_mut()
+                        .enumerate()
+                    {
+                        let a = points[i0 + k];
+                        let b = points.get(i0 + k + 1).copied().unwrap_or(a);
+                        half = half.max(idx.push(Segment { a, b, owner }));
+                    }
                 }
             }
             half

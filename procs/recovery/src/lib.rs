@@ -1132,8 +1132,8 @@ struct FirstTables {
     idle: (u32, Reservations),
 }
 
-/// The greedy merge's first-round tables, made on `threads` threads before the merges
-/// start: the same tables the merge would build (the same window, the same segments in
+/// The greedy merge's first-round tables, made before the merges start (side by side on
+/// two threads when `threads` ≥ 2): the same tables the merge would build (the same window, the same segments in
 /// the same order), where the merge itself would build them on its one thread while the
 /// bottleneck merge runs on the other core.
 fn greedy_first_tables(
@@ -1153,19 +1153,32 @@ fn greedy_first_tables(
     let end = window_end_of(input, assign::latest(t, &pairs), None, retime);
     let build = |plans: Vec<(DroneId, &Trajectory)>| {
         let mut table = Reservations::for_plans(input.grid, &input.body);
-        table.reserve_many(&plans, start, end, threads);
-        table.seal_on(threads);
+        table.reserve_many(&plans, start, end, 1);
+        table.seal();
         (end, table)
     };
-    let keep = build(input.keep_reserved().collect());
-    let idle = build(
+    let idle_plans = || {
         input
             .hidden
             .iter()
             .zip(&prep.idles)
             .map(|(h, t)| (h.id, t))
-            .collect(),
-    );
+            .collect()
+    };
+    // Side by side, each on one thread: filling and indexing a table is bound by memory
+    // (writing fresh pages), and splitting each table's steps over both threads instead
+    // built seed 3's pair (450 and 150 drones × 458 steps) in 8.2 ms against 5.5 ms
+    // (`showguard bench recovery`, fastest of 24 plans each).
+    let (keep, idle) = if threads >= 2 {
+        std::thread::scope(|s| {
+            let idle = s.spawn(|| build(idle_plans()));
+            let keep = build(input.keep_reserved().collect());
+            let idle = idle.join().unwrap_or_else(|e| std::panic::resume_unwind(e));
+            (keep, idle)
+        })
+    } else {
+        (build(input.keep_reserved().collect()), build(idle_plans()))
+    };
     Some(FirstTables { keep, idle })
 }
 
@@ -1369,6 +1382,7 @@ fn merge_with(
         };
         // The slots still to be joined, from their earliest rendezvous.
         let mut pending = keep.empty_like();
+        pending.reserve_capacity(start, window_end, pairs.len());
         for &(r, c) in &pairs {
             if let Some(x) = t.get(r, c) {
                 reserve(&mut pending, input.hidden[c].id, slots[r], x.step, window_end);
