@@ -1133,9 +1133,9 @@ struct FirstTables {
 }
 
 /// The greedy merge's first-round tables, made before the merges start (side by side on
-/// two threads when `threads` ≥ 2): the same tables the merge would build (the same window, the same segments in
-/// the same order), where the merge itself would build them on its one thread while the
-/// bottleneck merge runs on the other core.
+/// two threads when `threads` ≥ 2): the same tables the merge would build (the same
+/// window, the same segments in the same order), where the merge itself would build them
+/// on its one thread while the bottleneck merge runs on the other core.
 fn greedy_first_tables(
     input: &RecoveryInput<'_>,
     params: &RecoveryParams,
@@ -1376,6 +1376,7 @@ fn merge_with(
                 ),
             start,
             window_end,
+            pairs.len(),
         );
         let Some((_, fixed)) = fixed_table.as_mut() else {
             break;
@@ -2323,14 +2324,20 @@ impl Fixed {
 }
 
 /// [`grow`] for [`Fixed`]: `plans` are (drone, plan, the step it flies a show trajectory
-/// from; `u32::MAX` for never).
+/// from; `u32::MAX` for never). Each step makes room for `room` more plans (the round's
+/// pairs), so that fixing them one by one does not grow every step's buffer again.
 fn grow_fixed<'p>(
     table: &mut Option<(u32, Fixed)>,
     new: impl Fn() -> Reservations,
     plans: impl Iterator<Item = (DroneId, &'p Trajectory, u32)>,
     start: u32,
     window_end: u32,
+    room: usize,
 ) {
+    if let Some((_, fixed)) = table.as_mut() {
+        fixed.all.reserve_capacity(start, window_end, room);
+        fixed.transits.reserve_capacity(start, window_end, room);
+    }
     let from = match table {
         Some((end, _)) if *end >= window_end => return,
         Some((end, _)) => *end + 1,
@@ -2348,7 +2355,11 @@ fn grow_fixed<'p>(
     let plans: Vec<(DroneId, &Trajectory, u32)> = plans.collect();
     let whole: Vec<(DroneId, &Trajectory)> = plans.iter().map(|&(d, t, _)| (d, t)).collect();
     fixed.all.reserve_many(&whole, from, window_end, 1);
+    fixed.all.reserve_capacity(from, window_end, room);
     fixed.all.seal();
+    fixed
+        .transits
+        .reserve_capacity(from, window_end, plans.len() + room);
     for &(d, t, show_from) in &plans {
         if show_from >= from {
             reserve(&mut fixed.transits, d, t, from, window_end.min(show_from));
