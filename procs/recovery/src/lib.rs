@@ -1335,30 +1335,26 @@ fn merge_with(
             break;
         };
         // Every hidden drone's idle plan, built once (grown with the window) and asked
-        // with this round's busy drones passed over.
-        grow(
+        // with this round's busy drones passed over; the same for the idle plans that may
+        // meet a slot.
+        let busy_ids = || busy.iter().map(|&c| input.hidden[c].id);
+        let idle = grow(
             &mut idle_table,
             || keep.empty_like(),
             input.hidden.iter().zip(idles).map(|(h, t)| (h.id, t)),
             start,
             window_end,
         );
-        let Some((_, idle)) = idle_table.as_mut() else {
-            break;
-        };
-        idle.set_ignored(busy.iter().map(|&c| input.hidden[c].id));
+        idle.set_ignored(busy_ids());
         let idle = &*idle;
-        grow(
+        let slot_idle = grow(
             &mut slot_idle_table,
             || keep.empty_like(),
             meets_slots.iter().map(|&c| (input.hidden[c].id, &idles[c])),
             start,
             window_end,
         );
-        let Some((_, slot_idle)) = slot_idle_table.as_mut() else {
-            break;
-        };
-        slot_idle.set_ignored(busy.iter().map(|&c| input.hidden[c].id));
+        slot_idle.set_ignored(busy_ids());
         let slot_idle = &*slot_idle;
         // The transits earlier recoveries sent and those accepted so far (grown with the
         // window; rebuilt after a transit was given back).
@@ -1400,7 +1396,7 @@ fn merge_with(
         let mut failed = 0usize;
         let merge = |(r, c, earliest): (usize, usize, u32), fixed: &Fixed| {
             let tables = [idle, &fixed.all, obstacles, &pending, keep];
-            let slot_tables = [slot_idle, &fixed.transits, obstacles];
+            let slot_only = [slot_idle, &fixed.transits, obstacles];
             merge_one(
                 input,
                 &legs[r][c],
@@ -1410,7 +1406,7 @@ fn merge_with(
                 retime,
                 window_end,
                 &tables,
-                &slot_tables,
+                &slot_only,
                 &input.hidden[c].idle,
             )
         };
@@ -2276,17 +2272,21 @@ fn rest_spots(
 /// Grows `table` (made by `new` when there is none yet) to hold `plans` over
 /// `start..=window_end`: only the steps after its current end are added and indexed, so
 /// the table is the one a build over the whole window would give.
-fn grow<'p>(
-    table: &mut Option<(u32, Reservations)>,
+fn grow<'t, 'p>(
+    table: &'t mut Option<(u32, Reservations)>,
     new: impl FnOnce() -> Reservations,
     plans: impl Iterator<Item = (DroneId, &'p Trajectory)>,
     start: u32,
     window_end: u32,
-) {
-    match table {
-        Some(t) => extend(t, plans, window_end),
-        None => *table = Some((window_end, filled(new(), plans, start, window_end))),
-    }
+) -> &'t mut Reservations {
+    let grown = match table {
+        Some(t) => {
+            extend(t, plans, window_end);
+            t
+        }
+        None => table.insert((window_end, filled(new(), plans, start, window_end))),
+    };
+    &mut grown.1
 }
 
 /// Grows a table holding `plans` up to step `end` to hold them up to `window_end` (a
