@@ -2334,14 +2334,10 @@ fn grow_fixed<'p>(
     window_end: u32,
     room: usize,
 ) {
-    if let Some((_, fixed)) = table.as_mut() {
-        fixed.all.reserve_capacity(start, window_end, room);
-        fixed.transits.reserve_capacity(start, window_end, room);
-    }
     let from = match table {
-        Some((end, _)) if *end >= window_end => return,
-        Some((end, _)) => *end + 1,
-        None => start,
+        Some((end, _)) if *end >= window_end => None,
+        Some((end, _)) => Some(*end + 1),
+        None => Some(start),
     };
     let (end, fixed) = table.get_or_insert_with(|| {
         (
@@ -2352,21 +2348,22 @@ fn grow_fixed<'p>(
             },
         )
     });
-    let plans: Vec<(DroneId, &Trajectory, u32)> = plans.collect();
-    let whole: Vec<(DroneId, &Trajectory)> = plans.iter().map(|&(d, t, _)| (d, t)).collect();
-    fixed.all.reserve_many(&whole, from, window_end, 1);
-    fixed.all.reserve_capacity(from, window_end, room);
-    fixed.all.seal();
-    fixed
-        .transits
-        .reserve_capacity(from, window_end, plans.len() + room);
-    for &(d, t, show_from) in &plans {
-        if show_from >= from {
-            reserve(&mut fixed.transits, d, t, from, window_end.min(show_from));
+    if let Some(from) = from {
+        let plans: Vec<(DroneId, &Trajectory, u32)> = plans.collect();
+        let whole: Vec<(DroneId, &Trajectory)> = plans.iter().map(|&(d, t, _)| (d, t)).collect();
+        fixed.all.reserve_many(&whole, from, window_end, 1);
+        fixed.all.seal();
+        fixed.transits.reserve_capacity(from, window_end, plans.len());
+        for &(d, t, show_from) in &plans {
+            if show_from >= from {
+                reserve(&mut fixed.transits, d, t, from, window_end.min(show_from));
+            }
         }
+        fixed.transits.seal();
+        *end = window_end;
     }
-    fixed.transits.seal();
-    *end = window_end;
+    fixed.all.reserve_capacity(start, window_end, room);
+    fixed.transits.reserve_capacity(start, window_end, room);
 }
 
 /// Reserves `plans` over `from..=to` in `table` and seals it: step by step
