@@ -34,6 +34,16 @@ struct Segment {
     owner: DroneId,
 }
 
+/// What the segments reserved under one role index stand for (see
+/// [`Reservations::set_roles`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Role {
+    /// The drone they are.
+    pub drone: DroneId,
+    /// The first step they are there.
+    pub from: u32,
+}
+
 /// How much larger than the body the bodies of [`Reservations::for_plans`] are, m:
 /// `f32` rounding of a coordinate below 1 km moves it by less than 0.07 mm.
 pub const WIRE_MARGIN: f64 = 1e-3;
@@ -150,6 +160,8 @@ pub struct Reservations {
     parked: usize,
     /// Owners whose bodies the queries pass over ([`Reservations::set_ignored`]).
     ignored: HashSet<DroneId, BuildHasherDefault<KeyHasher>>,
+    /// With roles ([`Reservations::set_roles`]), each segment's owner is a role index.
+    roles: Vec<Role>,
     /// Whether steps may be indexed [`BucketIndex::Dense`] (off only in the tests that
     /// compare both indexes).
     dense: bool,
@@ -174,6 +186,7 @@ impl Reservations {
             parked_at: KeyMap::default(),
             parked: 0,
             ignored: HashSet::default(),
+            roles: Vec::new(),
             dense: true,
         }
     }
@@ -475,6 +488,17 @@ impl Reservations {
         self.ignored.extend(owners);
     }
 
+    /// From now on the segments reserved under `DroneId(i)` stand for role `roles[i]`:
+    /// during a step before the role's [`Role::from`] they are not there, and otherwise
+    /// they are the role's drone's (asked, passed over and reported as that drone);
+    /// segments of an index with no role are not there. A table of trajectories whose
+    /// owners and starts change between queries (the vacant slots, flown from their
+    /// rendezvous on by whichever drone takes them) is built once this way. An empty list
+    /// restores the owners as reserved.
+    pub fn set_roles(&mut self, roles: Vec<Role>) {
+        self.roles = roles;
+    }
+
     /// An empty table on the same grid and body.
     pub fn empty_like(&self) -> Self {
         Self {
@@ -487,6 +511,7 @@ impl Reservations {
             parked_at: KeyMap::default(),
             parked: 0,
             ignored: HashSet::default(),
+            roles: Vec::new(),
             dense: self.dense,
         }
     }
@@ -498,6 +523,29 @@ impl Reservations {
     /// than `2r` share the cell of the midpoint of their closest points (when it is in the
     /// grid); the pairs in between are decided on the cells of the query's capsule.
     pub fn conflicts(&self, me: DroneId, step: u32, a: &Point3<f64>, b: &Point3<f64>) -> Option<DroneId> {
+        if self.roles.is_empty() {
+            self.conflicts_as(me, step, a, b, |seg| Some(seg.owner))
+        } else {
+            // The drone a segment stands for during `step`, if it is there.
+            self.conflicts_as(me, step, a, b, |seg| {
+                let role = self.roles.get(seg.owner.0 as usize)?;
+                (step >= role.from).then_some(role.drone)
+            })
+        }
+    }
+
+    /// [`conflicts`](Self::conflicts) with `owner` naming the drone a segment stands for
+    /// during the step (`None`: it is not there); made once for tables without roles and
+    /// once for tables with them, so that the former pay nothing for the latter.
+    #[inline(always)]
+    fn conflicts_as(
+        &self,
+        me: DroneId,
+        step: u32,
+        a: &Point3<f64>,
+        b: &Point3<f64>,
+        owner: impl Fn(&Segment) -> Option<DroneId>,
+    ) -> Option<DroneId> {
         let idx = self.steps.get(step.checked_sub(self.first_step)? as usize)?;
         if idx.segs.is_empty() && idx.long.is_empty() {
             return None;
@@ -506,37 +554,38 @@ impl Reservations {
         let near = 2.0 * self.radius + 3f64.sqrt() * self.grid.spec().cell;
         let lo = a.inf(b) - Vector3::repeat(near);
         let hi = a.sup(b) + Vector3::repeat(near);
-        let check = |seg: &Segment| -> bool {
-            if seg.owner == me {
-                return false;
+        let check = |seg: &Segment| -> Option<DroneId> {
+            let owner = owner(seg)?;
+            if owner == me {
+                return None;
             }
             let (slo, shi) = (seg.a.inf(&seg.b), seg.a.sup(&seg.b));
             if (0..3).any(|ax| slo[ax] > hi[ax] || shi[ax] < lo[ax]) {
-                return false;
+                return None;
             }
-            if !self.ignored.is_empty() && self.ignored.contains(&seg.owner) {
-                return false;
+            if !self.ignored.is_empty() && self.ignored.contains(&owner) {
+                return None;
             }
             let (d, p, q) = closest_points(a, b, &seg.a, &seg.b);
             if d > near + 1e-9 {
-                return false;
+                return None;
             }
             if d <= 2.0 * self.radius - 1e-6 {
                 let x = nalgebra::center(&p, &q);
                 if self.grid.stage().contains(&x) {
-                    return true;
+                    return Some(owner);
                 }
             }
-            capsules_share_cell(&self.grid, (a, b), (&seg.a, &seg.b), self.radius)
+            capsules_share_cell(&self.grid, (a, b), (&seg.a, &seg.b), self.radius).then_some(owner)
         };
-        if let Some(seg) = idx.long.iter().find(|s| check(s)) {
-            return Some(seg.owner);
+        if let found @ Some(_) = idx.long.iter().find_map(check) {
+            return found;
         }
         if idx.segs.is_empty() || (0..3).any(|ax| idx.lo[ax] > hi[ax] || idx.hi[ax] < lo[ax]) {
             return None;
         }
-        if let Some(seg) = idx.segs[idx.tail.min(idx.segs.len())..].iter().find(|s| check(s)) {
-            return Some(seg.owner);
+        if let found @ Some(_) = idx.segs[idx.tail.min(idx.segs.len())..].iter().find_map(check) {
+            return found;
         }
         if matches!(idx.index, BucketIndex::None) {
             return None;
@@ -561,8 +610,8 @@ impl Reservations {
                     for bj in j0..=j1 {
                         let row = ((bk - lo[2]) as usize * n[1] + (bj - lo[1]) as usize) * n[0];
                         let run = starts[row + x0] as usize..starts[row + x1 + 1] as usize;
-                        if let Some(seg) = idx.segs[run].iter().find(|s| check(s)) {
-                            return Some(seg.owner);
+                        if let found @ Some(_) = idx.segs[run].iter().find_map(check) {
+                            return found;
                         }
                     }
                 }
@@ -576,7 +625,7 @@ impl Reservations {
                     .max(0)
                     .saturating_mul((b1[2] - b0[2] + 1).max(0));
                 if rows > keys.len() as i64 {
-                    return idx.segs[..keys.len()].iter().find(|s| check(s)).map(|s| s.owner);
+                    return idx.segs[..keys.len()].iter().find_map(check);
                 }
                 for bk in b0[2]..=b1[2] {
                     for bj in b0[1]..=b1[1] {
@@ -586,8 +635,8 @@ impl Reservations {
                             if k > last {
                                 break;
                             }
-                            if check(seg) {
-                                return Some(seg.owner);
+                            if let found @ Some(_) = check(seg) {
+                                return found;
                             }
                         }
                     }
@@ -944,6 +993,65 @@ mod tests {
                 let want = whole.conflicts(DroneId(1), s, &a, &b);
                 proptest::prop_assert_eq!(grown.conflicts(DroneId(1), s, &a, &b), want, "step {}", s);
                 proptest::prop_assert_eq!(par.conflicts(DroneId(1), s, &a, &b), want, "step {} (two threads)", s);
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        /// A table of trajectories reserved under role indices answers as one built
+        /// with each role's drone from the role's first step (none for a trajectory
+        /// without a role or with the asking drone's role), with the same owner found.
+        #[test]
+        fn a_table_with_roles_answers_as_one_built_with_their_drones_from_their_steps(
+            ends in proptest::collection::vec((line_end(), 0u32..13, 0u32..4), 20..50),
+            q in line_end(),
+        ) {
+            let g = grid();
+            let body = Body::default();
+            let (mut roled, mut plain) = (Reservations::new(&g, &body), Reservations::new(&g, &body));
+            let mut roles = Vec::new();
+            for (i, (end, from, who)) in ends.iter().enumerate() {
+                let t = short_line(end);
+                roled.reserve(DroneId(i as u32), &t, 0, 10);
+                // The last trajectory has no role.
+                if i + 1 == ends.len() {
+                    break;
+                }
+                // Drone 1 asks; drones 2 and 3 hold several roles; a `from` past the
+                // last step (11, 12) is a role that is never there.
+                let drone = DroneId(*who);
+                roles.push(Role { drone, from: *from });
+                if *from <= 10 {
+                    plain.reserve(drone, &t, *from, 10);
+                }
+            }
+            roled.set_roles(roles.clone());
+            roled.seal();
+            plain.seal();
+            let mine = short_line(&q);
+            for s in 0..=10 {
+                let a = mine.at(s).unwrap();
+                let b = mine.at(s + 1).unwrap_or(a);
+                let (got, want) = (roled.conflicts(DroneId(1), s, &a, &b), plain.conflicts(DroneId(1), s, &a, &b));
+                proptest::prop_assert_eq!(got.is_some(), want.is_some(), "step {}", s);
+                if let Some(o) = got {
+                    proptest::prop_assert!(o != DroneId(1), "step {}: its own role", s);
+                    proptest::prop_assert!(
+                        roles.iter().any(|r| r.drone == o && r.from <= s),
+                        "step {}: {} holds no role there", s, o
+                    );
+                }
+            }
+            // Passing over a drone passes over every role it holds.
+            roled.set_ignored([DroneId(2)]);
+            plain.set_ignored([DroneId(2)]);
+            for s in 0..=10 {
+                let a = mine.at(s).unwrap();
+                let b = mine.at(s + 1).unwrap_or(a);
+                let (got, want) = (roled.conflicts(DroneId(1), s, &a, &b), plain.conflicts(DroneId(1), s, &a, &b));
+                proptest::prop_assert_eq!(got.is_some(), want.is_some(), "step {} (2 passed over)", s);
+                proptest::prop_assert!(got != Some(DroneId(2)), "step {}: 2 passed over", s);
             }
         }
     }

@@ -46,7 +46,7 @@ use assign::{Cost, CostTable};
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 use showguard_planner::MotionLimits;
-use showguard_planner::reservation::Reservations;
+use showguard_planner::reservation::{Reservations, Role};
 use showguard_shared::Trajectory;
 use showguard_shared::footprint::Body;
 use showguard_shared::grid::{Grid, Tile};
@@ -706,9 +706,12 @@ impl Inherited {
 /// drone takes to fall behind as far as its neighbours.
 const LAG_SETTLE_S: f64 = 3.0;
 
-/// The merge's tables are `[idle, fixed, obstacles, pending, keep]`; the first three
-/// hold non-show motion (asked along the slot after a rendezvous within the inherited
-/// steps; past them, `merge_one`'s `slot_only` tables are).
+/// The merge's tables are `[idle, fixed, obstacles, slots, keep]` (`fixed`: the transits
+/// earlier recoveries sent and the accepted ones up to their rendezvous; `slots`: the
+/// vacant slots, accepted ones from their rendezvous and the round's pairs' from their
+/// earliest, see [`slot_roles`]); the first three hold non-show motion (asked along the
+/// slot after a rendezvous within the inherited steps; past them, `merge_one`'s
+/// `slot_only` tables are).
 const SLOT_TABLES: usize = 3;
 
 /// A pair under consideration: vacancy row, hidden column, the transit and where it
@@ -918,20 +921,24 @@ pub fn plan_recovery(
     // cancelled as soon as the bottleneck plan turns out not to need it. Its first tables
     // (nearest drones arrive later: usually the longer window of the two) are made
     // first, on both cores.
-    let (keep, idle) = greedy_first_tables(input, params, &prep, 2)
-        .map_or((None, None), |FirstTables { keep, idle }| {
-            (Some(Arc::new(keep)), Some(idle))
+    let (keep, idle, slots) = greedy_first_tables(input, params, &prep, 2)
+        .map_or((None, None, None), |FirstTables { keep, idle, slots }| {
+            (Some(Arc::new(keep)), Some(idle), Some(slots))
         });
     let stop = Stop::default();
     let (plan, greedy) = std::thread::scope(|s| {
         let ahead = Ahead {
             keep: keep.clone(),
             idle,
+            slots,
         };
         let greedy = s.spawn(|| merge_with(input, params, &prep, Assigner::Greedy, &stop, ahead));
         // The drones that keep flying are the same for both merges: the bottleneck one
         // asks the greedy one's table too (its window is usually the shorter).
-        let ahead = Ahead { keep, idle: None };
+        let ahead = Ahead {
+            keep,
+            ..Ahead::default()
+        };
         let plan = merge_with(
             input,
             params,
@@ -1130,6 +1137,7 @@ fn window_end_of(
 struct FirstTables {
     keep: (u32, Reservations),
     idle: (u32, Reservations),
+    slots: (u32, Reservations),
 }
 
 /// The greedy merge's first-round tables, made before the merges start (side by side on
@@ -1169,17 +1177,18 @@ fn greedy_first_tables(
     // (writing fresh pages), and splitting each table's steps over both threads instead
     // built seed 3's pair (450 and 150 drones × 458 steps) in 8.2 ms against 5.5 ms
     // (`showguard bench recovery`, fastest of 24 plans each).
-    let (keep, idle) = if threads >= 2 {
+    let others = || (build(idle_plans()), build(slot_owners(&prep.slots).collect()));
+    let (keep, (idle, slots)) = if threads >= 2 {
         std::thread::scope(|s| {
-            let idle = s.spawn(|| build(idle_plans()));
+            let others = s.spawn(others);
             let keep = build(input.keep_reserved().collect());
-            let idle = idle.join().unwrap_or_else(|e| std::panic::resume_unwind(e));
-            (keep, idle)
+            let others = others.join().unwrap_or_else(|e| std::panic::resume_unwind(e));
+            (keep, others)
         })
     } else {
-        (build(input.keep_reserved().collect()), build(idle_plans()))
+        (build(input.keep_reserved().collect()), others())
     };
-    Some(FirstTables { keep, idle })
+    Some(FirstTables { keep, idle, slots })
 }
 
 /// The tables a merge starts from instead of building them (see [`FirstTables`]).
@@ -1191,6 +1200,8 @@ struct Ahead {
     keep: Option<Arc<(u32, Reservations)>>,
     /// The idle hidden drones, the merge's own (it sets the drones to pass over).
     idle: Option<(u32, Reservations)>,
+    /// The vacant slots ([`slot_owners`]), the merge's own (it sets their roles).
+    slots: Option<(u32, Reservations)>,
 }
 
 /// Whether a plan that fills `filled` vacancies with its full recovery at `recovery_s`
@@ -1268,7 +1279,12 @@ fn merge_with(
     // Every drone that keeps flying, over the transit window (grown with it).
     let mut keep_table = ahead.keep;
     let mut idle_table = ahead.idle;
-    let mut fixed_table: Option<(u32, Fixed)> = None;
+    // Every vacant slot, reserved under its row as role (see `slot_roles`), grown with
+    // the window.
+    let mut slots_table = ahead.slots;
+    // The transits earlier recoveries sent and those of the plans accepted so far, up to
+    // their rendezvous.
+    let mut fixed_table: Option<(u32, Reservations)> = None;
     // The idle plans that may meet a slot ([`Prepared::meets_slots`]), grown with the window.
     let mut slot_idle_table: Option<(u32, Reservations)> = None;
     // An assigned drone is checked against the obstacles until the last one is down, and
@@ -1309,12 +1325,13 @@ fn merge_with(
             accepted.iter().map(|a| a.rendezvous).max(),
             retime,
         );
-        if rounds == 1
-            && let Some((end, _)) = &idle_table
-            && *end > window_end
-        {
+        if rounds == 1 {
             // A table made ahead for another window: made here instead.
-            idle_table = None;
+            for table in [&mut idle_table, &mut slots_table] {
+                if table.as_ref().is_some_and(|(end, _)| *end > window_end) {
+                    *table = None;
+                }
+            }
         }
         match &mut keep_table {
             Some(shared) if shared.0 < window_end => {
@@ -1356,9 +1373,7 @@ fn merge_with(
         );
         slot_idle.set_ignored(busy_ids());
         let slot_idle = &*slot_idle;
-        // The transits earlier recoveries sent and those accepted so far (grown with the
-        // window; rebuilt after a transit was given back).
-        grow_fixed(
+        grow_transits(
             &mut fixed_table,
             || keep.empty_like(),
             input
@@ -1377,15 +1392,24 @@ fn merge_with(
         let Some((_, fixed)) = fixed_table.as_mut() else {
             break;
         };
-        // The slots still to be joined, from their earliest rendezvous.
-        let mut pending = keep.empty_like();
-        pending.reserve_capacity(start, window_end, pairs.len());
-        for &(r, c) in &pairs {
-            if let Some(x) = t.get(r, c) {
-                reserve(&mut pending, input.hidden[c].id, slots[r], x.step, window_end);
-            }
-        }
-        pending.seal();
+        // The slots accepted so far from their rendezvous, and the slots still to be
+        // joined from their earliest rendezvous.
+        let slots_now = grow(
+            &mut slots_table,
+            || keep.empty_like(),
+            slot_owners(slots),
+            start,
+            window_end,
+        );
+        slots_now.set_roles(slot_roles(
+            input,
+            rows,
+            &accepted,
+            pairs
+                .iter()
+                .filter_map(|&(r, c)| t.get(r, c).map(|x| (r, c, x.step))),
+        ));
+        let slots_now = &*slots_now;
         let tables_ms = round_clock.elapsed().as_secs_f64() * 1e3;
         // Latest rendezvous first: the bottleneck keeps its slot time.
         let mut order: Vec<(usize, usize, u32)> = pairs
@@ -1394,9 +1418,9 @@ fn merge_with(
             .collect();
         order.sort_by(|a, b| b.2.cmp(&a.2).then(a.0.cmp(&b.0)));
         let mut failed = 0usize;
-        let merge = |(r, c, earliest): (usize, usize, u32), fixed: &Fixed| {
-            let tables = [idle, &fixed.all, obstacles, &pending, keep];
-            let slot_only = [slot_idle, &fixed.transits, obstacles];
+        let merge = |(r, c, earliest): (usize, usize, u32), fixed: &Reservations| {
+            let tables = [idle, fixed, obstacles, slots_now, keep];
+            let slot_only = [slot_idle, fixed, obstacles];
             merge_one(
                 input,
                 &legs[r][c],
@@ -1419,7 +1443,8 @@ fn merge_with(
                 let me = input.hidden[c].id;
                 match found {
                     Some((rendezvous, transit, trajectory)) => {
-                        fixed.reserve(me, &trajectory, rendezvous, start, window_end);
+                        reserve(fixed, me, &trajectory, start, window_end.min(rendezvous));
+                        fixed.seal();
                         accepted.push(Candidate {
                             row: r,
                             col: c,
@@ -1466,9 +1491,20 @@ fn merge_with(
                 .map(|&(_, c)| c)
                 .filter(|&c| accepted.iter().all(|a| a.col != c))
                 .collect();
-            let released = fixed_table.as_mut().map_or(0, |(_, fixed)| {
-                release_blocked(input, idles, &mut accepted, waiting, &mut fixed.all, window_end)
-            });
+            let released = match (fixed_table.as_mut(), slots_table.as_mut()) {
+                (Some((_, fixed)), Some((_, slots_now))) => {
+                    slots_now.set_roles(slot_roles(input, rows, &accepted, std::iter::empty()));
+                    release_blocked(
+                        input,
+                        idles,
+                        &mut accepted,
+                        waiting,
+                        [fixed, slots_now],
+                        window_end,
+                    )
+                }
+                _ => 0,
+            };
             if released > 0 {
                 fixed_table = None;
             }
@@ -1698,7 +1734,7 @@ fn cost_table_and<T: Send>(
 
 /// Finds a conflict-free transit of `me` to its slot: the earliest rendezvous, later ones
 /// up to `retime` steps, then detours through waypoints. `tables` are the merge's
-/// (`[idle, fixed, obstacles, pending, keep]`); `slot_only` = `[idle, fixed, obstacles]`
+/// (`[idle, fixed, obstacles, slots, keep]`, see [`SLOT_TABLES`]); `slot_only` = `[idle, fixed, obstacles]`
 /// with only the motion that may meet a show slot past the inherited steps: the idle
 /// plans of [`Prepared::meets_slots`], the fixed transits up to their rendezvous (an
 /// accepted drone flies its own slot from there, a show trajectory too), the obstacles.
@@ -2302,32 +2338,45 @@ fn extend<'p>(
     }
 }
 
-/// The fixed motion of a merge round: the transits earlier recoveries sent and the plans
-/// accepted so far, over the round's window.
-struct Fixed {
-    /// Every one of them, whole: what a transit is asked against.
-    all: Reservations,
-    /// The same up to where each flies a show trajectory (an accepted plan: up to its
-    /// rendezvous, from where it flies its slot; an earlier recovery's transit: whole):
-    /// what a slot is asked against, since show trajectories keep apart by construction.
-    transits: Reservations,
+/// The vacant slots, each owned by its row (as [`Role`] index, see [`slot_roles`]).
+fn slot_owners<'p>(slots: &'p [&'p Trajectory]) -> impl Iterator<Item = (DroneId, &'p Trajectory)> + 'p {
+    slots.iter().enumerate().map(|(r, t)| (DroneId(r as u32), *t))
 }
 
-impl Fixed {
-    /// Fixes `plan` of `me`, on its slot from `rendezvous` on, over `from..=to`.
-    fn reserve(&mut self, me: DroneId, plan: &Trajectory, rendezvous: u32, from: u32, to: u32) {
-        reserve(&mut self.all, me, plan, from, to);
-        self.all.seal();
-        reserve(&mut self.transits, me, plan, from, to.min(rendezvous));
-        self.transits.seal();
+/// The roles of the slots' table ([`slot_owners`]) in a merge round: an accepted slot is
+/// its drone's from its rendezvous on; a slot still to be joined (`pending`: row, hidden
+/// column, earliest rendezvous) is the drone's it is paired with from its earliest
+/// rendezvous on (where any transit of the pair joins it at the soonest); every other
+/// slot is nobody's.
+fn slot_roles(
+    input: &RecoveryInput<'_>,
+    rows: usize,
+    accepted: &[Candidate],
+    pending: impl Iterator<Item = (usize, usize, u32)>,
+) -> Vec<Role> {
+    let mut roles = vec![
+        Role {
+            drone: DroneId(u32::MAX),
+            from: u32::MAX,
+        };
+        rows
+    ];
+    let taken = accepted.iter().map(|a| (a.row, a.col, a.rendezvous));
+    for (r, c, from) in taken.chain(pending) {
+        roles[r] = Role {
+            drone: input.hidden[c].id,
+            from,
+        };
     }
+    roles
 }
 
-/// [`grow`] for [`Fixed`]: `plans` are (drone, plan, the step it flies a show trajectory
-/// from; `u32::MAX` for never). Each step makes room for `room` more plans (the round's
-/// pairs), so that fixing them one by one does not grow every step's buffer again.
-fn grow_fixed<'p>(
-    table: &mut Option<(u32, Fixed)>,
+/// [`grow`] for the table of transits: `plans` are (drone, plan, the step it flies a
+/// show trajectory from; `u32::MAX` for never), each reserved up to that step. Each step
+/// makes room for `room` more plans (the round's pairs), so that fixing them one by one
+/// does not grow every step's buffer again.
+fn grow_transits<'p>(
+    table: &mut Option<(u32, Reservations)>,
     new: impl Fn() -> Reservations,
     plans: impl Iterator<Item = (DroneId, &'p Trajectory, u32)>,
     start: u32,
@@ -2339,31 +2388,19 @@ fn grow_fixed<'p>(
         Some((end, _)) => Some(*end + 1),
         None => Some(start),
     };
-    let (end, fixed) = table.get_or_insert_with(|| {
-        (
-            start,
-            Fixed {
-                all: new(),
-                transits: new(),
-            },
-        )
-    });
+    let (end, transits) = table.get_or_insert_with(|| (start, new()));
     if let Some(from) = from {
         let plans: Vec<(DroneId, &Trajectory, u32)> = plans.collect();
-        let whole: Vec<(DroneId, &Trajectory)> = plans.iter().map(|&(d, t, _)| (d, t)).collect();
-        fixed.all.reserve_many(&whole, from, window_end, 1);
-        fixed.all.seal();
-        fixed.transits.reserve_capacity(from, window_end, plans.len());
+        transits.reserve_capacity(from, window_end, plans.len());
         for &(d, t, show_from) in &plans {
             if show_from >= from {
-                reserve(&mut fixed.transits, d, t, from, window_end.min(show_from));
+                reserve(transits, d, t, from, window_end.min(show_from));
             }
         }
-        fixed.transits.seal();
+        transits.seal();
         *end = window_end;
     }
-    fixed.all.reserve_capacity(start, window_end, room);
-    fixed.transits.reserve_capacity(start, window_end, room);
+    transits.reserve_capacity(start, window_end, room);
 }
 
 /// Reserves `plans` over `from..=to` in `table` and seals it: step by step
@@ -2411,16 +2448,13 @@ type Helper<P> = (mpsc::Sender<P>, mpsc::Receiver<Result<Found, RecoveryError>>)
 /// again.
 fn merge_pairs<P: Copy + Send + Sync>(
     order: &[P],
-    fixed: &mut Fixed,
+    fixed: &mut Reservations,
     stop: &Stop,
-    merge: impl Fn(P, &Fixed) -> Result<Found, RecoveryError> + Sync,
-    mut accept: impl FnMut(P, Found, &mut Fixed),
+    merge: impl Fn(P, &Reservations) -> Result<Found, RecoveryError> + Sync,
+    mut accept: impl FnMut(P, Found, &mut Reservations),
     unchanged: impl Fn(P, &Found, &Trajectory) -> bool,
 ) -> Result<Option<()>, RecoveryError> {
-    let blank = Fixed {
-        all: fixed.all.empty_like(),
-        transits: fixed.transits.empty_like(),
-    };
+    let blank = fixed.empty_like();
     let shared = RwLock::new(std::mem::replace(fixed, blank));
     let read = || shared.read().unwrap_or_else(PoisonError::into_inner);
     let write = || shared.write().unwrap_or_else(PoisonError::into_inner);
@@ -2518,30 +2552,34 @@ fn still_found(
 /// were busy, so not against their idle plans), and of the transits that meet a drone
 /// given back in turn. Their vacancies are assigned again in the next round, against the
 /// idle plans; without this the final check would drop them with nobody to take over.
-/// `fixed` is the round's table of fixed transits (the earlier recoveries' and `accepted`,
-/// over the round's window): asked with the earlier recoveries' transits and the ones given
-/// back passed over, it holds the accepted transits still standing. Returns how many were
+/// `transits` is the round's table of fixed transits (the earlier recoveries' and
+/// `accepted`'s up to their rendezvous, over the round's window), `slots` its table of the
+/// slots with each of `accepted`'s slots its drone's from the rendezvous on
+/// ([`slot_roles`]): asked with the earlier recoveries' transits and the ones given back
+/// passed over, the two hold the accepted plans still standing. Returns how many were
 /// given back.
 fn release_blocked(
     input: &RecoveryInput<'_>,
     idles: &[Trajectory],
     accepted: &mut Vec<Candidate>,
     mut waiting: Vec<usize>,
-    fixed: &mut Reservations,
+    [transits, slots]: [&mut Reservations; 2],
     window_end: u32,
 ) -> usize {
     let start = input.start;
     let mut released = 0;
     let mut given_back: Vec<DroneId> = Vec::new();
     while !waiting.is_empty() {
-        fixed.set_ignored(
+        let passed_over = || {
             input
                 .commanded_transits
                 .iter()
                 .map(|(d, _)| *d)
-                .chain(given_back.iter().copied()),
-        );
-        let tables = [&*fixed];
+                .chain(given_back.iter().copied())
+        };
+        transits.set_ignored(passed_over());
+        slots.set_ignored(passed_over());
+        let tables = [&*transits, &*slots];
         let mut blocked = Vec::new();
         for c in waiting.drain(..) {
             let me = input.hidden[c].id;
@@ -2573,7 +2611,8 @@ fn release_blocked(
             }
         }
     }
-    fixed.set_ignored(std::iter::empty());
+    transits.set_ignored(std::iter::empty());
+    slots.set_ignored(std::iter::empty());
     released
 }
 
@@ -2984,7 +3023,7 @@ mod tests {
         for seed in [2, 3, 9] {
             on_bench_incident(seed, |input, prep| {
                 let first = greedy_first_tables(input, &params, prep, 2);
-                let Some(FirstTables { keep, idle }) = first else {
+                let Some(FirstTables { keep, idle, slots }) = first else {
                     panic!("seed {seed}: no greedy assignment");
                 };
                 // Held here too, as the other merge would: a merge that outgrows it copies it.
@@ -2996,6 +3035,7 @@ mod tests {
                     let ahead = Ahead {
                         keep: Some(Arc::clone(&keep)),
                         idle: (assigner == Assigner::Greedy).then(|| idle.clone()),
+                        slots: (assigner == Assigner::Greedy).then(|| slots.clone()),
                     };
                     let with = merge_with(input, &params, prep, assigner, &Stop::default(), ahead)
                         .unwrap()
