@@ -54,7 +54,7 @@ use showguard_shared::plan::{DronePlan, FormationPlan, PlanConflict};
 use showguard_shared::show::{DroneId, Show};
 use showguard_shared::tracking::ShowLag;
 use std::cell::{Cell, RefCell};
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock, PoisonError, RwLock, mpsc};
 use transit::{Leg, PlanProbe, SlotSpeed, Transit};
@@ -706,13 +706,14 @@ impl Inherited {
 /// drone takes to fall behind as far as its neighbours.
 const LAG_SETTLE_S: f64 = 3.0;
 
-/// The merge's tables are `[idle, fixed, obstacles, slots, keep]` (`fixed`: the transits
-/// earlier recoveries sent and the accepted ones up to their rendezvous; `slots`: the
-/// vacant slots, accepted ones from their rendezvous and the round's pairs' from their
-/// earliest, see [`slot_roles`]); the first three hold non-show motion (asked along the
+/// The merge's tables are `[idle, in the way, fixed, obstacles, slots, keep]` (`in the
+/// way`: the idle plans of busy drones that made this vacancy's slot be given back before;
+/// `fixed`: the transits earlier recoveries sent and the accepted ones up to their
+/// rendezvous; `slots`: the vacant slots, accepted ones from their rendezvous and the
+/// round's pairs' from their earliest, see [`slot_roles`]); the first four hold non-show motion (asked along the
 /// slot after a rendezvous within the inherited steps; past them, `merge_one`'s
 /// `slot_only` tables are).
-const SLOT_TABLES: usize = 3;
+const SLOT_TABLES: usize = 4;
 
 /// A pair under consideration: vacancy row, hidden column, the transit and where it
 /// arrives.
@@ -1285,6 +1286,9 @@ fn merge_with(
     // The transits earlier recoveries sent and those of the plans accepted so far, up to
     // their rendezvous.
     let mut fixed_table: Option<(u32, Reservations)> = None;
+    // Per vacancy, the hidden drones whose idle plans met the plan that had it when its
+    // slot was given back (`release_blocked`).
+    let mut blockers: Vec<Vec<usize>> = vec![Vec::new(); rows];
     // The idle plans that may meet a slot ([`Prepared::meets_slots`]), grown with the window.
     let mut slot_idle_table: Option<(u32, Reservations)> = None;
     // An assigned drone is checked against the obstacles until the last one is down, and
@@ -1418,9 +1422,12 @@ fn merge_with(
             .collect();
         order.sort_by(|a, b| b.2.cmp(&a.2).then(a.0.cmp(&b.0)));
         let mut failed = 0usize;
+        let in_the_way = in_the_way_of(input, idles, &blockers, &pairs, keep, window_end);
+        let nobody_in_the_way = keep.empty_like();
         let merge = |(r, c, earliest): (usize, usize, u32), fixed: &Reservations| {
-            let tables = [idle, fixed, obstacles, slots_now, keep];
-            let slot_only = [slot_idle, fixed, obstacles];
+            let way = in_the_way.get(&r).unwrap_or(&nobody_in_the_way);
+            let tables = [idle, way, fixed, obstacles, slots_now, keep];
+            let slot_only = [slot_idle, way, fixed, obstacles];
             merge_one(
                 input,
                 &legs[r][c],
@@ -1501,6 +1508,7 @@ fn merge_with(
                         waiting,
                         [fixed, slots_now],
                         window_end,
+                        &mut blockers,
                     )
                 }
                 _ => 0,
@@ -1734,7 +1742,8 @@ fn cost_table_and<T: Send>(
 
 /// Finds a conflict-free transit of `me` to its slot: the earliest rendezvous, later ones
 /// up to `retime` steps, then detours through waypoints. `tables` are the merge's
-/// (`[idle, fixed, obstacles, slots, keep]`, see [`SLOT_TABLES`]); `slot_only` = `[idle, fixed, obstacles]`
+/// (`[idle, in the way, fixed, obstacles, slots, keep]`, see [`SLOT_TABLES`]); `slot_only` =
+/// `[idle, in the way, fixed, obstacles]`
 /// with only the motion that may meet a show slot past the inherited steps: the idle
 /// plans of [`Prepared::meets_slots`], the fixed transits up to their rendezvous (an
 /// accepted drone flies its own slot from there, a show trajectory too), the obstacles.
@@ -2338,6 +2347,41 @@ fn extend<'p>(
     }
 }
 
+/// Per vacancy of the round's `pairs` (row, hidden column), the table (like `like`, over
+/// `start..=window_end`) of the idle plans of its `blockers` that are busy with another
+/// pair of the round. A vacancy given back because its plan met the idle plan of a drone
+/// whose own transit had failed is asked against that plan again while the drone is busy
+/// with another pair (the round's idle table passes over it): when that transit fails
+/// too, the drone stays where its idle plan has it, and a transit merged through there
+/// would only be given back once more (round after round, while the drone is paired anew
+/// and fails again).
+fn in_the_way_of(
+    input: &RecoveryInput<'_>,
+    idles: &[Trajectory],
+    blockers: &[Vec<usize>],
+    pairs: &[(usize, usize)],
+    like: &Reservations,
+    window_end: u32,
+) -> HashMap<usize, Reservations> {
+    let busy: HashSet<usize> = pairs.iter().map(|p| p.1).collect();
+    pairs
+        .iter()
+        .filter_map(|&(r, c)| {
+            let ws: Vec<(DroneId, &Trajectory)> = blockers[r]
+                .iter()
+                .filter(|&&w| w != c && busy.contains(&w))
+                .map(|&w| (input.hidden[w].id, &idles[w]))
+                .collect();
+            (!ws.is_empty()).then(|| {
+                (
+                    r,
+                    filled(like.empty_like(), ws.into_iter(), input.start, window_end),
+                )
+            })
+        })
+        .collect()
+}
+
 /// The vacant slots, each owned by its row (as [`Role`] index, see [`slot_roles`]).
 fn slot_owners<'p>(slots: &'p [&'p Trajectory]) -> impl Iterator<Item = (DroneId, &'p Trajectory)> + 'p {
     slots.iter().enumerate().map(|(r, t)| (DroneId(r as u32), *t))
@@ -2552,7 +2596,8 @@ fn still_found(
 /// were busy, so not against their idle plans), and of the transits that meet a drone
 /// given back in turn. Their vacancies are assigned again in the next round, against the
 /// idle plans; without this the final check would drop them with nobody to take over.
-/// `transits` is the round's table of fixed transits (the earlier recoveries' and
+/// The drones whose idle plans a given-back plan met are added to the vacancy's
+/// `blockers`. `transits` is the round's table of fixed transits (the earlier recoveries' and
 /// `accepted`'s up to their rendezvous, over the round's window), `slots` its table of the
 /// slots with each of `accepted`'s slots its drone's from the rendezvous on
 /// ([`slot_roles`]): asked with the earlier recoveries' transits and the ones given back
@@ -2565,6 +2610,7 @@ fn release_blocked(
     mut waiting: Vec<usize>,
     [transits, slots]: [&mut Reservations; 2],
     window_end: u32,
+    blockers: &mut [Vec<usize>],
 ) -> usize {
     let start = input.start;
     let mut released = 0;
@@ -2580,7 +2626,7 @@ fn release_blocked(
         transits.set_ignored(passed_over());
         slots.set_ignored(passed_over());
         let tables = [&*transits, &*slots];
-        let mut blocked = Vec::new();
+        let mut blocked: Vec<(DroneId, Vec<usize>)> = Vec::new();
         for c in waiting.drain(..) {
             let me = input.hidden[c].id;
             let idle = &idles[c];
@@ -2595,15 +2641,21 @@ fn release_blocked(
                     from = step + 1;
                     continue;
                 }
-                if !blocked.contains(&other) {
-                    blocked.push(other);
+                match blocked.iter_mut().find(|(d, _)| *d == other) {
+                    Some((_, by)) => by.push(c),
+                    None => blocked.push((other, vec![c])),
                 }
                 break;
             }
         }
-        for d in blocked {
+        for (d, by) in blocked {
             if let Some(i) = accepted.iter().position(|a| input.hidden[a.col].id == d) {
                 let a = accepted.remove(i);
+                for c in by {
+                    if !blockers[a.row].contains(&c) {
+                        blockers[a.row].push(c);
+                    }
+                }
                 tracing::debug!(slot = %input.vacancies[a.row], hidden = %d, "transit meets a drone left idle; slot given back");
                 waiting.push(a.col);
                 given_back.push(d);
@@ -2954,6 +3006,43 @@ mod tests {
         let input = work.input(&bp).unwrap();
         let prep = prepare(&input, &RecoveryParams::default()).unwrap();
         check(&input, &prep);
+    }
+
+    /// A vacancy's in-the-way table holds the idle plans of its blockers that are busy with
+    /// another pair of the round, and no one else's.
+    #[test]
+    fn a_vacancy_is_asked_against_the_idle_plans_of_its_busy_blockers() {
+        on_bench_incident(3, |input, prep| {
+            let window_end = input.start + 200;
+            let keep = Reservations::for_plans(input.grid, &input.body);
+            // Vacancy 0 is paired with drone 0 and was given back because of drones 0
+            // (itself), 1 (paired with vacancy 1 this round) and 2 (not paired); vacancy 1
+            // has no blockers.
+            let mut blockers = vec![Vec::new(); prep.slots.len()];
+            blockers[0] = vec![0, 1, 2];
+            let pairs = [(0, 0), (1, 1)];
+            let way = in_the_way_of(input, &prep.idles, &blockers, &pairs, &keep, window_end);
+            assert_eq!(way.keys().copied().collect::<Vec<_>>(), vec![0]);
+            let table = &way[&0];
+            let met = |c: usize| {
+                first_conflict(
+                    &[table],
+                    DroneId(u32::MAX),
+                    &prep.idles[c],
+                    input.start,
+                    window_end,
+                )
+            };
+            // Each idle plan meets itself in the table exactly when it is there.
+            assert_eq!(met(1).map(|(_, o)| o), Some(input.hidden[1].id));
+            let others: HashSet<DroneId> = [0, 2].iter().map(|&c| input.hidden[c].id).collect();
+            for c in [0, 2] {
+                assert!(
+                    met(c).is_none_or(|(_, o)| !others.contains(&o)),
+                    "drone {c} is in the table"
+                );
+            }
+        });
     }
 
     /// What `merge_one` leaves out when it asks a slot (`slot_only`) meets no slot: the
