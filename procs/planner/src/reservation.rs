@@ -757,6 +757,17 @@ mod tests {
     }
 
     /// A 10-step line from `(ax, ay, az)` moving `(dx, dy, 0.5)`: the proptests' drones.
+    /// What `table` answers drone 1 flying `mine`, step by step over steps 0–10.
+    fn answers(table: &Reservations, mine: &Trajectory) -> Vec<Option<DroneId>> {
+        (0..=10)
+            .map(|s| {
+                let a = mine.at(s).unwrap();
+                let b = mine.at(s + 1).unwrap_or(a);
+                table.conflicts(DroneId(1), s, &a, &b)
+            })
+            .collect()
+    }
+
     fn short_line(&(ax, ay, az, dx, dy): &(f64, f64, f64, f64, f64)) -> Trajectory {
         line(
             Point3::new(ax, ay, az),
@@ -946,14 +957,8 @@ mod tests {
             proptest::prop_assert!(!keys.steps.iter().any(is_dense), "a step of the keys' table is dense");
             for q in &queries {
                 let mine = short_line(q);
-                for s in 0..=10 {
-                    let a = mine.at(s).unwrap();
-                    let b = mine.at(s + 1).unwrap_or(a);
-                    proptest::prop_assert_eq!(
-                        dense.conflicts(DroneId(1), s, &a, &b),
-                        keys.conflicts(DroneId(1), s, &a, &b),
-                        "step {}", s
-                    );
+                for (s, (d, k)) in (0u32..).zip(answers(&dense, &mine).into_iter().zip(answers(&keys, &mine))) {
+                    proptest::prop_assert_eq!(d, k, "step {}", s);
                 }
             }
         }
@@ -987,13 +992,9 @@ mod tests {
             }
             grown.seal();
             let mine = short_line(&q);
-            for s in 0..=10 {
-                let a = mine.at(s).unwrap();
-                let b = mine.at(s + 1).unwrap_or(a);
-                let want = whole.conflicts(DroneId(1), s, &a, &b);
-                proptest::prop_assert_eq!(grown.conflicts(DroneId(1), s, &a, &b), want, "step {}", s);
-                proptest::prop_assert_eq!(par.conflicts(DroneId(1), s, &a, &b), want, "step {} (two threads)", s);
-            }
+            let want = answers(&whole, &mine);
+            proptest::prop_assert_eq!(answers(&grown, &mine), want.clone());
+            proptest::prop_assert_eq!(answers(&par, &mine), want, "two threads");
         }
     }
 
@@ -1030,10 +1031,7 @@ mod tests {
             roled.seal();
             plain.seal();
             let mine = short_line(&q);
-            for s in 0..=10 {
-                let a = mine.at(s).unwrap();
-                let b = mine.at(s + 1).unwrap_or(a);
-                let (got, want) = (roled.conflicts(DroneId(1), s, &a, &b), plain.conflicts(DroneId(1), s, &a, &b));
+            for (s, (got, want)) in (0u32..).zip(answers(&roled, &mine).into_iter().zip(answers(&plain, &mine))) {
                 proptest::prop_assert_eq!(got.is_some(), want.is_some(), "step {}", s);
                 if let Some(o) = got {
                     proptest::prop_assert!(o != DroneId(1), "step {}: its own role", s);
@@ -1046,10 +1044,7 @@ mod tests {
             // Passing over a drone passes over every role it holds.
             roled.set_ignored([DroneId(2)]);
             plain.set_ignored([DroneId(2)]);
-            for s in 0..=10 {
-                let a = mine.at(s).unwrap();
-                let b = mine.at(s + 1).unwrap_or(a);
-                let (got, want) = (roled.conflicts(DroneId(1), s, &a, &b), plain.conflicts(DroneId(1), s, &a, &b));
+            for (s, (got, want)) in (0u32..).zip(answers(&roled, &mine).into_iter().zip(answers(&plain, &mine))) {
                 proptest::prop_assert_eq!(got.is_some(), want.is_some(), "step {} (2 passed over)", s);
                 proptest::prop_assert!(got != Some(DroneId(2)), "step {}: 2 passed over", s);
             }
@@ -1080,26 +1075,18 @@ mod tests {
             without.seal();
             all.set_ignored(ignored.iter().copied());
             let mine = short_line(&q);
-            for s in 0..=10 {
-                let a = mine.at(s).unwrap();
-                let b = mine.at(s + 1).unwrap_or(a);
-                let (got, want) = (all.conflicts(DroneId(1), s, &a, &b), without.conflicts(DroneId(1), s, &a, &b));
+            for (s, (got, want)) in (0u32..).zip(answers(&all, &mine).into_iter().zip(answers(&without, &mine))) {
                 // Which owner is found first depends on the index layout; whether one is does not.
                 proptest::prop_assert_eq!(got.is_some(), want.is_some(), "step {}", s);
                 proptest::prop_assert!(got.is_none_or(|o| !ignored.contains(&o)), "step {}: an ignored owner", s);
             }
             all.set_ignored([]);
-            for s in 0..=10 {
-                let a = mine.at(s).unwrap();
-                let b = mine.at(s + 1).unwrap_or(a);
-                let full = all.conflicts(DroneId(1), s, &a, &b);
-                let mut fresh = Reservations::new(&g, &body);
-                for (i, (end, _)) in ends.iter().enumerate() {
-                    fresh.reserve(DroneId(i as u32 + 10), &short_line(end), 0, 10);
-                }
-                fresh.seal();
-                proptest::prop_assert_eq!(full, fresh.conflicts(DroneId(1), s, &a, &b), "step {}: restored", s);
+            let mut fresh = Reservations::new(&g, &body);
+            for (i, (end, _)) in ends.iter().enumerate() {
+                fresh.reserve(DroneId(i as u32 + 10), &short_line(end), 0, 10);
             }
+            fresh.seal();
+            proptest::prop_assert_eq!(answers(&all, &mine), answers(&fresh, &mine), "restored");
         }
     }
 
