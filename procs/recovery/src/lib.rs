@@ -2498,8 +2498,7 @@ fn merge_pairs<P: Copy + Send + Sync>(
     mut accept: impl FnMut(P, Found, &mut Reservations),
     unchanged: impl Fn(P, &Found, &Trajectory) -> bool,
 ) -> Result<Option<()>, RecoveryError> {
-    let blank = fixed.empty_like();
-    let shared = RwLock::new(std::mem::replace(fixed, blank));
+    let shared = RwLock::new(std::mem::replace(fixed, fixed.empty_like()));
     let read = || shared.read().unwrap_or_else(PoisonError::into_inner);
     let write = || shared.write().unwrap_or_else(PoisonError::into_inner);
     let merge = &merge;
@@ -3048,7 +3047,8 @@ mod tests {
     /// What `merge_one` leaves out when it asks a slot (`slot_only`) meets no slot: the
     /// idle plans of the hidden drones outside [`Prepared::meets_slots`] keep clear of every
     /// slot past the inherited steps, to the show's end, and an assigned drone flies its
-    /// slot's samples from its rendezvous on (the fixed transits' show part).
+    /// slot's samples from its rendezvous on (the part of an accepted plan the slots' table
+    /// stands for).
     #[test]
     fn what_a_slot_is_not_asked_against_never_meets_it() {
         for seed in [1, 2, 3] {
