@@ -710,9 +710,9 @@ const LAG_SETTLE_S: f64 = 3.0;
 /// way`: the idle plans of busy drones that made this vacancy's slot be given back before;
 /// `fixed`: the transits earlier recoveries sent and the accepted ones up to their
 /// rendezvous; `slots`: the vacant slots, accepted ones from their rendezvous and the
-/// round's pairs' from their earliest, see [`slot_roles`]); the first four hold non-show motion (asked along the
-/// slot after a rendezvous within the inherited steps; past them, `merge_one`'s
-/// `slot_only` tables are).
+/// round's pairs' from their earliest, see [`slot_roles`]); the first four hold non-show
+/// motion (asked along the slot after a rendezvous within the inherited steps; past them,
+/// `merge_one`'s `slot_only` tables are).
 const SLOT_TABLES: usize = 4;
 
 /// A pair under consideration: vacancy row, hidden column, the transit and where it
@@ -1174,10 +1174,11 @@ fn greedy_first_tables(
             .map(|(h, t)| (h.id, t))
             .collect()
     };
-    // Side by side, each on one thread: filling and indexing a table is bound by memory
-    // (writing fresh pages), and splitting each table's steps over both threads instead
-    // built seed 3's pair (450 and 150 drones × 458 steps) in 8.2 ms against 5.5 ms
-    // (`showguard bench recovery`, fastest of 24 plans each).
+    // Side by side, the keep table on this thread and the idle and slot tables on the
+    // other: filling and indexing a table is bound by memory (writing fresh pages), and
+    // splitting each table's steps over both threads instead built seed 3's keep and idle
+    // tables (450 and 150 drones × 458 steps) in 8.2 ms against 5.5 ms (`showguard bench
+    // recovery`, fastest of 24 plans each).
     let others = || (build(idle_plans()), build(slot_owners(&prep.slots).collect()));
     let (keep, (idle, slots)) = if threads >= 2 {
         std::thread::scope(|s| {
@@ -1742,11 +1743,12 @@ fn cost_table_and<T: Send>(
 
 /// Finds a conflict-free transit of `me` to its slot: the earliest rendezvous, later ones
 /// up to `retime` steps, then detours through waypoints. `tables` are the merge's
-/// (`[idle, in the way, fixed, obstacles, slots, keep]`, see [`SLOT_TABLES`]); `slot_only` =
-/// `[idle, in the way, fixed, obstacles]`
-/// with only the motion that may meet a show slot past the inherited steps: the idle
-/// plans of [`Prepared::meets_slots`], the fixed transits up to their rendezvous (an
-/// accepted drone flies its own slot from there, a show trajectory too), the obstacles.
+/// (`[idle, in the way, fixed, obstacles, slots, keep]`, see [`SLOT_TABLES`]); `slot_only`
+/// = `[slot idle, in the way, fixed, obstacles]` with only the motion that may meet a show
+/// slot past the inherited steps: the idle plans of [`Prepared::meets_slots`], the idle
+/// plans in this vacancy's way ([`in_the_way_of`]), the fixed transits up to their
+/// rendezvous (an accepted drone flies its own slot from there, a show trajectory too),
+/// the obstacles.
 #[allow(clippy::too_many_arguments)]
 fn merge_one(
     input: &RecoveryInput<'_>,
